@@ -1,0 +1,249 @@
+"""The estimation engine: scene cloud + object cloud + parameters in, ranked pose hypotheses out.
+
+This is the API the server, the evaluator and the demo call. It speaks metres in the camera frame
+and numpy arrays; the network's unit and scene-centred frame stay inside. Requests are batched:
+the particles of every request with the same (steps, k) move through one sampler run, and their
+renders go through the encoder together.
+
+Every random draw of a request (scene subsampling, initial particles, Langevin noise) comes
+from a generator seeded by that request's own seed, so a result does not depend on which other
+requests shared its batch.
+"""
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from contextlib import nullcontext
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .checkpoint import load_checkpoint
+from .config import ModelConfig
+from .network import ScoreModel
+from .render import partial_render
+from .sampler import SamplerConfig, initial_particles, langevin, step_noise
+from .selection import RULES, latent_distance, rank_order
+
+
+@dataclass(frozen=True)
+class InferenceParams:
+    particles: int = 20
+    steps: int = 100
+    render_interval: int = 1
+    selection: str = "score"
+    num_hypotheses: int = 0  # 0 returns every particle
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("particles", "steps", "render_interval"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be ≥ 1, got {getattr(self, name)}")
+        if self.num_hypotheses < 0:
+            raise ValueError(f"num_hypotheses must be ≥ 0, got {self.num_hypotheses}")
+        if self.selection not in RULES:
+            raise ValueError(f"selection must be one of {RULES}, got '{self.selection}'")
+
+
+@dataclass(frozen=True)
+class ObjectCloud:
+    """An object's surface samples in its own frame, metres. ``points, normals (M, 3)``."""
+
+    points: np.ndarray
+    normals: np.ndarray
+
+    def __post_init__(self):
+        for name in ("points", "normals"):
+            a = getattr(self, name)
+            if a.ndim != 2 or a.shape[1] != 3 or len(a) == 0:
+                raise ValueError(f"object {name}: expected shape (M, 3) with M > 0, got {a.shape}")
+        if self.points.shape != self.normals.shape:
+            raise ValueError(f"object normals: shape {self.normals.shape} differs from points {self.points.shape}")
+
+
+@dataclass
+class EstimationRequest:
+    """``scene_points (P, 3)``: the object's observed surface in the camera frame, metres."""
+
+    scene_points: np.ndarray
+    obj: ObjectCloud
+    params: InferenceParams = field(default_factory=InferenceParams)
+
+    def __post_init__(self):
+        p = np.asarray(self.scene_points)
+        if p.ndim != 2 or p.shape[1] != 3:
+            raise ValueError(f"scene points: expected shape (P, 3), got {p.shape}")
+        if len(p) == 0:
+            raise ValueError("scene points: the cloud is empty")
+        if not np.isfinite(p).all():
+            raise ValueError("scene points: contain NaN or inf")
+
+
+@dataclass(frozen=True)
+class Hypothesis:
+    R: np.ndarray  # (3, 3), object -> camera
+    t: np.ndarray  # (3,), metres
+    score_norm: float  # ‖s‖ at the final pose, t = t_min
+    latent_distance: float  # mean ‖z_s,i − z_o,i‖, metres
+    rank: int  # 1 is best under the request's selection rule
+
+
+@dataclass
+class EstimationResult:
+    hypotheses: list[Hypothesis]  # best first
+    selection: str
+    object_encodes: int
+    seconds: float
+
+    @property
+    def best(self) -> Hypothesis:
+        return self.hypotheses[0]
+
+
+class PoseEstimator:
+    """Runs batched particle inference with a trained :class:`ScoreModel`.
+
+    Args:
+        model: the score model (put into eval mode here).
+        device: torch device for the model.
+        sampler: defaults for everything :class:`InferenceParams` does not set (step rule, noise).
+        bf16: encode under bf16 autocast (fast on AMX CPUs and on GPUs; ~1 % latent error).
+        encoder_batch: clouds per encoder call; small batches are faster on CPU (memory-bound).
+    """
+
+    def __init__(
+        self,
+        model: ScoreModel,
+        device: str | torch.device = "cpu",
+        sampler: SamplerConfig = SamplerConfig(),
+        bf16: bool = False,
+        encoder_batch: int = 8,
+    ):
+        self.device = torch.device(device)
+        self.model = model.to(self.device).eval()
+        self.sampler = sampler
+        self.bf16 = bf16
+        self.encoder_batch = encoder_batch
+        self.object_encodes = 0  # running count, for tests and metrics
+
+    @property
+    def config(self) -> ModelConfig:
+        return self.model.config
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, device: str | torch.device = "cpu", **kwargs) -> "PoseEstimator":
+        model, _ = load_checkpoint(path)
+        return cls(model, device=device, **kwargs)
+
+    # -- encoder --------------------------------------------------------------------------------
+    def encode(self, clouds: torch.Tensor) -> torch.Tensor:
+        """Network-frame clouds ``(B, N, 3) -> (B, D, 3)`` float32, in chunks."""
+        autocast = (
+            torch.autocast(self.device.type, dtype=torch.bfloat16) if self.bf16 else nullcontext()
+        )
+        out = []
+        with autocast:
+            for chunk in clouds.split(self.encoder_batch):
+                out.append(self.model.encode(chunk).float())
+        return torch.cat(out) if out else clouds.new_zeros(0, self.config.encoder.latent_vectors, 3)
+
+    # -- estimation -----------------------------------------------------------------------------
+    def estimate(self, request: EstimationRequest) -> EstimationResult:
+        return self.estimate_batch([request])[0]
+
+    @torch.inference_mode()
+    def estimate_batch(self, requests: list[EstimationRequest]) -> list[EstimationResult]:
+        """Estimate every request; those with the same (steps, k) share one sampler run."""
+        results: list[EstimationResult | None] = [None] * len(requests)
+        by_schedule: dict[tuple[int, int], list[int]] = defaultdict(list)
+        for i, r in enumerate(requests):
+            by_schedule[(r.params.steps, r.params.render_interval)].append(i)
+        for (steps, k), indices in by_schedule.items():
+            start = time.perf_counter()
+            batch = [requests[i] for i in indices]
+            outputs = self._run(batch, SamplerConfig(**{**self.sampler.__dict__, "steps": steps, "render_interval": k}))
+            seconds = time.perf_counter() - start
+            for i, out in zip(indices, outputs):
+                out.seconds = seconds
+                results[i] = out
+        return results  # type: ignore[return-value]
+
+    def _run(self, requests: list[EstimationRequest], sampler: SamplerConfig) -> list[EstimationResult]:
+        cfg = self.config
+        unit = cfg.cloud.unit_m
+        dev = self.device
+        scenes, centroids, R0, t0, noise, groups, objects = [], [], [], [], [], [], []
+        for g, req in enumerate(requests):
+            gen = torch.Generator().manual_seed(req.params.seed)
+            scene = sample_cloud(torch.as_tensor(np.asarray(req.scene_points), dtype=torch.float32), cfg.cloud.points, gen) / unit
+            centroid = scene.mean(0)
+            scenes.append(scene - centroid)
+            centroids.append(centroid)
+            R, t = initial_particles(req.params.particles, sampler, cfg.diffusion, gen)
+            R0.append(R)
+            t0.append(t)
+            noise.append(step_noise(req.params.particles, sampler, gen))
+            groups.append(torch.full((req.params.particles,), g, dtype=torch.long))
+            objects.append(self._object_tensors(req.obj))
+        counts = [len(g) for g in groups]
+        groups_t = torch.cat(groups).to(dev)
+        centroid_t = torch.stack(centroids).to(dev)
+        z_s = self.encode(torch.stack(scenes).to(dev))[groups_t]  # (P, D, 3)
+        cameras = [-c for c in centroid_t]  # the camera centre in each scene-centred frame
+
+        def latent_fn(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+            renders = [
+                partial_render(pts, nrm, Rg, tg, cfg.cloud.points, camera=cam.expand(len(tg), 3))
+                for (pts, nrm), Rg, tg, cam in zip(objects, R.split(counts), t.split(counts), cameras)
+            ]
+            self.object_encodes += 1
+            return self.encode(torch.cat(renders))
+
+        def score_fn(z_o, R, t, time):
+            return self.model.score(z_s, z_o, R, t, time)
+
+        out = langevin(
+            score_fn, latent_fn, torch.cat(R0).to(dev), torch.cat(t0).to(dev),
+            torch.cat(noise, dim=1), groups_t, sampler, cfg.diffusion,
+        )
+        score_norm = out.score.norm(dim=-1)
+        latent_dist = latent_distance(z_s, out.z_o) * unit
+        t_cam = (out.t + centroid_t[groups_t]) * unit
+        results = []
+        for g, req in enumerate(requests):
+            sl = slice(sum(counts[:g]), sum(counts[: g + 1]))
+            order = rank_order(req.params.selection, score_norm[sl], latent_dist[sl])
+            keep = order[: req.params.num_hypotheses or len(order)]
+            R_g, t_g = out.R[sl].cpu().numpy(), t_cam[sl].cpu().numpy()
+            hyps = [
+                Hypothesis(
+                    R=R_g[i].astype(np.float64), t=t_g[i].astype(np.float64),
+                    score_norm=float(score_norm[sl][i]), latent_distance=float(latent_dist[sl][i]), rank=r + 1,
+                )
+                for r, i in enumerate(keep.tolist())
+            ]
+            results.append(EstimationResult(hyps, req.params.selection, out.encodes, 0.0))
+        return results
+
+    def _object_tensors(self, obj: ObjectCloud) -> tuple[torch.Tensor, torch.Tensor]:
+        """Network-unit object cloud, subsampled to ``cloud.object_points`` in a fixed shuffled
+        order (so the render's choice of visible points is the same for every request)."""
+        points = torch.as_tensor(obj.points, dtype=torch.float32) / self.config.cloud.unit_m
+        normals = torch.as_tensor(obj.normals, dtype=torch.float32)
+        order = torch.randperm(len(points), generator=torch.Generator().manual_seed(0))
+        order = order[: self.config.cloud.object_points]
+        return points[order].to(self.device), normals[order].to(self.device)
+
+
+def sample_cloud(points: torch.Tensor, n: int, generator: torch.Generator) -> torch.Tensor:
+    """``n`` points drawn without replacement, padded by random repeats when fewer.
+    ``(P, 3) -> (n, 3)``."""
+    count = len(points)
+    if count == 0:
+        raise ValueError("scene points: the cloud is empty")
+    order = torch.randperm(count, generator=generator)[:n]
+    if count < n:
+        order = torch.cat([order, torch.randint(count, (n - count,), generator=generator)])
+    return points[order]

@@ -1,0 +1,144 @@
+"""Annealed Langevin dynamics over a batch of pose particles, with rendering interval k.
+
+Particles of several independent problems ("groups": requests) move together in one batch. At
+step ``l`` (times ``t_l`` from ``t_max`` down to ``t_min``) every particle takes
+``Δ = α_l s_l + sqrt(2 α_l)·η·n``, applied as ``t ← t + Δ_t`` and ``R ← R Exp(Δ_ω)`` (the score's
+rotation part is body-frame, matching the right perturbation used in training), with no noise in
+the last few steps.
+
+The object latent is re-rendered and re-encoded every k-th step. In between it is moved with the
+particle: the SE(3)-equivariant latent satisfies ``z_o(H) = R L + t`` for the object-frame latent
+``L = H_ref⁻¹ z_o(H_ref)`` of the last render, exact while the visible point set is unchanged
+(DESIGN §4). After the last update the score is evaluated once more at ``t_min``, which is
+schedule step ``L``, so the number of object encodes is ``⌊L / k⌋ + 1``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Literal
+
+import torch
+
+from .config import DiffusionConfig
+from .diffusion import noise_scales
+from .se3 import random_rotation, so3_exp, so3_log, transform_points
+from .score_net import to_hypothesis_frame
+
+# (R (P,3,3), t (P,3)) -> object latent z_o (P, D, 3): render the object at each pose and encode it.
+LatentFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+# (z_o (P,D,3), R, t, time (P,)) -> score (P, 6)
+ScoreFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+@dataclass(frozen=True)
+class SamplerConfig:
+    """``step_rule='sigma2'`` is annealed Langevin's ``α = γ·std(t)²`` per dimension (so a step
+    moves a fraction γ of the way to the mode); ``'score_norm'`` is the paper's code,
+    ``α = γ / mean_p ‖s_p‖²`` per group (γ = 0.48 there). ``noise_scale`` is the paper's 0.01."""
+
+    steps: int = 100
+    render_interval: int = 1
+    step_rule: Literal["sigma2", "score_norm"] = "sigma2"
+    step_scale: float = 0.3
+    noise_scale: float = 0.01
+    noise_free_steps: int = 5
+    init_rotation: Literal["uniform", "wrapped_normal"] = "uniform"
+
+    def __post_init__(self):
+        if self.steps < 1:
+            raise ValueError(f"steps must be ≥ 1, got {self.steps}")
+        if self.render_interval < 1:
+            raise ValueError(f"render_interval must be ≥ 1, got {self.render_interval}")
+
+
+@dataclass
+class SamplerResult:
+    """Final particles and what was measured at them (network frame)."""
+
+    R: torch.Tensor  # (P, 3, 3)
+    t: torch.Tensor  # (P, 3)
+    score: torch.Tensor  # (P, 6) at the final pose, time t_min
+    z_o: torch.Tensor  # (P, D, 3) object latent at the final pose
+    encodes: int  # number of object render+encode calls
+
+
+def initial_particles(
+    n: int, config: SamplerConfig, diffusion: DiffusionConfig, generator: torch.Generator | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Particles from the prior at ``t_max``, around the origin (the scene centroid).
+    ``-> R (n, 3, 3), t (n, 3)``."""
+    std = noise_scales(torch.tensor([diffusion.t_max]), diffusion)[0]
+    t = torch.randn(n, 3, generator=generator) * std[:3]
+    if config.init_rotation == "uniform":
+        R = random_rotation(n, generator)
+    else:
+        # The paper code's wrapped normal: Exp(std · Log(Exp(π n))), n ~ N(0, I).
+        wrapped = so3_log(so3_exp(torch.pi * torch.randn(n, 3, generator=generator)))
+        R = so3_exp(std[3:] * wrapped)
+    return R, t
+
+
+def step_noise(
+    n: int, config: SamplerConfig, generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """Standard-normal Langevin noise for every step, drawn up front so a group's trajectory
+    depends only on its own generator. ``-> (steps, n, 6)``."""
+    return torch.randn(config.steps, n, 6, generator=generator)
+
+
+def langevin(
+    score_fn: ScoreFn,
+    latent_fn: LatentFn,
+    R: torch.Tensor,
+    t: torch.Tensor,
+    noise: torch.Tensor,
+    groups: torch.Tensor,
+    config: SamplerConfig,
+    diffusion: DiffusionConfig,
+) -> SamplerResult:
+    """Run the sampler.
+
+    Args:
+        score_fn, latent_fn: the model, see :data:`ScoreFn` and :data:`LatentFn`.
+        R, t: ``(P, 3, 3)``, ``(P, 3)`` initial particles.
+        noise: ``(steps, P, 6)`` standard-normal draws, see :func:`step_noise`.
+        groups: ``(P,)`` long, which problem each particle belongs to (0..G−1); the
+            ``score_norm`` step size is shared within a group only.
+    """
+    device, dtype = t.device, t.dtype
+    P = t.shape[0]
+    times = torch.linspace(diffusion.t_max, diffusion.t_min, config.steps, dtype=dtype, device=device)
+    n_groups = int(groups.max()) + 1 if P else 0
+    encodes = 0
+    L_ref = None
+    for step in range(config.steps + 1):
+        if step % config.render_interval == 0:
+            z_o = latent_fn(R, t)
+            encodes += 1
+            L_ref = to_hypothesis_frame(z_o, R, t)
+        else:
+            z_o = transform_points(R, t, L_ref)
+        if step == config.steps:
+            break
+        time = times[step].expand(P)
+        s = score_fn(z_o, R, t, time)
+        alpha = _step_size(s, time, groups, n_groups, config, diffusion)
+        delta = alpha * s
+        if step < config.steps - config.noise_free_steps:
+            delta = delta + torch.sqrt(2.0 * alpha) * config.noise_scale * noise[step].to(device, dtype)
+        t = t + delta[:, :3]
+        R = R @ so3_exp(delta[:, 3:])
+    final_time = torch.full((P,), diffusion.t_min, dtype=dtype, device=device)
+    s = score_fn(z_o, R, t, final_time)
+    return SamplerResult(R=R, t=t, score=s, z_o=z_o, encodes=encodes)
+
+
+def _step_size(
+    s: torch.Tensor, time: torch.Tensor, groups: torch.Tensor, n_groups: int, config: SamplerConfig, diffusion: DiffusionConfig
+) -> torch.Tensor:
+    """``α (P, 6)`` for the step rule."""
+    if config.step_rule == "sigma2":
+        return config.step_scale * noise_scales(time, diffusion).to(s.dtype) ** 2
+    norm_sum = torch.zeros(n_groups, dtype=s.dtype, device=s.device).index_add_(0, groups, s.norm(dim=-1))
+    mean_norm = norm_sum / torch.bincount(groups, minlength=n_groups).to(s.dtype)
+    return (config.step_scale / mean_norm.clamp_min(1e-12) ** 2)[groups, None].expand(-1, 6)

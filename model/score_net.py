@@ -1,0 +1,97 @@
+"""The score head: time embedding, feature MLP and decoder (DESIGN §3, §8).
+
+Inputs are the scene latent ``z_s (B, D, 3)``, the object latent ``z_o (B, D, 3)`` rendered at the
+noisy pose ``H̃ = (R̃, t̃)``, and the diffusion time. The head returns the raw score
+``f (B, 6) = [f_t, f_ω]``, to be divided by the per-dimension noise std: ``f_t`` is a camera-frame
+translation, ``f_ω`` a body-frame rotation (the noise is applied as ``R̃ = R Exp(ε_ω)``).
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from .config import ScoreNetConfig
+from .se3 import se3_log
+
+
+class FourierTimeEmbedding(nn.Module):
+    """Fixed Gaussian Fourier features of ``t``, then linear + SiLU. ``(B,) -> (B, dim)``."""
+
+    def __init__(self, dim: int, scale: float):
+        super().__init__()
+        # A fixed random projection: part of the checkpoint, never trained.
+        self.register_buffer("frequencies", torch.randn(dim // 2) * scale)
+        self.proj = nn.Linear(2 * (dim // 2), dim)
+
+    def forward(self, t: torch.Tensor) -> torch.Tensor:
+        angle = 2.0 * math.pi * t[:, None] * self.frequencies[None, :]
+        return nn.functional.silu(self.proj(torch.cat([angle.sin(), angle.cos()], dim=-1)))
+
+
+def mlp(d_in: int, config: ScoreNetConfig, d_out: int) -> nn.Sequential:
+    """Feature MLP (ReLU + dropout), a feature layer, then the LayerNorm decoder down to ``d_out``."""
+    layers: list[nn.Module] = []
+    for width in config.feature_layers:
+        layers += [nn.Linear(d_in, width), nn.ReLU(), nn.Dropout(config.dropout)]
+        d_in = width
+    layers += [nn.Linear(d_in, config.feature_dim), nn.ReLU()]
+    d_in = config.feature_dim
+    for width in config.decoder_layers:
+        layers += [nn.Linear(d_in, width), nn.LayerNorm(width), nn.ReLU()]
+        d_in = width
+    layers.append(nn.Linear(d_in, d_out))
+    return nn.Sequential(*layers)
+
+
+def to_hypothesis_frame(z: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """``H̃⁻¹ z`` for latent vectors as points. ``z (B, D, 3)``, ``R (B, 3, 3)``, ``t (B, 3)``."""
+    return (z - t[:, None, :]) @ R
+
+
+def alignment_features(scene: torch.Tensor, obj: torch.Tensor) -> torch.Tensor:
+    """Torque-like ``mean_i (o_i − ō) × (s_i − o_i)`` and mean offset ``s̄ − ō`` between
+    index-aligned latents: the rotation and translation that would pull ``obj`` onto ``scene``.
+    ``(B, D, 3), (B, D, 3) -> (B, 6)``."""
+    obj_centre = obj.mean(1, keepdim=True)
+    torque = torch.cross(obj - obj_centre, scene - obj, dim=-1).mean(1)
+    return torch.cat([torque, scene.mean(1) - obj_centre[:, 0]], dim=-1)
+
+
+class ScoreNet(nn.Module):
+    def __init__(self, config: ScoreNetConfig, latent_vectors: int):
+        super().__init__()
+        self.config = config
+        self.time_embedding = FourierTimeEmbedding(config.time_embed_dim, config.fourier_scale)
+        d_in = 6 * latent_vectors + config.time_embed_dim
+        d_in += 6 if config.frame == "camera" else 0
+        d_in += 6 if config.alignment_features else 0
+        if config.heads == "split":
+            self.translation_head = mlp(d_in, config, 3)
+            self.rotation_head = mlp(d_in, config, 3)
+        else:
+            self.head = mlp(d_in, config, 6)
+
+    def forward(
+        self, z_s: torch.Tensor, z_o: torch.Tensor, R: torch.Tensor, t: torch.Tensor, time: torch.Tensor
+    ) -> torch.Tensor:
+        """``z_s, z_o (B, D, 3)``, ``R (B, 3, 3)``, ``t (B, 3)``, ``time (B,)`` -> raw score ``(B, 6)``."""
+        if self.config.frame == "hypothesis":
+            scene, obj = to_hypothesis_frame(z_s, R, t), to_hypothesis_frame(z_o, R, t)
+            parts = [scene.flatten(1), obj.flatten(1)]
+        else:
+            scene, obj = z_s, z_o
+            parts = [scene.flatten(1), obj.flatten(1), se3_log(R, t)]
+        if self.config.alignment_features:
+            parts.append(alignment_features(scene, obj))
+        parts.append(self.time_embedding(time))
+        features = torch.cat(parts, dim=-1)
+        if self.config.heads == "split":
+            out = torch.cat([self.translation_head(features), self.rotation_head(features)], dim=-1)
+        else:
+            out = self.head(features)
+        if self.config.frame == "hypothesis":
+            # The head speaks the body frame; the translation score lives in the camera frame.
+            out = torch.cat([(R @ out[:, :3, None]).squeeze(-1), out[:, 3:]], dim=-1)
+        return out

@@ -1,0 +1,36 @@
+"""Ranking particles: by score norm and by latent proximity (paper §Particle selection).
+
+Both rules rank ascending: a small final score means a particle at a mode of the learned
+density; a small latent distance means its rendered object latent sits on the scene latent.
+
+Example:
+    >>> score = torch.tensor([[3.0, 0, 0, 0, 0, 0], [1.0, 0, 0, 0, 0, 0]])
+    >>> rank_order("score", score.norm(dim=-1), torch.tensor([0.1, 0.2])).tolist()
+    [1, 0]
+    >>> rank_order("latent", score.norm(dim=-1), torch.tensor([0.1, 0.2])).tolist()
+    [0, 1]
+"""
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+
+SelectionRule = Literal["score", "latent"]
+RULES: tuple[str, ...] = ("score", "latent")
+
+
+def latent_distance(z_s: torch.Tensor, z_o: torch.Tensor) -> torch.Tensor:
+    """Mean distance between index-aligned latent vectors. ``(P, D, 3), (P, D, 3) -> (P,)``."""
+    return (z_s - z_o).norm(dim=-1).mean(dim=-1)
+
+
+def rank_order(rule: str, score_norm: torch.Tensor, latent_dist: torch.Tensor) -> torch.Tensor:
+    """Particle indices, best first, under ``rule``. ``(P,), (P,) -> (P,)``; ties keep particle order."""
+    if rule == "score":
+        key = score_norm
+    elif rule == "latent":
+        key = latent_dist
+    else:
+        raise ValueError(f"selection: unknown rule '{rule}', expected one of {RULES}")
+    return torch.sort(key, stable=True).indices

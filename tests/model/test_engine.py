@@ -1,0 +1,75 @@
+import numpy as np
+import pytest
+
+from model.engine import EstimationRequest, InferenceParams, ObjectCloud, PoseEstimator
+
+
+def test_results_are_ranked_deterministic_and_complete(estimator, box_object, box_scene):
+    params = InferenceParams(particles=6, steps=8, seed=3)
+    a = estimator.estimate(EstimationRequest(box_scene, box_object, params))
+    b = estimator.estimate(EstimationRequest(box_scene, box_object, params))
+    assert [h.rank for h in a.hypotheses] == list(range(1, 7))
+    norms = [h.score_norm for h in a.hypotheses]
+    assert norms == sorted(norms)
+    for ha, hb in zip(a.hypotheses, b.hypotheses):
+        np.testing.assert_array_equal(ha.t, hb.t)
+        np.testing.assert_array_equal(ha.R, hb.R)
+    for h in a.hypotheses:
+        np.testing.assert_allclose(h.R @ h.R.T, np.eye(3), atol=1e-5)
+        assert np.isfinite(h.t).all() and h.latent_distance >= 0
+    c = estimator.estimate(EstimationRequest(box_scene, box_object, InferenceParams(particles=6, steps=8, seed=4)))
+    assert not np.allclose(a.best.t, c.best.t)
+
+
+def test_batched_requests_equal_single_requests(estimator, box_object, box_scene):
+    p1 = InferenceParams(particles=4, steps=6, seed=1)
+    p2 = InferenceParams(particles=3, steps=6, seed=2, selection="latent", num_hypotheses=2)
+    p3 = InferenceParams(particles=2, steps=4, render_interval=2, seed=3)
+    requests = [EstimationRequest(box_scene, box_object, p) for p in (p1, p2, p3)]
+    batched = estimator.estimate_batch(requests)
+    for req, res in zip(requests, batched):
+        alone = estimator.estimate(req)
+        assert len(res.hypotheses) == len(alone.hypotheses)
+        for h1, h2 in zip(res.hypotheses, alone.hypotheses):
+            np.testing.assert_allclose(h1.t, h2.t, atol=1e-5)
+            np.testing.assert_allclose(h1.R, h2.R, atol=1e-5)
+    assert len(batched[1].hypotheses) == 2 and batched[1].selection == "latent"
+    dists = [h.latent_distance for h in batched[1].hypotheses]
+    assert dists == sorted(dists)
+
+
+def test_hypotheses_are_in_metres_near_the_observed_cloud(estimator, box_object, box_scene):
+    res = estimator.estimate(EstimationRequest(box_scene, box_object, InferenceParams(particles=8, steps=5)))
+    centroid = box_scene.mean(0)
+    # Particles start within a few noise stds (0.15 × 0.74 × 0.5 m ≈ 5.5 cm) of the centroid.
+    assert max(np.linalg.norm(h.t - centroid) for h in res.hypotheses) < 0.5
+
+
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [({"particles": 0}, "particles"), ({"steps": -1}, "steps"), ({"render_interval": 0}, "render_interval"),
+     ({"selection": "oracle"}, "selection"), ({"num_hypotheses": -2}, "num_hypotheses")],
+)
+def test_bad_parameters_name_the_field(kwargs, field):
+    with pytest.raises(ValueError, match=field):
+        InferenceParams(**kwargs)
+
+
+def test_bad_clouds_are_rejected(box_object):
+    with pytest.raises(ValueError, match="scene points"):
+        EstimationRequest(np.zeros((0, 3)), box_object)
+    with pytest.raises(ValueError, match="NaN"):
+        EstimationRequest(np.full((5, 3), np.nan), box_object)
+    with pytest.raises(ValueError, match="object normals"):
+        ObjectCloud(np.zeros((4, 3)), np.zeros((3, 3)))
+
+
+def test_checkpoint_loads_into_an_estimator(tmp_path, tiny_model, box_object, box_scene):
+    from model.checkpoint import save_checkpoint
+
+    save_checkpoint(tiny_model, tmp_path / "m")
+    est = PoseEstimator.from_checkpoint(tmp_path / "m.safetensors")
+    params = InferenceParams(particles=3, steps=4)
+    a = est.estimate(EstimationRequest(box_scene, box_object, params))
+    b = PoseEstimator(tiny_model).estimate(EstimationRequest(box_scene, box_object, params))
+    np.testing.assert_allclose(a.best.t, b.best.t, atol=1e-6)

@@ -1,0 +1,105 @@
+import math
+
+import pytest
+import torch
+
+from model.config import DiffusionConfig, tiny
+from model.encoder import equivariant_latent
+from model.engine import EstimationRequest, InferenceParams
+from model.render import partial_render
+from model.sampler import SamplerConfig, initial_particles, langevin, step_noise
+from model.se3 import random_rotation, rotation_angle, so3_exp, so3_log, transform_points
+from model.score_net import to_hypothesis_frame
+
+
+def test_latent_transform_equals_reencoding_while_visible_set_is_unchanged(tiny_model, box_object):
+    """The between-render update z_o ← R L + t is exact for an unchanged visible set."""
+    cfg = tiny()
+    pts = torch.tensor(box_object.points) / cfg.cloud.unit_m
+    nrm = torch.tensor(box_object.normals)
+    with torch.no_grad():
+        for p in tiny_model.encoder.parameters():
+            p.copy_(torch.randn_like(p) / p.shape[-1] ** 0.5)
+    R1 = torch.eye(3)[None]
+    t1 = torch.tensor([[0.0, 0.0, 1.4]])
+    # Roll about the viewing axis plus a small shift: the same faces stay camera-facing.
+    R2 = so3_exp(torch.tensor([[0.0, 0.0, 0.4]]))
+    t2 = torch.tensor([[0.02, -0.01, 1.41]])
+    render1 = partial_render(pts, nrm, R1, t1, cfg.cloud.points)
+    render2 = partial_render(pts, nrm, R2, t2, cfg.cloud.points)
+    # Same visible points, in the same order, only moved.
+    torch.testing.assert_close(render2, transform_points(R2 @ R1.transpose(1, 2), t2, render1 - t1), atol=1e-5, rtol=0)
+    with torch.no_grad():
+        z1 = equivariant_latent(tiny_model.encoder, render1)
+        z2 = equivariant_latent(tiny_model.encoder, render2)
+    moved = transform_points(R2, t2, to_hypothesis_frame(z1, R1, t1))
+    assert (moved - z2).norm() / z2.norm() < 1e-5
+
+
+@pytest.mark.parametrize("k, expected", [(1, 101), (10, 11), (7, 15)])
+def test_render_interval_sets_the_number_of_encoder_calls(estimator, box_object, box_scene, k, expected):
+    calls = []
+    encode = estimator.model.encode
+    estimator.model.encode = lambda x: calls.append(len(x)) or encode(x)
+    params = InferenceParams(particles=3, steps=100, render_interval=k)
+    result = estimator.estimate(EstimationRequest(box_scene, box_object, params))
+    # One scene encode plus ⌊100/k⌋ + 1 object renders of all 3 particles.
+    assert calls == [1] + [3] * expected
+    assert result.object_encodes == expected
+
+
+def analytic_score(R_star, t_star, diffusion):
+    """Exact score of a Gaussian of the schedule's width around (R*, t*), in the sampler's
+    convention: translation in the camera frame, rotation body-frame."""
+    from model.diffusion import noise_scales
+
+    def score_fn(z_o, R, t, time):
+        std = noise_scales(time, diffusion)
+        delta = torch.cat([t_star - t, so3_log(R.transpose(1, 2) @ R_star)], dim=1)
+        return delta / std**2
+
+    return score_fn
+
+
+@pytest.mark.parametrize("step_rule, step_scale", [("sigma2", 0.3), ("sigma2", 1.0)])
+def test_sampler_brings_particles_to_the_mode_of_an_analytic_score(step_rule, step_scale):
+    diffusion = DiffusionConfig(rotation_scale=2.0, translation_scale=0.15)
+    config = SamplerConfig(steps=100, step_rule=step_rule, step_scale=step_scale)
+    gen = torch.Generator().manual_seed(0)
+    R_star = random_rotation(1, gen)
+    t_star = torch.tensor([[0.05, -0.02, 0.03]])
+    R, t = initial_particles(50, config, diffusion, gen)
+    noise = step_noise(50, config, gen)
+    out = langevin(
+        analytic_score(R_star, t_star, diffusion),
+        lambda R, t: t[:, None, :],  # any equivariant "latent": the sampler only moves it
+        R, t, noise, torch.zeros(50, dtype=torch.long), config, diffusion,
+    )
+    # Antipodal starts (≈ π away) sit on the cut locus of the analytic score; all others converge.
+    start_angle = rotation_angle(R, R_star.expand_as(R))
+    converging = start_angle < math.pi - 0.2
+    assert int(converging.sum()) >= 40
+    err_rot = rotation_angle(out.R, R_star.expand_as(out.R))[converging]
+    err_t = (out.t - t_star).norm(dim=1)[converging]
+    assert float(err_rot.max()) < 1e-2
+    assert float(err_t.max()) < 1e-3
+
+
+def test_score_norm_step_rule_runs_per_group():
+    """The paper's step α = γ / mean‖s‖² is shared only within a group: a group whose scores are
+    large must not shrink the other group's steps."""
+    diffusion = DiffusionConfig()
+    config = SamplerConfig(steps=3, step_rule="score_norm", step_scale=0.48, noise_free_steps=3)
+    R = torch.eye(3).expand(4, 3, 3)
+    t = torch.zeros(4, 3)
+    seen = []
+
+    def score_fn(z_o, R, t, time):
+        s = torch.tensor([[1.0, 0, 0, 0, 0, 0]] * 2 + [[100.0, 0, 0, 0, 0, 0]] * 2)
+        seen.append(s)
+        return s
+
+    out = langevin(score_fn, lambda R, t: t[:, None], R, t, torch.zeros(3, 4, 6),
+                   torch.tensor([0, 0, 1, 1]), config, diffusion)
+    # Group 0: α = 0.48 / 1² → step 0.48 per iteration; group 1: α = 0.48 / 100² → 0.0048.
+    torch.testing.assert_close(out.t[:, 0], torch.tensor([1.44, 1.44, 0.0144, 0.0144]))
