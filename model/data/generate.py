@@ -1,0 +1,205 @@
+"""``particlepose make-dataset``: render a BOP-format dataset of the bundled objects.
+
+Layout as BOP's lm: one scene per object (scene_id = obj_id), whose images all show that object
+as the target, plus clutter (other bundled objects, annotated when visible) and occluders
+(boxes and cylinders, never annotated). The models folder is copied to DATASET/models so the
+dataset is self-contained, and DATASET/camera.json is written.
+
+Every image has its own random generator seeded by (seed, split, obj_id, im_id), so an image
+does not change when other objects or more images are added.
+"""
+from __future__ import annotations
+
+import argparse
+import shutil
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from model.data import bop
+from model.data.depth_render import Rendering, render
+from model.data.objects import ObjectModel, load_models
+from model.data.pointcloud import CameraIntrinsics
+from model.data.scene import VIEWS, Scene, SceneConfig, sample_scene
+from model.data.sensor import SensorNoise, apply_sensor_noise
+
+DEFAULT_OBJECTS = Path(__file__).resolve().parents[2] / "assets" / "objects"
+SPLITS = ("train", "test")
+# Scenes are redrawn until the target shows at least this much; after that many tries the
+# target is rendered alone, so every image keeps an annotated target.
+_SCENE_TRIES = 10
+_NEAR_M = 0.1
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    default_noise = SensorNoise()
+    default_scene = SceneConfig()
+    linemod = CameraIntrinsics.linemod()
+    parser.add_argument("--objects", type=Path, default=DEFAULT_OBJECTS,
+                        help="BOP models folder (default: the bundled assets/objects)")
+    parser.add_argument("--out", type=Path, required=True, help="dataset root (BOP layout)")
+    parser.add_argument("--split", choices=SPLITS, required=True)
+    parser.add_argument("--images-per-object", type=int, required=True, metavar="N")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--obj-ids", type=int, nargs="+", metavar="ID", help="targets (default: all objects)")
+    parser.add_argument("--overwrite", action="store_true", help="replace existing scenes of this split")
+
+    views = parser.add_argument_group("scene")
+    views.add_argument("--views", choices=VIEWS, default=default_scene.views,
+                       help="hemisphere: upright objects on a table, camera above; sphere: free rotation")
+    views.add_argument("--distance", type=float, nargs=2, default=default_scene.distance_m, metavar=("MIN", "MAX"),
+                       help="camera-to-target distance in m (default: %(default)s)")
+    views.add_argument("--elevation", type=float, nargs=2, default=default_scene.elevation_deg,
+                       metavar=("MIN", "MAX"), help="hemisphere camera elevation in degrees (default: %(default)s)")
+    views.add_argument("--roll", type=float, default=default_scene.roll_deg, help="max camera roll in degrees")
+    views.add_argument("--clutter", type=int, default=default_scene.clutter, help="other bundled objects per image")
+    views.add_argument("--occluders", type=int, default=default_scene.occluders, help="boxes/cylinders per image")
+    views.add_argument("--table-radius", type=float, default=default_scene.table_radius_m, help="m (hemisphere)")
+    views.add_argument("--min-target-visib", type=float, default=0.3,
+                       help="redraw a scene until the target's visible fraction reaches this")
+
+    noise = parser.add_argument_group("depth sensor")
+    noise.add_argument("--noise", choices=("kinect", "none"), default="kinect",
+                       help="kinect: the model in model.data.sensor; none: exact depth")
+    noise.add_argument("--noise-sigma", type=float, nargs=2, metavar=("BASE", "QUAD"),
+                       default=(default_noise.sigma_base_m, default_noise.sigma_quadratic_per_m),
+                       help="axial std = BASE + QUAD (z - 0.4)^2, in m")
+    noise.add_argument("--disparity-steps", type=int, default=default_noise.disparity_steps_per_px,
+                       help="disparity steps per px (0: no quantisation)")
+    noise.add_argument("--baseline", type=float, default=default_noise.baseline_m, help="m")
+    noise.add_argument("--edge-dropout", type=float, default=default_noise.edge_dropout,
+                       help="probability of losing a pixel beside a depth edge")
+    noise.add_argument("--grazing-cos", type=float, default=default_noise.grazing_cos,
+                       help="pixels whose |cos incidence| is below this are missing")
+    noise.add_argument("--random-dropout", type=float, default=default_noise.random_dropout)
+
+    camera = parser.add_argument_group("camera (default: Linemod, 640x480)")
+    camera.add_argument("--fx", type=float, default=linemod.fx)
+    camera.add_argument("--fy", type=float, default=linemod.fy)
+    camera.add_argument("--cx", type=float, default=linemod.cx)
+    camera.add_argument("--cy", type=float, default=linemod.cy)
+    camera.add_argument("--width", type=int, default=linemod.width)
+    camera.add_argument("--height", type=int, default=linemod.height)
+    camera.add_argument("--depth-scale", type=float, default=1.0, help="mm per depth PNG unit (Linemod: 1.0)")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.images_per_object <= 0:
+        raise ValueError(f"--images-per-object must be > 0, got {args.images_per_object}")
+    intrinsics = CameraIntrinsics(args.fx, args.fy, args.cx, args.cy, args.width, args.height)
+    config = SceneConfig(
+        views=args.views, distance_m=tuple(args.distance), elevation_deg=tuple(args.elevation),
+        roll_deg=args.roll, clutter=args.clutter, occluders=args.occluders, table_radius_m=args.table_radius,
+    )
+    noise = None if args.noise == "none" else SensorNoise(
+        sigma_base_m=args.noise_sigma[0], sigma_quadratic_per_m=args.noise_sigma[1],
+        disparity_steps_per_px=args.disparity_steps, baseline_m=args.baseline, edge_dropout=args.edge_dropout,
+        grazing_cos=args.grazing_cos, random_dropout=args.random_dropout,
+    )
+    models = load_models(args.objects)
+    target_ids = sorted(models) if args.obj_ids is None else sorted(set(args.obj_ids))
+    missing = [i for i in target_ids if i not in models]
+    if missing:
+        raise ValueError(f"--obj-ids {missing} are not in {args.objects}")
+
+    root = Path(args.out)
+    _prepare_root(root, args.objects, intrinsics, args.depth_scale)
+    for obj_id in target_ids:
+        scene = bop.scene_dir(root, args.split, obj_id)
+        if scene.exists():
+            if not args.overwrite:
+                raise ValueError(f"{scene} exists; pass --overwrite to replace it")
+            shutil.rmtree(scene)
+
+    split_code = SPLITS.index(args.split)
+    total = len(target_ids) * args.images_per_object
+    with tqdm(total=total, desc=f"make-dataset {args.split}", unit="img") as progress:
+        for obj_id in target_ids:
+            writer = bop.SceneWriter(bop.scene_dir(root, args.split, obj_id))
+            others = [m for i, m in models.items() if i != obj_id]
+            for im_id in range(args.images_per_object):
+                rng = np.random.default_rng([args.seed, split_code, obj_id, im_id])
+                write_image(writer, im_id, models[obj_id], others, config, noise, intrinsics,
+                            args.depth_scale, args.min_target_visib, rng)
+                progress.update()
+            writer.close()
+    print(f"wrote {total} images of {len(target_ids)} objects to {root / args.split}")
+    return 0
+
+
+def write_image(
+    writer: bop.SceneWriter,
+    im_id: int,
+    target: ObjectModel,
+    others: list[ObjectModel],
+    config: SceneConfig,
+    noise: SensorNoise | None,
+    intrinsics: CameraIntrinsics,
+    depth_scale: float,
+    min_target_visib: float,
+    rng: np.random.Generator,
+) -> None:
+    """Draw, render, add sensor noise to and annotate one image, and hand it to the writer."""
+    scene, view = _draw_visible_scene(target, others, config, intrinsics, min_target_visib, rng)
+    depth = view.depth if noise is None else apply_sensor_noise(view.depth, view.normal, intrinsics, noise, rng)
+    gts, infos, masks, masks_visib = [], [], [], []
+    for index, placement in enumerate(scene.placements):
+        if placement.obj_id is None:
+            continue
+        visible = view.visible_mask(index)
+        px_visib = int(visible.sum())
+        if px_visib == 0:
+            continue
+        coverage = view.coverage[index]
+        gts.append(bop.GtInstance(obj_id=placement.obj_id, R=placement.R, t=placement.t))
+        infos.append(bop.GtInfo(
+            bbox_obj=coverage.bbox,
+            bbox_visib=mask_bbox(visible),
+            px_count_all=coverage.px_count_all,
+            px_count_valid=int((coverage.mask & (depth > 0)).sum()),
+            px_count_visib=px_visib,
+            visib_fract=px_visib / coverage.px_count_all,
+        ))
+        masks.append(coverage.mask)
+        masks_visib.append(visible)
+    camera = bop.SceneCamera(K=intrinsics.K, depth_scale=depth_scale, R_w2c=scene.R_w2c, t_w2c=scene.t_w2c)
+    writer.add_image(im_id, camera, depth, gts, infos, masks, masks_visib)
+
+
+def mask_bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
+    """BOP's [x, y, w, h] of a (H, W) bool mask (w = max x - min x), or [-1, -1, -1, -1]."""
+    rows = np.flatnonzero(mask.any(axis=1))
+    cols = np.flatnonzero(mask.any(axis=0))
+    if len(rows) == 0:
+        return (-1, -1, -1, -1)
+    return (int(cols[0]), int(rows[0]), int(cols[-1] - cols[0]), int(rows[-1] - rows[0]))
+
+
+def _draw_visible_scene(
+    target: ObjectModel, others: list[ObjectModel], config: SceneConfig, intrinsics: CameraIntrinsics,
+    min_target_visib: float, rng: np.random.Generator,
+) -> tuple[Scene, Rendering]:
+    for _ in range(_SCENE_TRIES):
+        scene = sample_scene(target, others, config, rng, near=_NEAR_M)
+        view = render([p.posed() for p in scene.placements], intrinsics, plane=scene.plane, near=_NEAR_M)
+        seen = view.coverage[0].px_count_all
+        if seen and view.visible_mask(0).sum() / seen >= min_target_visib:
+            return scene, view
+    lone = Scene(placements=scene.placements[:1], plane=scene.plane, R_w2c=scene.R_w2c, t_w2c=scene.t_w2c)
+    return lone, render([lone.placements[0].posed()], intrinsics, plane=lone.plane, near=_NEAR_M)
+
+
+def _prepare_root(root: Path, objects: Path, intrinsics: CameraIntrinsics, depth_scale: float) -> None:
+    """camera.json and a copy of the models folder; a second split must use the same camera."""
+    root.mkdir(parents=True, exist_ok=True)
+    camera_path = root / "camera.json"
+    if camera_path.is_file():
+        existing, existing_scale = bop.read_camera_json(camera_path)
+        if existing != intrinsics or existing_scale != depth_scale:
+            raise ValueError(f"{camera_path} describes another camera ({existing}, depth_scale {existing_scale})")
+    else:
+        bop.write_camera_json(camera_path, intrinsics, depth_scale)
+    models = root / "models"
+    if models.resolve() != Path(objects).resolve():
+        shutil.copytree(objects, models, dirs_exist_ok=True)
