@@ -1,0 +1,169 @@
+"""``particlepose-client``: estimate poses from files through a running server.
+
+    particlepose-client estimate --depth D.png --mask M.png --object 1 --intrinsics fx,fy,cx,cy
+    particlepose-client stream --bop-scene DATASET/test/000001 --output results.csv --track
+    particlepose-client objects | info
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections import deque
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from .api import PoseClient, PoseServiceError, TlsConfig
+from .bop import SceneFrame, csv_rows, read_png, read_scene, write_csv
+from .convert import result_to_dict
+from .overlay import draw_overlay
+from .types import Frame, InferenceParams, Intrinsics, ObjectQuery, TrackingOptions
+
+
+def _add_params(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("inference (unset: the server's defaults)")
+    group.add_argument("--particles", type=int, default=0)
+    group.add_argument("--steps", type=int, default=0)
+    group.add_argument("--render-interval", type=int, default=0, help="re-render every k-th step")
+    group.add_argument("--selection", choices=("score", "latent"))
+    group.add_argument("--hypotheses", type=int, help="hypotheses per object (0: all particles)")
+    group.add_argument("--seed", type=int)
+
+
+def _params(args: argparse.Namespace) -> InferenceParams:
+    return InferenceParams(particles=args.particles, steps=args.steps, render_interval=args.render_interval,
+                           selection=args.selection, num_hypotheses=args.hypotheses, seed=args.seed)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="particlepose-client", description=__doc__.splitlines()[0])
+    parser.add_argument("--target", default="127.0.0.1:50051", help="server host:port (default: %(default)s)")
+    parser.add_argument("--timeout", type=float, default=120.0, help="deadline of a call in seconds")
+    parser.add_argument("--tls-ca", type=Path, help="CA bundle that verifies the server (turns on TLS)")
+    parser.add_argument("--tls-cert", type=Path, help="client certificate, for servers that ask for one")
+    parser.add_argument("--tls-key", type=Path, help="the client certificate's key")
+    parser.add_argument("--tls-server-name", help="name to check the server certificate against")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    est = sub.add_parser("estimate", help="one frame from files, results as JSON")
+    est.add_argument("--depth", type=Path, required=True, help="depth image: 16-bit PNG, or .npy (uint16 or float)")
+    est.add_argument("--depth-unit", choices=("mm", "m"), default="mm", help="unit of depth × scale (default: mm)")
+    est.add_argument("--depth-scale", type=float, default=1.0, help="BOP depth_scale (default: 1)")
+    est.add_argument("--mask", type=Path, action="append", required=True, help="visible mask PNG, one per --object")
+    est.add_argument("--object", type=int, action="append", required=True, help="object id, one per --mask")
+    est.add_argument("--intrinsics", required=True, help="fx,fy,cx,cy in pixels")
+    est.add_argument("--request-id", default="")
+    est.add_argument("--output", type=Path, help="JSON file (default: stdout)")
+    est.add_argument("--overlay", type=Path, help="PNG of the selected poses drawn on the depth image")
+    _add_params(est)
+
+    stream = sub.add_parser("stream", help="stream a BOP scene's frames, results as a BOP CSV")
+    stream.add_argument("--bop-scene", type=Path, required=True, help="a BOP scene folder (e.g. DATASET/test/000001)")
+    stream.add_argument("--output", type=Path, required=True, help="BOP results CSV")
+    stream.add_argument("--max-frames", type=int, help="stop after this many images")
+    stream.add_argument("--track", action="store_true", help="warm-start each frame from the previous poses")
+    stream.add_argument("--start-time", type=float, default=0.0, help="warm start's diffusion time (0: server's)")
+    stream.add_argument("--tracking-steps", type=int, default=0, help="warm start's steps (0: server's)")
+    stream.add_argument("--lost-score-ratio", type=float, default=0.0, help="0: server's")
+    _add_params(stream)
+
+    sub.add_parser("objects", help="the server's objects, as JSON")
+    sub.add_parser("info", help="the server's model, limits and defaults, as JSON")
+    return parser
+
+
+def _read_depth(path: Path) -> np.ndarray:
+    if path.suffix == ".npy":
+        return np.load(path)
+    return read_png(path)
+
+
+def _estimate(client: PoseClient, args: argparse.Namespace) -> int:
+    if len(args.mask) != len(args.object):
+        raise SystemExit("particlepose-client: give one --mask per --object")
+    depth = _read_depth(args.depth)
+    if depth.ndim != 2:
+        raise SystemExit(f"particlepose-client: {args.depth} is not a single-channel depth image")
+    intrinsics = Intrinsics.parse(args.intrinsics, width=depth.shape[1], height=depth.shape[0])
+    counts: dict[int, int] = {}
+    queries = []
+    for obj_id, mask_path in zip(args.object, args.mask):
+        queries.append(ObjectQuery(object_id=obj_id, mask=read_png(mask_path), instance=counts.get(obj_id, 0)))
+        counts[obj_id] = counts.get(obj_id, 0) + 1
+    frame = Frame(depth=depth, depth_unit=args.depth_unit, depth_scale=args.depth_scale, intrinsics=intrinsics,
+                  objects=queries, params=_params(args), request_id=args.request_id)
+    result = client.estimate(frame)
+    text = json.dumps(result_to_dict(result), indent=2)
+    if args.output:
+        args.output.write_text(text + "\n")
+    else:
+        print(text)
+    if args.overlay:
+        infos = {o.object_id: o for o in client.list_objects()}
+        poses = [(infos[o.object_id], o.best) for o in result.objects if o.best is not None]
+        metres = depth.astype(np.float64) * args.depth_scale * (1e-3 if args.depth_unit == "mm" else 1.0)
+        draw_overlay(metres, intrinsics, poses).save(args.overlay)
+    return 0 if all(o.ok for o in result.objects) else 3
+
+
+def _stream(client: PoseClient, args: argparse.Namespace) -> int:
+    tracking = TrackingOptions(warm_start=True, start_time=args.start_time, steps=args.tracking_steps,
+                               lost_score_ratio=args.lost_score_ratio) if args.track else None
+    pending: deque[SceneFrame] = deque()  # sent, not yet answered: answers come in order
+
+    def frames() -> Iterator[Frame]:
+        for scene in read_scene(args.bop_scene, _params(args), args.max_frames):
+            pending.append(scene)
+            yield scene.frame
+
+    rows, images, failed = [], 0, 0
+    for result in client.stream(frames(), tracking):
+        scene = pending.popleft()
+        images += 1
+        if not result.ok:
+            print(f"image {scene.im_id}: {result.code.name}: {result.message}", file=sys.stderr)
+            failed += 1
+            continue
+        for obj in result.objects:
+            if not obj.ok:
+                print(f"image {scene.im_id} object {obj.object_id}: {obj.code.name}: {obj.message}", file=sys.stderr)
+        rows.extend(csv_rows(scene, result, result.timing.total_ms / 1e3))
+    write_csv(args.output, rows)
+    print(f"{len(rows)} estimates from {images} images written to {args.output}", file=sys.stderr)
+    return 0 if failed == 0 else 3
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    tls = None
+    if args.tls_ca or args.tls_cert:
+        tls = TlsConfig(ca=args.tls_ca, cert=args.tls_cert, key=args.tls_key, server_name=args.tls_server_name)
+    try:
+        with PoseClient(args.target, tls=tls, timeout=args.timeout) as client:
+            if args.command == "estimate":
+                return _estimate(client, args)
+            if args.command == "stream":
+                return _stream(client, args)
+            if args.command == "objects":
+                objects = client.list_objects()
+                print(json.dumps([{"object_id": o.object_id, "name": o.name, "diameter": o.diameter,
+                                   "symmetric": o.symmetric} for o in objects], indent=2))
+                return 0
+            info = client.server_info()
+            print(json.dumps({"server_version": info.server_version, "model": info.model_name,
+                              "model_version": info.model_version, "device": info.device,
+                              "limits": info.limits.__dict__, "defaults": info.defaults.__dict__,
+                              "tracking_defaults": info.tracking_defaults.__dict__,
+                              "objects": [o.name for o in info.objects]}, indent=2))
+            return 0
+    except PoseServiceError as e:
+        print(f"particlepose-client: {e}", file=sys.stderr)
+        for v in e.violations:
+            print(f"  {v.field}: {v.description}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,234 @@
+"""Between the client's typed values (:mod:`client.types`) and the protocol's messages.
+
+The server uses the pose and enum conversions too, so both ends agree on them by construction.
+"""
+from __future__ import annotations
+
+import io
+import json
+from typing import Literal
+
+import grpc
+import numpy as np
+from google.rpc import error_details_pb2, status_pb2
+from PIL import Image
+
+from .stubs import pose_estimator_pb2 as pb
+from .types import (
+    FieldViolation,
+    Frame,
+    FrameResult,
+    Hypothesis,
+    InferenceParams,
+    ObjectInfo,
+    ObjectResult,
+    ServerInfo,
+    ServerLimits,
+    Timing,
+    TrackingOptions,
+)
+
+MaskEncoding = Literal["png", "raw"]
+
+SELECTIONS: dict[str, int] = {"score": pb.SELECTION_RULE_SCORE, "latent": pb.SELECTION_RULE_LATENT}
+DEPTH_UNITS: dict[str, int] = {"m": pb.DEPTH_UNIT_METRE, "mm": pb.DEPTH_UNIT_MILLIMETRE}
+TRACKING_STATES: dict[int, str] = {
+    pb.TRACKING_STATE_UNSPECIFIED: "",
+    pb.TRACKING_STATE_INITIALISED: "initialised",
+    pb.TRACKING_STATE_TRACKED: "tracked",
+    pb.TRACKING_STATE_RECOVERED: "recovered",
+}
+_STATUS_CODES = {code.value[0]: code for code in grpc.StatusCode}
+
+
+def status_code(value: int) -> grpc.StatusCode:
+    """The :class:`grpc.StatusCode` of a ``google.rpc.Code`` number."""
+    return _STATUS_CODES.get(value, grpc.StatusCode.UNKNOWN)
+
+
+def violations_from_status(status: status_pb2.Status) -> list[FieldViolation]:
+    """The field violations of every ``google.rpc.BadRequest`` among a status's details."""
+    found = []
+    for detail in status.details:
+        if detail.Is(error_details_pb2.BadRequest.DESCRIPTOR):
+            bad = error_details_pb2.BadRequest()
+            detail.Unpack(bad)
+            found.extend(FieldViolation(v.field, v.description) for v in bad.field_violations)
+    return found
+
+
+# -- poses and parameters ---------------------------------------------------------------------
+def pose_to_proto(R: np.ndarray, t: np.ndarray) -> pb.Pose:
+    return pb.Pose(rotation=np.asarray(R, dtype=np.float64).reshape(9).tolist(),
+                   translation=np.asarray(t, dtype=np.float64).reshape(3).tolist())
+
+
+def pose_from_proto(pose: pb.Pose) -> tuple[np.ndarray, np.ndarray]:
+    """``(R (3, 3), t (3,))``; raises ValueError unless there are 9 and 3 numbers."""
+    if len(pose.rotation) != 9 or len(pose.translation) != 3:
+        raise ValueError(f"pose: expected 9 rotation and 3 translation numbers, "
+                         f"got {len(pose.rotation)} and {len(pose.translation)}")
+    return np.array(pose.rotation, dtype=np.float64).reshape(3, 3), np.array(pose.translation, dtype=np.float64)
+
+
+def params_to_proto(params: InferenceParams) -> pb.InferenceParams:
+    msg = pb.InferenceParams(particles=params.particles, steps=params.steps, render_interval=params.render_interval)
+    if params.selection is not None:
+        if params.selection not in SELECTIONS:
+            raise ValueError(f"selection: expected one of {sorted(SELECTIONS)}, got {params.selection!r}")
+        msg.selection = SELECTIONS[params.selection]
+    if params.num_hypotheses is not None:
+        msg.num_hypotheses = params.num_hypotheses
+    if params.seed is not None:
+        msg.seed = params.seed
+    return msg
+
+
+def params_from_proto(msg: pb.InferenceParams) -> InferenceParams:
+    selection = {v: k for k, v in SELECTIONS.items()}.get(msg.selection)
+    return InferenceParams(
+        particles=msg.particles,
+        steps=msg.steps,
+        render_interval=msg.render_interval,
+        selection=selection,  # type: ignore[arg-type]
+        num_hypotheses=msg.num_hypotheses if msg.HasField("num_hypotheses") else None,
+        seed=msg.seed if msg.HasField("seed") else None,
+    )
+
+
+def tracking_to_proto(options: TrackingOptions) -> pb.TrackingOptions:
+    return pb.TrackingOptions(warm_start=options.warm_start, start_time=options.start_time,
+                              steps=options.steps, lost_score_ratio=options.lost_score_ratio)
+
+
+def tracking_from_proto(msg: pb.TrackingOptions) -> TrackingOptions:
+    return TrackingOptions(warm_start=msg.warm_start, start_time=msg.start_time,
+                           steps=msg.steps, lost_score_ratio=msg.lost_score_ratio)
+
+
+# -- requests ---------------------------------------------------------------------------------
+def encode_mask(mask: np.ndarray, encoding: MaskEncoding = "png") -> pb.Mask:
+    """A ``(H, W)`` mask, non-zero = object, as PNG (small on the wire) or raw bytes."""
+    binary = (np.asarray(mask) != 0).astype(np.uint8)
+    if binary.ndim != 2:
+        raise ValueError(f"mask: expected shape (H, W), got {binary.shape}")
+    if encoding == "raw":
+        return pb.Mask(raw=binary.tobytes())
+    buffer = io.BytesIO()
+    Image.fromarray(binary * 255, mode="L").save(buffer, format="PNG")
+    return pb.Mask(png=buffer.getvalue())
+
+
+def depth_to_proto(depth: np.ndarray, unit: str, scale: float = 1.0) -> pb.DepthImage:
+    depth = np.asarray(depth)
+    if unit not in DEPTH_UNITS:
+        raise ValueError(f"depth unit: expected one of {sorted(DEPTH_UNITS)}, got {unit!r}")
+    if depth.dtype == np.uint16:
+        encoding, data = pb.DEPTH_ENCODING_UINT16, depth.astype("<u2").tobytes()
+    elif np.issubdtype(depth.dtype, np.floating):
+        encoding, data = pb.DEPTH_ENCODING_FLOAT32, depth.astype("<f4").tobytes()
+    else:
+        raise ValueError(f"depth: expected uint16 or float values, got {depth.dtype}")
+    return pb.DepthImage(encoding=encoding, unit=DEPTH_UNITS[unit], scale=scale, data=data)
+
+
+def frame_to_proto(frame: Frame, mask_encoding: MaskEncoding = "png") -> pb.EstimatePoseRequest:
+    k = frame.intrinsics
+    return pb.EstimatePoseRequest(
+        request_id=frame.request_id,
+        depth=depth_to_proto(frame.depth, frame.depth_unit, frame.depth_scale),
+        intrinsics=pb.CameraIntrinsics(fx=k.fx, fy=k.fy, cx=k.cx, cy=k.cy, width=k.width, height=k.height),
+        objects=[
+            pb.ObjectQuery(object_id=q.object_id, instance=q.instance, mask=encode_mask(q.mask, mask_encoding))
+            for q in frame.objects
+        ],
+        params=params_to_proto(frame.params),
+    )
+
+
+# -- responses --------------------------------------------------------------------------------
+def _hypothesis(msg: pb.Hypothesis) -> Hypothesis:
+    R, t = pose_from_proto(msg.pose)
+    return Hypothesis(R=R, t=t, score_norm=msg.score_norm, latent_distance=msg.latent_distance, rank=msg.rank)
+
+
+def object_result_from_proto(msg: pb.ObjectResult) -> ObjectResult:
+    return ObjectResult(
+        object_id=msg.object_id,
+        instance=msg.instance,
+        code=status_code(msg.status.code),
+        message=msg.status.message,
+        hypotheses=[_hypothesis(h) for h in msg.hypotheses],
+        tracking=TRACKING_STATES.get(msg.tracking, ""),  # type: ignore[arg-type]
+        scene_points=msg.scene_points,
+        violations=violations_from_status(msg.status),
+    )
+
+
+def frame_result_from_proto(msg: pb.EstimatePoseResponse) -> FrameResult:
+    t = msg.timing
+    return FrameResult(
+        request_id=msg.request_id,
+        objects=[object_result_from_proto(r) for r in msg.results],
+        timing=Timing(t.queue_ms, t.preprocess_ms, t.inference_ms, t.total_ms, t.batch_requests, t.batch_particles),
+        params=params_from_proto(msg.params),
+        code=status_code(msg.status.code),
+        message=msg.status.message,
+        violations=violations_from_status(msg.status),
+    )
+
+
+def object_info_from_proto(msg: pb.ObjectInfo) -> ObjectInfo:
+    return ObjectInfo(
+        object_id=msg.object_id, name=msg.name, diameter=msg.diameter, symmetric=msg.symmetric,
+        bbox_min=np.array(msg.bbox_min, dtype=np.float64), bbox_size=np.array(msg.bbox_size, dtype=np.float64),
+        cloud_points=msg.cloud_points,
+    )
+
+
+def server_info_from_proto(msg: pb.ServerInfo) -> ServerInfo:
+    lim = msg.limits
+    return ServerInfo(
+        server_version=msg.server_version,
+        model_name=msg.model.name,
+        model_version=msg.model.version,
+        model_config=json.loads(msg.model.config_json) if msg.model.config_json else {},
+        model_metadata=dict(msg.model.metadata),
+        device=msg.model.device,
+        objects=[object_info_from_proto(o) for o in msg.objects],
+        limits=ServerLimits(
+            max_particles=lim.max_particles, max_steps=lim.max_steps,
+            max_objects_per_request=lim.max_objects_per_request, max_batch_particles=lim.max_batch_particles,
+            max_queue_delay_ms=lim.max_queue_delay_ms, max_queue_size=lim.max_queue_size,
+            max_receive_message_bytes=lim.max_receive_message_bytes,
+            max_send_message_bytes=lim.max_send_message_bytes, min_scene_points=lim.min_scene_points,
+        ),
+        defaults=params_from_proto(msg.defaults),
+        tracking_defaults=tracking_from_proto(msg.tracking_defaults),
+    )
+
+
+def result_to_dict(result: FrameResult) -> dict:
+    """A JSON-ready view of a frame's result (rotations row-major, metres)."""
+    def hyp(h: Hypothesis) -> dict:
+        return {"rank": h.rank, "R": h.R.reshape(9).tolist(), "t": h.t.tolist(),
+                "score_norm": h.score_norm, "latent_distance": h.latent_distance}
+
+    def obj(o: ObjectResult) -> dict:
+        return {
+            "object_id": o.object_id, "instance": o.instance,
+            "status": {"code": o.code.name, "message": o.message,
+                       "violations": [{"field": v.field, "description": v.description} for v in o.violations]},
+            "tracking": o.tracking, "scene_points": o.scene_points,
+            "selected": hyp(o.best) if o.best else None,
+            "hypotheses": [hyp(h) for h in o.hypotheses],
+        }
+
+    return {
+        "request_id": result.request_id,
+        "status": {"code": result.code.name, "message": result.message},
+        "params": {k: getattr(result.params, k) for k in InferenceParams.__dataclass_fields__},
+        "timing": {k: getattr(result.timing, k) for k in Timing.__dataclass_fields__},
+        "objects": [obj(o) for o in result.objects],
+    }
+

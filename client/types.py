@@ -1,0 +1,205 @@
+"""The client's typed values: numpy arrays in, numpy arrays out, metres throughout.
+
+These mirror the protocol's messages (``proto/particlepose/v1/pose_estimator.proto``) without
+its wire details: depth and masks are arrays, poses are ``R (3, 3)`` and ``t (3,)``, enums are
+short strings, and statuses are :class:`grpc.StatusCode`.
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import grpc
+import numpy as np
+
+DepthUnit = Literal["m", "mm"]
+Selection = Literal["score", "latent"]
+# "" when the frame was not tracked (EstimatePose, or a stream without warm start).
+TrackingState = Literal["", "initialised", "tracked", "recovered"]
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """A pinhole camera in pixels; pixel (u = column, v = row) has its centre at (u, v)."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+    @classmethod
+    def parse(cls, text: str, width: int, height: int) -> "Intrinsics":
+        """From ``"fx,fy,cx,cy"`` and the image size."""
+        parts = text.split(",")
+        if len(parts) != 4:
+            raise ValueError(f"intrinsics: expected 'fx,fy,cx,cy', got {text!r}")
+        fx, fy, cx, cy = (float(p) for p in parts)
+        return cls(fx, fy, cx, cy, int(width), int(height))
+
+    @property
+    def K(self) -> np.ndarray:
+        """The 3×3 calibration matrix."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+
+@dataclass(frozen=True)
+class ObjectQuery:
+    """One object to estimate: its id and visible mask ``(H, W)``, non-zero = object."""
+
+    object_id: int
+    mask: np.ndarray
+    instance: int = 0
+
+
+@dataclass(frozen=True)
+class InferenceParams:
+    """Per-frame inference settings; zeros and ``None`` take the server's defaults."""
+
+    particles: int = 0
+    steps: int = 0
+    render_interval: int = 0
+    selection: Selection | None = None
+    num_hypotheses: int | None = None  # 0 returns every particle
+    seed: int | None = None
+
+
+@dataclass(frozen=True)
+class TrackingOptions:
+    """Warm-start each object of a stream from its previous pose (zeros: server defaults)."""
+
+    warm_start: bool = True
+    start_time: float = 0.0
+    steps: int = 0
+    lost_score_ratio: float = 0.0
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One depth frame and the objects to find in it.
+
+    ``depth (H, W)``: uint16 or float32 (float64 is sent as float32), ``value × depth_scale``
+    in ``depth_unit``; 0 marks a pixel without a measurement.
+    """
+
+    depth: np.ndarray
+    depth_unit: DepthUnit
+    intrinsics: Intrinsics
+    objects: Sequence[ObjectQuery]
+    params: InferenceParams = field(default_factory=InferenceParams)
+    depth_scale: float = 1.0
+    request_id: str = ""
+
+
+@dataclass(frozen=True)
+class FieldViolation:
+    """One bad field of a request, from a ``google.rpc.BadRequest`` detail."""
+
+    field: str
+    description: str
+
+
+@dataclass(frozen=True)
+class Hypothesis:
+    R: np.ndarray  # (3, 3), object -> camera
+    t: np.ndarray  # (3,), metres
+    score_norm: float
+    latent_distance: float  # metres
+    rank: int  # 1 is best
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """The 4×4 homogeneous pose."""
+        H = np.eye(4)
+        H[:3, :3] = self.R
+        H[:3, 3] = self.t
+        return H
+
+
+@dataclass(frozen=True)
+class ObjectResult:
+    object_id: int
+    instance: int
+    code: grpc.StatusCode
+    message: str
+    hypotheses: list[Hypothesis]  # best first
+    tracking: TrackingState = ""
+    scene_points: int = 0
+    violations: list[FieldViolation] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return self.code == grpc.StatusCode.OK
+
+    @property
+    def best(self) -> Hypothesis | None:
+        """The selected (rank 1) hypothesis, or ``None`` when the object failed."""
+        return self.hypotheses[0] if self.hypotheses else None
+
+
+@dataclass(frozen=True)
+class Timing:
+    queue_ms: float
+    preprocess_ms: float
+    inference_ms: float
+    total_ms: float
+    batch_requests: int
+    batch_particles: int
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """The answer for one frame. ``code`` is not OK only for a stream frame the server could
+    not estimate at all (EstimatePose raises :class:`client.api.PoseServiceError` instead)."""
+
+    request_id: str
+    objects: list[ObjectResult]
+    timing: Timing
+    params: InferenceParams
+    code: grpc.StatusCode = grpc.StatusCode.OK
+    message: str = ""
+    violations: list[FieldViolation] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return self.code == grpc.StatusCode.OK
+
+
+@dataclass(frozen=True)
+class ObjectInfo:
+    object_id: int
+    name: str
+    diameter: float  # metres
+    symmetric: bool
+    bbox_min: np.ndarray  # (3,) metres, object frame
+    bbox_size: np.ndarray  # (3,) metres
+    cloud_points: int
+
+
+@dataclass(frozen=True)
+class ServerLimits:
+    max_particles: int
+    max_steps: int
+    max_objects_per_request: int
+    max_batch_particles: int
+    max_queue_delay_ms: float
+    max_queue_size: int
+    max_receive_message_bytes: int
+    max_send_message_bytes: int
+    min_scene_points: int
+
+
+@dataclass(frozen=True)
+class ServerInfo:
+    server_version: str
+    model_name: str
+    model_version: str
+    model_config: dict
+    model_metadata: dict[str, str]
+    device: str
+    objects: list[ObjectInfo]
+    limits: ServerLimits
+    defaults: InferenceParams
+    tracking_defaults: TrackingOptions
