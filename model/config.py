@@ -152,7 +152,7 @@ def cpu() -> ModelConfig:
             dropout=0.0,
             time_embed_dim=64,
         ),
-        diffusion=DiffusionConfig(rotation_scale=2.0, translation_scale=0.15),
+        diffusion=DiffusionConfig(rotation_scale=2.0, translation_scale=0.25),
         cloud=CloudConfig(points=512, object_points=1024),
     )
 

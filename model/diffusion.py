@@ -34,9 +34,13 @@ def noise_scales(t: torch.Tensor, config: DiffusionConfig) -> torch.Tensor:
     return std * scale
 
 
-def sample_times(n: int, config: DiffusionConfig, generator: torch.Generator | None = None) -> torch.Tensor:
-    """Diffusion times ``t ~ U(t_min, t_max)``. ``-> (n,)``."""
-    return config.t_min + (config.t_max - config.t_min) * torch.rand(n, generator=generator)
+def sample_times(
+    n: int, config: DiffusionConfig, generator: torch.Generator | None = None, power: float = 1.0
+) -> torch.Tensor:
+    """Diffusion times ``t = t_min + (t_max − t_min)·u^power``, ``u ~ U(0, 1)``; ``power = 1`` is
+    the paper's uniform draw. ``-> (n,)``."""
+    u = torch.rand(n, generator=generator) ** power
+    return config.t_min + (config.t_max - config.t_min) * u
 
 
 def perturb(

@@ -88,6 +88,7 @@ class Hypothesis:
     score_norm: float  # ‖s‖ at the final pose, t = t_min
     latent_distance: float  # mean ‖z_s,i − z_o,i‖, metres
     rank: int  # 1 is best under the request's selection rule
+    particle: int  # index of the particle in the request's draw (rank-independent)
 
 
 @dataclass
@@ -221,6 +222,7 @@ class PoseEstimator:
                 Hypothesis(
                     R=R_g[i].astype(np.float64), t=t_g[i].astype(np.float64),
                     score_norm=float(score_norm[sl][i]), latent_distance=float(latent_dist[sl][i]), rank=r + 1,
+                    particle=i,
                 )
                 for r, i in enumerate(keep.tolist())
             ]

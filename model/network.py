@@ -29,7 +29,7 @@ class ScoreModel(nn.Module):
         self, z_s: torch.Tensor, z_o: torch.Tensor, R: torch.Tensor, t: torch.Tensor, time: torch.Tensor
     ) -> torch.Tensor:
         """The head's output ``f = std·scale·s (B, 6)``, which DSM trains towards ``−z``."""
-        return self.score_net(z_s, z_o, R, t, time)
+        return self.score_net(z_s, z_o, R, t, time, noise_scales(time, self.config.diffusion).to(z_s.dtype))
 
     def score(
         self, z_s: torch.Tensor, z_o: torch.Tensor, R: torch.Tensor, t: torch.Tensor, time: torch.Tensor

@@ -52,11 +52,18 @@ def to_hypothesis_frame(z: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> to
 
 def alignment_features(scene: torch.Tensor, obj: torch.Tensor) -> torch.Tensor:
     """Torque-like ``mean_i (o_i − ō) × (s_i − o_i)`` and mean offset ``s̄ − ō`` between
-    index-aligned latents: the rotation and translation that would pull ``obj`` onto ``scene``.
-    ``(B, D, 3), (B, D, 3) -> (B, 6)``."""
+    index-aligned latents: the rotation and translation that would pull ``obj`` onto ``scene``
+    (the body-frame gradient of their squared distance). ``(B, D, 3), (B, D, 3) -> (B, 6)``."""
     obj_centre = obj.mean(1, keepdim=True)
     torque = torch.cross(obj - obj_centre, scene - obj, dim=-1).mean(1)
     return torch.cat([torque, scene.mean(1) - obj_centre[:, 0]], dim=-1)
+
+
+def normalised_shape(z: torch.Tensor) -> torch.Tensor:
+    """Latent vectors about their mean, scaled to unit RMS length: the latent's orientation
+    pattern without its position or scale. ``(B, D, 3) -> (B, D, 3)``."""
+    centred = z - z.mean(1, keepdim=True)
+    return centred / centred.pow(2).sum(-1).mean(1).sqrt().clamp_min(1e-8)[:, None, None]
 
 
 class ScoreNet(nn.Module):
@@ -74,17 +81,27 @@ class ScoreNet(nn.Module):
             self.head = mlp(d_in, config, 6)
 
     def forward(
-        self, z_s: torch.Tensor, z_o: torch.Tensor, R: torch.Tensor, t: torch.Tensor, time: torch.Tensor
+        self, z_s: torch.Tensor, z_o: torch.Tensor, R: torch.Tensor, t: torch.Tensor, time: torch.Tensor,
+        noise_std: torch.Tensor,
     ) -> torch.Tensor:
-        """``z_s, z_o (B, D, 3)``, ``R (B, 3, 3)``, ``t (B, 3)``, ``time (B,)`` -> raw score ``(B, 6)``."""
+        """``z_s, z_o (B, D, 3)``, ``R (B, 3, 3)``, ``t (B, 3)``, ``time (B,)``, ``noise_std (B, 6)``
+        (the per-dimension noise std at ``time``) -> raw score ``(B, 6)``."""
         if self.config.frame == "hypothesis":
+            # The latents' shape (centred, unit RMS) goes in apart from their position: the rotation
+            # part then sees inputs that a translation error barely changes.
             scene, obj = to_hypothesis_frame(z_s, R, t), to_hypothesis_frame(z_o, R, t)
-            parts = [scene.flatten(1), obj.flatten(1)]
+            scene_shape, obj_shape = normalised_shape(scene), normalised_shape(obj)
+            parts = [scene_shape.flatten(1), obj_shape.flatten(1)]
+            if self.config.alignment_features:
+                # Torque of the shapes and offset of the positions, each divided by its noise std,
+                # which is the scale of the target (−z): the head starts from a near-linear map.
+                torque = alignment_features(scene_shape, obj_shape)[:, :3]
+                offset = alignment_features(scene, obj)[:, 3:]
+                parts += [torque / noise_std[:, 3:], offset / noise_std[:, :3]]
         else:
-            scene, obj = z_s, z_o
-            parts = [scene.flatten(1), obj.flatten(1), se3_log(R, t)]
-        if self.config.alignment_features:
-            parts.append(alignment_features(scene, obj))
+            parts = [z_s.flatten(1), z_o.flatten(1), se3_log(R, t)]
+            if self.config.alignment_features:
+                parts.append(alignment_features(z_s, z_o))
         parts.append(self.time_embedding(time))
         features = torch.cat(parts, dim=-1)
         if self.config.heads == "split":

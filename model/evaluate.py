@@ -1,0 +1,237 @@
+"""``particlepose evaluate``: run the estimator on every target of a BOP split and score it.
+
+Writes ``results.csv`` (BOP results format: ``scene_id,im_id,obj_id,score,R,t,time``, R row-major,
+t in mm, one row per target for the hypothesis chosen by ``--selection``), ``summary.json``
+(ACC-0.1 and AUC per object and on average, for four selection rules: score, latent, single
+particle, oracle; plus each rule's rank correlation with the true ranking of the particles), and
+``recall.png`` (recall against threshold).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import time
+from dataclasses import asdict, dataclass
+from itertools import groupby
+from pathlib import Path
+
+import numpy as np
+
+from .engine import EstimationRequest, InferenceParams, ObjectCloud, PoseEstimator
+from .metrics import ACC_THRESHOLD, AUC_THRESHOLDS, auc, pose_error, rank_correlation, recall, recall_curve
+
+RULES = ("score", "latent", "single", "oracle")
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "assets" / "model" / "default"
+MM = 1000.0
+# ADD over at most this many mesh vertices (evenly subsampled): the error is a mean, so a few
+# thousand points pin it to well under 0.1 % while keeping ADD-S's nearest-neighbour search cheap.
+MAX_METRIC_POINTS = 4000
+
+
+@dataclass
+class TargetResult:
+    scene_id: int
+    im_id: int
+    obj_id: int
+    symmetric: bool
+    errors: np.ndarray  # (P,) per particle, in diameters, particle order
+    score_norm: np.ndarray  # (P,)
+    latent: np.ndarray  # (P,) metres
+    R: np.ndarray  # (P, 3, 3)
+    t: np.ndarray  # (P, 3) metres
+    seconds: float  # wall time of the image this target is in
+
+    def pick(self, rule: str) -> int:
+        """Particle chosen by ``rule``."""
+        if rule == "score":
+            return int(np.argmin(self.score_norm))
+        if rule == "latent":
+            return int(np.argmin(self.latent))
+        if rule == "single":
+            return 0  # particles are i.i.d., so the first is a random one
+        if rule == "oracle":
+            return int(np.argmin(self.errors))
+        raise ValueError(f"unknown rule {rule}")
+
+    def ranking_key(self, rule: str) -> np.ndarray:
+        return {"score": self.score_norm, "latent": self.latent, "single": np.arange(len(self.errors)),
+                "oracle": self.errors}[rule]
+
+
+def metric_points(vertices: np.ndarray) -> np.ndarray:
+    step = max(1, len(vertices) // MAX_METRIC_POINTS)
+    return vertices[::step]
+
+
+def run_evaluation(
+    estimator: PoseEstimator, data: Path, split: str, params: InferenceParams, limit: int | None = None,
+    progress: bool = True, min_visib_fract: float = 0.1,
+) -> list[TargetResult]:
+    """Estimate every target (all targets of an image in one batch) and measure every particle."""
+    from model.data.bop import iter_targets
+    from model.data.objects import load_models, object_cloud
+    from model.data.pointcloud import backproject
+
+    models = load_models(data / "models")
+    clouds = {k: ObjectCloud(*object_cloud(m, estimator.config.cloud.object_points)) for k, m in models.items()}
+    points = {k: metric_points(m.vertices) for k, m in models.items()}
+    targets = iter_targets(data / split, min_visib_fract=min_visib_fract)
+    results: list[TargetResult] = []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(desc="evaluate", unit="target", total=limit)
+    for (scene_id, im_id), group in groupby(targets, key=lambda g: (g.scene_id, g.im_id)):
+        group = [g for g in group if backproject(g.depth, g.mask, g.intrinsics).shape[0] > 0]
+        if limit is not None:
+            group = group[: max(0, limit - len(results))]
+        if not group:
+            if limit is not None and len(results) >= limit:
+                break
+            continue
+        requests = [
+            EstimationRequest(backproject(g.depth, g.mask, g.intrinsics), clouds[g.obj_id], params) for g in group
+        ]
+        start = time.perf_counter()
+        outputs = estimator.estimate_batch(requests)
+        seconds = time.perf_counter() - start
+        for g, out in zip(group, outputs):
+            hyps = sorted(out.hypotheses, key=lambda h: h.particle)
+            R = np.stack([h.R for h in hyps])
+            t = np.stack([h.t for h in hyps])
+            model = models[g.obj_id]
+            errors = np.array([pose_error(R[i], t[i], g.R, g.t, points[g.obj_id], model.symmetric)
+                               for i in range(len(hyps))]) / model.diameter
+            results.append(TargetResult(
+                scene_id, im_id, g.obj_id, model.symmetric, errors,
+                np.array([h.score_norm for h in hyps]), np.array([h.latent_distance for h in hyps]), R, t, seconds,
+            ))
+        if bar is not None:
+            bar.update(len(group))
+            sel = np.array([r.errors[r.pick("score")] for r in results])
+            bar.set_postfix(acc_score=f"{recall(sel, ACC_THRESHOLD):.3f}")
+        if limit is not None and len(results) >= limit:
+            break
+    if bar is not None:
+        bar.close()
+    if not results:
+        raise ValueError(f"evaluate: no target with visible depth in {data / split}")
+    return results
+
+
+def summarise(results: list[TargetResult]) -> dict:
+    """ACC-0.1, AUC and rank correlations per rule, per object and averaged over objects."""
+    obj_ids = sorted({r.obj_id for r in results})
+    summary: dict = {"targets": len(results), "objects": obj_ids, "rules": {}}
+    images = {(r.scene_id, r.im_id): r.seconds for r in results}
+    summary["seconds_per_image"] = float(np.mean(list(images.values())))
+    summary["seconds_per_target"] = float(sum(images.values()) / len(results))
+    for rule in RULES:
+        chosen = np.array([r.errors[r.pick(rule)] for r in results])
+        ids = np.array([r.obj_id for r in results])
+        per_object = {
+            str(o): {"targets": int((ids == o).sum()), "acc": recall(chosen[ids == o], ACC_THRESHOLD),
+                     "auc": auc(chosen[ids == o])}
+            for o in obj_ids
+        }
+        corr = np.array([rank_correlation(r.ranking_key(rule), r.errors) for r in results])
+        summary["rules"][rule] = {
+            "mean": {"acc": float(np.mean([v["acc"] for v in per_object.values()])),
+                     "auc": float(np.mean([v["auc"] for v in per_object.values()]))},
+            "pooled": {"acc": recall(chosen, ACC_THRESHOLD), "auc": auc(chosen)},
+            "spearman": float(np.nanmean(corr[:, 0])) if np.isfinite(corr[:, 0]).any() else float("nan"),
+            "kendall": float(np.nanmean(corr[:, 1])) if np.isfinite(corr[:, 1]).any() else float("nan"),
+            "per_object": per_object,
+        }
+    return summary
+
+
+def write_csv(path: Path, results: list[TargetResult], rule: str) -> None:
+    """BOP results CSV. ``score`` is higher-is-better: 1 / (1 + key) of the rule's ranking key."""
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["scene_id", "im_id", "obj_id", "score", "R", "t", "time"])
+        for r in results:
+            i = r.pick(rule)
+            key = {"score": r.score_norm[i], "latent": r.latent[i] * MM}.get(rule, 0.0)
+            w.writerow([r.scene_id, r.im_id, r.obj_id, f"{1.0 / (1.0 + float(key)):.6g}",
+                        " ".join(f"{v:.8f}" for v in r.R[i].reshape(-1)),
+                        " ".join(f"{v:.4f}" for v in r.t[i] * MM), f"{r.seconds:.4f}"])
+
+
+def read_csv(path: Path) -> list[dict]:
+    """Rows of a BOP results CSV, with R as (3, 3) and t as (3,) in mm."""
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    return [
+        {"scene_id": int(r["scene_id"]), "im_id": int(r["im_id"]), "obj_id": int(r["obj_id"]),
+         "score": float(r["score"]), "R": np.array(r["R"].split(), dtype=float).reshape(3, 3),
+         "t": np.array(r["t"].split(), dtype=float), "time": float(r["time"])}
+        for r in rows
+    ]
+
+
+def plot_recall(path: Path, results: list[TargetResult]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for rule in RULES:
+        chosen = np.array([r.errors[r.pick(rule)] for r in results])
+        ax.plot(AUC_THRESHOLDS, recall_curve(chosen), label=f"{rule} (AUC {auc(chosen):.3f})")
+    ax.axvline(ACC_THRESHOLD, color="grey", lw=0.8, ls="--")
+    ax.set_xlabel("threshold (× diameter)")
+    ax.set_ylabel("recall (ADD / ADD-S)")
+    ax.set_ylim(0, 1)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def format_table(summary: dict) -> str:
+    lines = [f"{'rule':<8} {'ACC-0.1':>8} {'AUC':>7} {'spearman':>9} {'kendall':>8}"]
+    for rule, v in summary["rules"].items():
+        lines.append(f"{rule:<8} {100 * v['mean']['acc']:>7.1f}% {v['mean']['auc']:>7.3f} "
+                     f"{v['spearman']:>9.3f} {v['kendall']:>8.3f}")
+    lines.append(f"{summary['targets']} targets, {summary['seconds_per_target']:.2f} s per target "
+                 f"({summary['seconds_per_image']:.2f} s per image)")
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------------- command
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", type=Path, required=True, help="BOP dataset root (with models/ and the split)")
+    p.add_argument("--split", default="test")
+    p.add_argument("--checkpoint", type=Path, default=DEFAULT_CHECKPOINT)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--selection", choices=("score", "latent"), default="score")
+    p.add_argument("--render-interval", type=int, default=1)
+    p.add_argument("--particles", type=int, default=20)
+    p.add_argument("--steps", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--limit", type=int, default=None, help="evaluate only the first N targets")
+    p.add_argument("--bf16", action="store_true", help="encode under bf16 autocast")
+    p.add_argument("--device", default="cpu")
+
+
+def run(args: argparse.Namespace) -> int:
+    estimator = PoseEstimator.from_checkpoint(args.checkpoint, device=args.device, bf16=args.bf16)
+    params = InferenceParams(particles=args.particles, steps=args.steps, render_interval=args.render_interval,
+                             selection=args.selection, seed=args.seed)
+    results = run_evaluation(estimator, args.data, args.split, params, limit=args.limit)
+    args.out.mkdir(parents=True, exist_ok=True)
+    summary = summarise(results)
+    summary["settings"] = {**asdict(params), "checkpoint": str(args.checkpoint), "data": str(args.data),
+                           "split": args.split, "bf16": args.bf16, "device": args.device}
+    write_csv(args.out / "results.csv", results, args.selection)
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
+    plot_recall(args.out / "recall.png", results)
+    print(format_table(summary))
+    return 0

@@ -1,0 +1,123 @@
+"""Training and evaluation end to end on a tiny BOP dataset written by make-dataset."""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from model.checkpoint import load_checkpoint, save_checkpoint
+from model.cli import main as cli
+from model.config import tiny
+from model.data.bop import iter_targets
+from model.data.objects import load_models
+from model.evaluate import read_csv, summarise
+from model.metrics import ACC_THRESHOLD, pose_error, recall
+from model.network import ScoreModel
+from model.train import TrainConfig, Trainer, fit, make_batch
+from model.train_data import BopScenes
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bop")
+    # A quarter-resolution Linemod camera keeps rendering cheap.
+    camera = ["--fx", "143.1", "--fy", "143.4", "--cx", "81.3", "--cy", "60.5", "--width", "160", "--height", "120"]
+    for split, seed in (("train", 1), ("test", 2)):
+        assert cli(["make-dataset", "--out", str(out), "--split", split, "--images-per-object", "2", "--seed",
+                    str(seed), "--obj-ids", "1", "6", "--clutter", "0", *camera]) == 0
+    return out
+
+
+def test_training_steps_reduce_the_loss_on_a_fixed_batch(dataset):
+    torch.manual_seed(0)
+    source = BopScenes(dataset, "train", progress=False)
+    model = ScoreModel(tiny())
+    from model.data.objects import object_cloud
+
+    objects = {k: object_cloud(o, model.config.cloud.object_points) for k, o in source.objects.items()}
+    trainer = Trainer(model, objects, TrainConfig(steps=40, lr=3e-3, warmup_steps=1, scenes_per_step=4))
+    rng = np.random.default_rng(0)
+    batch = make_batch([source.sample(rng) for _ in range(4)], model.config.cloud.points, model.config.cloud.unit_m, rng)
+    before = trainer.validate([batch])
+    for step in range(40):
+        trainer.train_step(batch, torch.Generator().manual_seed(step))
+    after = trainer.validate([batch])
+    assert after["trans"] + after["rot"] < 0.8 * (before["trans"] + before["rot"])
+
+
+def test_fit_checkpoints_and_resumes(dataset, tmp_path):
+    source = BopScenes(dataset, "train", progress=False)
+    config = TrainConfig(steps=4, scenes_per_step=2, noise_levels=2, val_every=2, val_batches=1, latent_weight=0.5)
+    fit(ScoreModel(tiny()), source, config, tmp_path, progress=False)
+    _, meta = load_checkpoint(tmp_path / "last")
+    assert meta["step"] == 4 and "rot_ratio" in meta["val"] and "trans_ratio" in meta["val"]
+    assert any(k.startswith("rot_ratio_t") for k in meta["val"])  # per noise band
+    history = [json.loads(line) for line in (tmp_path / "history.jsonl").read_text().splitlines()]
+    assert [h["step"] for h in history] == [2, 4]
+    resumed = fit(ScoreModel(tiny()), source, TrainConfig(**{**config.__dict__, "steps": 6}), tmp_path,
+                  resume=True, progress=False)
+    assert resumed.steps == 6 and [h["step"] for h in resumed.history] == [6]
+
+
+def test_evaluate_writes_a_csv_whose_rows_recompute_the_summary(dataset, tmp_path):
+    save_checkpoint(ScoreModel(tiny()), tmp_path / "m")
+    out = tmp_path / "eval"
+    assert cli(["evaluate", "--data", str(dataset), "--checkpoint", str(tmp_path / "m"), "--out", str(out),
+                "--particles", "4", "--steps", "5"]) == 0
+    rows = read_csv(out / "results.csv")
+    summary = json.loads((out / "summary.json").read_text())
+    assert len(rows) == summary["targets"] > 0
+    assert (out / "recall.png").stat().st_size > 1000
+    models = load_models(dataset / "models")
+    truth = {(t.scene_id, t.im_id, t.obj_id): t for t in iter_targets(dataset / "test", min_visib_fract=0.1)}
+    errors = {}
+    for r in rows:
+        gt = truth[(r["scene_id"], r["im_id"], r["obj_id"])]
+        m = models[r["obj_id"]]
+        e = pose_error(r["R"], r["t"] / 1000.0, gt.R, gt.t, m.vertices[:: max(1, len(m.vertices) // 4000)], m.symmetric)
+        errors.setdefault(r["obj_id"], []).append(e / m.diameter)
+        assert r["time"] > 0 and np.allclose(r["R"] @ r["R"].T, np.eye(3), atol=1e-5)
+    score_rule = summary["rules"]["score"]
+    for obj_id, errs in errors.items():
+        assert score_rule["per_object"][str(obj_id)]["acc"] == pytest.approx(recall(np.array(errs), ACC_THRESHOLD))
+    assert score_rule["mean"]["acc"] == pytest.approx(np.mean([recall(np.array(e), ACC_THRESHOLD) for e in errors.values()]))
+    # The oracle is the best particle, so no rule beats it; its ranking is the true one.
+    for rule in ("score", "latent", "single"):
+        assert summary["rules"][rule]["mean"]["auc"] <= summary["rules"]["oracle"]["mean"]["auc"] + 1e-12
+    assert summary["rules"]["oracle"]["spearman"] == pytest.approx(1.0)
+
+
+def test_data_parallel_training_with_two_cpu_processes(dataset, tmp_path):
+    """torchrun with gloo: two ranks draw different scenes, average gradients, and stay in sync."""
+    script = tmp_path / "ddp.py"
+    script.write_text(f"""
+import torch, torch.distributed as dist
+from model.config import tiny
+from model.network import ScoreModel
+from model.train import TrainConfig, fit
+from model.train_data import BopScenes
+torch.manual_seed(dist_rank := int(__import__('os').environ['RANK']))  # different init per rank
+model = ScoreModel(tiny())
+fit(model, BopScenes({str(dataset)!r}, 'train', progress=False),
+    TrainConfig(steps=3, scenes_per_step=2, noise_levels=2, val_every=3, val_batches=1),
+    {str(tmp_path / 'out')!r}, progress=False)
+flat = torch.cat([p.detach().reshape(-1) for p in model.parameters()])
+gathered = [torch.zeros_like(flat) for _ in range(2)]
+dist.all_gather(gathered, flat)
+assert torch.equal(gathered[0], gathered[1]), 'ranks diverged'
+print('rank', dist_rank, 'in sync')
+""")
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
+    proc = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=0", str(script)],
+        capture_output=True, text=True, timeout=300, env=env, cwd=ROOT,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "rank 0 in sync" in proc.stdout and "rank 1 in sync" in proc.stdout
+    assert (tmp_path / "out" / "last.safetensors").is_file()
