@@ -12,6 +12,8 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "make-dataset": ("model.data.generate", "render a BOP-format dataset of the bundled objects"),
     "demo": ("model.demo", "run the estimator end to end on a synthetic scene"),
+    "serve": ("server.app", "serve the gRPC pose-estimation API"),
+    "bench-tracking": ("server.bench_tracking", "compare streaming-as-tracking with per-frame estimation"),
 }
 
 

@@ -1,0 +1,1 @@
+"""The ParticlePose gRPC server (``particlepose serve``): see :mod:`server.app`."""

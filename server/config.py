@@ -1,0 +1,179 @@
+"""The server's configuration: one flat dataclass whose fields are both the command-line flags
+and the keys of a ``--config`` file (JSON or TOML); flags override the file, the file overrides
+the defaults.
+
+Example:
+    >>> ServerConfig(port=6000).port
+    6000
+    >>> config_from_mapping({"max-queue-size": 8}).max_queue_size
+    8
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+from model.selection import RULES
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_OBJECTS = REPO / "assets" / "objects"
+DEFAULT_CHECKPOINT = REPO / "assets" / "model" / "default.safetensors"
+MIB = 1024 * 1024
+
+
+class ConfigError(ValueError):
+    """A configuration the server cannot start with; the message says which setting and why."""
+
+
+def _opt(default: Any, help: str) -> Any:
+    return field(default=default, metadata={"help": help})
+
+
+@dataclass(frozen=True)
+class ServerConfig:
+    host: str = _opt("127.0.0.1", "address to listen on")
+    port: int = _opt(50051, "gRPC port (0: any free port)")
+    objects: str = _opt(str(DEFAULT_OBJECTS), "BOP models folder of the objects to serve")
+    checkpoint: str = _opt(str(DEFAULT_CHECKPOINT), "model checkpoint (.safetensors with its .json)")
+    device: str = _opt("auto", "auto, cpu, cuda or cuda:N")
+    bf16: bool = _opt(False, "encode under bf16 autocast (fast on GPUs and AMX CPUs)")
+    torch_threads: int = _opt(0, "CPU threads of torch's operators (0: torch's default); 1 avoids "
+                                 "oversubscription on a shared machine")
+    workers: int = _opt(16, "RPC threads = most RPCs in progress at once (streams hold one each)")
+    max_batch_particles: int = _opt(256, "pose particles per device batch")
+    max_queue_delay_ms: float = _opt(5.0, "how long the first frame of a batch waits for more")
+    max_queue_size: int = _opt(64, "frames waiting for a batch before RESOURCE_EXHAUSTED")
+    max_particles: int = _opt(256, "most particles a request may ask for per object")
+    max_steps: int = _opt(1000, "most Langevin steps a request may ask for")
+    max_objects_per_request: int = _opt(16, "most object queries in one frame")
+    min_scene_points: int = _opt(16, "fewer valid depth pixels under a mask fail that object")
+    default_particles: int = _opt(20, "particles when a request leaves it unset")
+    default_steps: int = _opt(100, "Langevin steps when a request leaves it unset")
+    default_render_interval: int = _opt(1, "rendering interval k when a request leaves it unset")
+    default_selection: str = _opt("score", "selection rule when a request leaves it unset: score or latent")
+    default_num_hypotheses: int = _opt(0, "hypotheses returned when a request leaves it unset (0: all)")
+    tracking_start_time: float = _opt(0.15, "diffusion time a warm start begins at, in (0, 1]")
+    tracking_lost_score_ratio: float = _opt(3.0, "warm-start score norm over last full search's that means lost")
+    max_receive_message_bytes: int = _opt(64 * MIB, "largest request message")
+    max_send_message_bytes: int = _opt(16 * MIB, "largest response message")
+    metrics_host: str = _opt("127.0.0.1", "address of the Prometheus metrics endpoint")
+    metrics_port: int = _opt(9464, "Prometheus metrics port (0: any free port, -1: off)")
+    tls_cert: str = _opt("", "server certificate chain (PEM); with tls_key, serves TLS")
+    tls_key: str = _opt("", "server private key (PEM)")
+    tls_client_ca: str = _opt("", "CA bundle (PEM) that client certificates must chain to (mutual TLS)")
+    grace_s: float = _opt(10.0, "on shutdown, how long in-flight calls may take to finish")
+    log_level: str = _opt("INFO", "DEBUG, INFO, WARNING or ERROR")
+
+    def __post_init__(self) -> None:
+        problems = []
+        for name in ("workers", "max_batch_particles", "max_queue_size", "max_particles", "max_steps",
+                     "max_objects_per_request", "min_scene_points", "default_particles", "default_steps",
+                     "default_render_interval", "max_receive_message_bytes", "max_send_message_bytes"):
+            if getattr(self, name) < 1:
+                problems.append(f"{name} must be ≥ 1, got {getattr(self, name)}")
+        for name in ("port", "metrics_port"):
+            low = -1 if name == "metrics_port" else 0
+            if not low <= getattr(self, name) <= 65535:
+                problems.append(f"{name} must be in [{low}, 65535], got {getattr(self, name)}")
+        for name in ("max_queue_delay_ms", "grace_s"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                problems.append(f"{name} must be ≥ 0, got {getattr(self, name)}")
+        if self.torch_threads < 0:
+            problems.append(f"torch_threads must be ≥ 0, got {self.torch_threads}")
+        if self.default_num_hypotheses < 0:
+            problems.append(f"default_num_hypotheses must be ≥ 0, got {self.default_num_hypotheses}")
+        if self.default_selection not in RULES:
+            problems.append(f"default_selection must be one of {RULES}, got {self.default_selection!r}")
+        for name, limit in (("default_particles", "max_particles"), ("default_steps", "max_steps")):
+            if getattr(self, name) > getattr(self, limit):
+                problems.append(f"{name} {getattr(self, name)} exceeds {limit} {getattr(self, limit)}")
+        if self.max_particles > self.max_batch_particles:
+            problems.append(f"max_particles {self.max_particles} exceeds max_batch_particles {self.max_batch_particles}: "
+                            "such a request could never be batched")
+        if not 0.0 < self.tracking_start_time <= 1.0:
+            problems.append(f"tracking_start_time must be in (0, 1], got {self.tracking_start_time}")
+        if not self.tracking_lost_score_ratio > 0:
+            problems.append(f"tracking_lost_score_ratio must be > 0, got {self.tracking_lost_score_ratio}")
+        if bool(self.tls_cert) != bool(self.tls_key):
+            problems.append("tls_cert and tls_key go together")
+        if self.tls_client_ca and not self.tls_cert:
+            problems.append("tls_client_ca needs tls_cert and tls_key")
+        if self.log_level.upper() not in ("DEBUG", "INFO", "WARNING", "ERROR"):
+            problems.append(f"log_level must be DEBUG, INFO, WARNING or ERROR, got {self.log_level!r}")
+        if problems:
+            raise ConfigError("server config: " + "; ".join(problems))
+
+    @property
+    def tls(self) -> bool:
+        return bool(self.tls_cert)
+
+
+def _fields() -> dict[str, tuple[type, dataclasses.Field]]:
+    hints = typing.get_type_hints(ServerConfig)
+    return {f.name: (hints[f.name], f) for f in dataclasses.fields(ServerConfig)}
+
+
+def config_from_mapping(values: Mapping[str, Any], base: ServerConfig | None = None) -> ServerConfig:
+    """``base`` (default: the defaults) with ``values`` applied; keys may use ``-`` or ``_``.
+
+    Raises ConfigError for an unknown key or a value of the wrong type.
+    """
+    fields = _fields()
+    updates: dict[str, Any] = {}
+    for key, value in values.items():
+        name = key.replace("-", "_")
+        if name not in fields:
+            raise ConfigError(f"server config: unknown key {key!r}")
+        kind = fields[name][0]
+        ok = isinstance(value, kind) and not (kind is not bool and isinstance(value, bool))
+        if kind is float and isinstance(value, int) and not isinstance(value, bool):
+            value, ok = float(value), True
+        if not ok:
+            raise ConfigError(f"server config: {key} must be {kind.__name__}, got {value!r}")
+        updates[name] = value
+    return dataclasses.replace(base or ServerConfig(), **updates)
+
+
+def read_config_file(path: str | Path) -> dict[str, Any]:
+    """The key-value table of a ``.json`` or ``.toml`` file."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file {path}: not found")
+    try:
+        if path.suffix == ".toml":
+            data = tomllib.loads(path.read_text())
+        elif path.suffix == ".json":
+            data = json.loads(path.read_text())
+        else:
+            raise ConfigError(f"config file {path}: expected a .json or .toml file")
+    except (json.JSONDecodeError, tomllib.TOMLDecodeError) as e:
+        raise ConfigError(f"config file {path}: {e}") from e
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {path}: expected a table of settings")
+    return data
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--config FILE`` and one flag per setting; unset flags stay ``None`` so that the file's
+    values show through."""
+    parser.add_argument("--config", metavar="FILE", help="JSON or TOML file with the settings below")
+    for name, (kind, f) in _fields().items():
+        flag = "--" + name.replace("_", "-")
+        help_text = f"{f.metadata['help']} (default: {f.default})"
+        if kind is bool:
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=None, help=help_text)
+        else:
+            parser.add_argument(flag, type=kind, default=None, metavar=name.split("_")[-1].upper(), help=help_text)
+
+
+def config_from_args(args: argparse.Namespace) -> ServerConfig:
+    base = config_from_mapping(read_config_file(args.config)) if args.config else ServerConfig()
+    flags = {name: getattr(args, name) for name in _fields() if getattr(args, name, None) is not None}
+    return config_from_mapping(flags, base)

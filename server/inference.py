@@ -1,0 +1,95 @@
+"""The model side of the server: loading the estimator, the jobs the batcher runs, warm-up."""
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from client.stubs import pose_estimator_pb2 as pb
+from model.checkpoint import CheckpointError, checkpoint_paths, load_checkpoint
+from model.engine import EstimationRequest, EstimationResult, InferenceParams, PoseEstimator
+
+from .config import ConfigError
+from .objects import ServedObject
+from .tracking import WarmStart, warm_start_batch
+
+
+@dataclass(frozen=True)
+class Job:
+    """One object of one frame: a full search, or a warm start from a previous pose."""
+
+    request: EstimationRequest
+    warm_start: WarmStart | None = None
+
+    @property
+    def particles(self) -> int:
+        return self.request.params.particles
+
+
+def run_jobs(estimator: PoseEstimator, jobs: list[Job]) -> list[EstimationResult]:
+    """Results in job order; full searches and warm starts each go through one batched call."""
+    results: list[EstimationResult | None] = [None] * len(jobs)
+    full = [i for i, job in enumerate(jobs) if job.warm_start is None]
+    warm = [i for i, job in enumerate(jobs) if job.warm_start is not None]
+    if full:
+        for i, result in zip(full, estimator.estimate_batch([jobs[i].request for i in full])):
+            results[i] = result
+    if warm:
+        outputs = warm_start_batch(estimator, [jobs[i].request for i in warm], [jobs[i].warm_start for i in warm])
+        for i, result in zip(warm, outputs):
+            results[i] = result
+    return results  # type: ignore[return-value]
+
+
+def resolve_device(name: str) -> str:
+    """``auto`` is the GPU when there is one. Raises ConfigError for a GPU that is not there."""
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"device {name}: torch sees no CUDA device here; use --device cpu")
+    if name != "cpu" and not name.startswith("cuda"):
+        raise ConfigError(f"device {name!r}: expected auto, cpu, cuda or cuda:N")
+    return name
+
+
+def load_estimator(checkpoint: str | Path, device: str, bf16: bool) -> tuple[PoseEstimator, pb.ModelInfo]:
+    """The estimator and what GetServerInfo says of its model. Raises ConfigError with the reason
+    when the checkpoint cannot be loaded."""
+    try:
+        weights, _ = checkpoint_paths(checkpoint)
+        if not weights.is_file():
+            raise ConfigError(
+                f"checkpoint {weights} not found: pass --checkpoint with a trained model "
+                "(a NAME.safetensors beside its NAME.json)"
+            )
+        model, metadata = load_checkpoint(weights)
+    except CheckpointError as e:
+        raise ConfigError(str(e)) from e
+    estimator = PoseEstimator(model, device=device, bf16=bf16)
+    info = pb.ModelInfo(
+        name=model.config.name,
+        version="sha256:" + _file_sha256(weights)[:16],
+        config_json=json.dumps(model.config.to_dict()),
+        metadata={str(k): json.dumps(v) for k, v in metadata.items()},
+        device=str(estimator.device),
+    )
+    return estimator, info
+
+
+def warmup_job(obj: ServedObject, params: InferenceParams) -> Job:
+    """A full search for ``obj`` seen 0.5 m ahead of the camera, its whole cloud as the scene:
+    it runs every code path a request does, so the first real request pays no start-up cost."""
+    scene = obj.cloud.points + np.array([0.0, 0.0, 0.5])
+    return Job(EstimationRequest(scene_points=scene, obj=obj.cloud, params=params))
+
+
+def _file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()

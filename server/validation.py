@@ -1,0 +1,299 @@
+"""Request checks and decoding: protocol messages in, engine inputs out, every refusal with a
+message that names the field.
+
+Frame-level problems raise :class:`RequestError` (the call, or the stream frame, fails).
+Problems of one object are kept on that object (:attr:`PreparedObject.error`), so the frame's
+other objects are still estimated.
+"""
+from __future__ import annotations
+
+import io
+import math
+import secrets
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import grpc
+import numpy as np
+from google.protobuf import any_pb2, duration_pb2
+from google.rpc import error_details_pb2, status_pb2
+from PIL import Image, UnidentifiedImageError
+
+from client.convert import SELECTIONS
+from client.stubs import pose_estimator_pb2 as pb
+from model.data.pointcloud import CameraIntrinsics, backproject
+from model.engine import InferenceParams
+
+from .objects import ServedObject
+
+_SELECTION_NAMES = {value: name for name, value in SELECTIONS.items()}
+_METRES_PER_UNIT = {pb.DEPTH_UNIT_METRE: 1.0, pb.DEPTH_UNIT_MILLIMETRE: 1e-3}
+_DEPTH_DTYPES = {pb.DEPTH_ENCODING_UINT16: np.dtype("<u2"), pb.DEPTH_ENCODING_FLOAT32: np.dtype("<f4")}
+_MASK_MODES = ("1", "L", "I", "I;16", "I;16B", "I;16L")
+
+
+class RequestError(Exception):
+    """A refusal: a gRPC code, a message, the bad fields and, for overload, a retry delay."""
+
+    def __init__(self, code: grpc.StatusCode, message: str,
+                 violations: list[tuple[str, str]] | None = None, retry_delay_s: float | None = None):
+        super().__init__(message)
+        self.code = code
+        self.message = message
+        self.violations = violations or []
+        self.retry_delay_s = retry_delay_s
+
+    @classmethod
+    def invalid(cls, violations: list[tuple[str, str]]) -> "RequestError":
+        return cls(grpc.StatusCode.INVALID_ARGUMENT, "; ".join(f"{f}: {d}" for f, d in violations), violations)
+
+    def to_status(self) -> status_pb2.Status:
+        """As a ``google.rpc.Status`` with BadRequest / RetryInfo details."""
+        status = status_pb2.Status(code=self.code.value[0], message=self.message)
+        if self.violations:
+            bad = error_details_pb2.BadRequest(field_violations=[
+                error_details_pb2.BadRequest.FieldViolation(field=f, description=d) for f, d in self.violations
+            ])
+            status.details.append(_pack(bad))
+        if self.retry_delay_s is not None:
+            delay = duration_pb2.Duration()
+            delay.FromNanoseconds(int(self.retry_delay_s * 1e9))
+            status.details.append(_pack(error_details_pb2.RetryInfo(retry_delay=delay)))
+        return status
+
+
+def _pack(message) -> any_pb2.Any:
+    packed = any_pb2.Any()
+    packed.Pack(message)
+    return packed
+
+
+@dataclass(frozen=True)
+class Limits:
+    max_particles: int
+    max_steps: int
+    max_objects_per_request: int
+    max_batch_particles: int
+    min_scene_points: int
+
+
+@dataclass(frozen=True)
+class Defaults:
+    particles: int
+    steps: int
+    render_interval: int
+    selection: str
+    num_hypotheses: int
+
+
+@dataclass(frozen=True)
+class TrackingSettings:
+    warm_start: bool
+    start_time: float
+    steps: int
+    lost_score_ratio: float
+
+
+@dataclass
+class PreparedObject:
+    object_id: int
+    instance: int
+    served: ServedObject | None = None
+    scene_points: np.ndarray | None = None  # (P, 3) metres, camera frame
+    error: RequestError | None = None
+    valid_pixels: int = 0
+
+    @property
+    def key(self) -> tuple[int, int]:
+        return self.object_id, self.instance
+
+
+@dataclass
+class PreparedFrame:
+    request_id: str
+    params: InferenceParams
+    objects: list[PreparedObject] = field(default_factory=list)
+
+
+def resolve_params(msg: pb.InferenceParams, defaults: Defaults, limits: Limits) -> InferenceParams:
+    """The engine's parameters: defaults filled in, limits checked, a seed drawn if unset."""
+    particles = msg.particles or defaults.particles
+    steps = msg.steps or defaults.steps
+    k = msg.render_interval or defaults.render_interval
+    hypotheses = msg.num_hypotheses if msg.HasField("num_hypotheses") else defaults.num_hypotheses
+    problems = []
+    if particles > limits.max_particles:
+        problems.append(("params.particles", f"{particles} exceeds this server's limit of {limits.max_particles}"))
+    if steps > limits.max_steps:
+        problems.append(("params.steps", f"{steps} exceeds this server's limit of {limits.max_steps}"))
+    if k > steps:
+        problems.append(("params.render_interval", f"{k} exceeds steps {steps}"))
+    if msg.selection not in _SELECTION_NAMES and msg.selection != pb.SELECTION_RULE_UNSPECIFIED:
+        problems.append(("params.selection", f"unknown rule {msg.selection}"))
+    if hypotheses > particles:
+        problems.append(("params.num_hypotheses", f"{hypotheses} exceeds particles {particles}"))
+    if problems:
+        raise RequestError.invalid(problems)
+    selection = _SELECTION_NAMES.get(msg.selection, defaults.selection)
+    seed = msg.seed if msg.HasField("seed") else secrets.randbits(63)
+    return InferenceParams(particles=particles, steps=steps, render_interval=k, selection=selection,
+                           num_hypotheses=hypotheses, seed=seed)
+
+
+def params_to_proto(params: InferenceParams) -> pb.InferenceParams:
+    return pb.InferenceParams(particles=params.particles, steps=params.steps, render_interval=params.render_interval,
+                              selection=SELECTIONS[params.selection], num_hypotheses=params.num_hypotheses, seed=params.seed)
+
+
+def resolve_tracking(msg: pb.TrackingOptions, params: InferenceParams, start_time: float,
+                     lost_score_ratio: float, limits: Limits) -> TrackingSettings:
+    """Tracking options with the server's defaults filled in (``start_time``, ``lost_score_ratio``)."""
+    t0 = msg.start_time or start_time
+    problems = []
+    if not (math.isfinite(t0) and 0.0 < t0 <= 1.0):
+        problems.append(("tracking.start_time", f"must be in (0, 1], got {t0}"))
+        t0 = start_time
+    steps = msg.steps or max(1, math.ceil(t0 * params.steps))
+    if steps > limits.max_steps:
+        problems.append(("tracking.steps", f"{steps} exceeds this server's limit of {limits.max_steps}"))
+    ratio = msg.lost_score_ratio or lost_score_ratio
+    if not (math.isfinite(ratio) and ratio > 0):
+        problems.append(("tracking.lost_score_ratio", f"must be > 0, got {ratio}"))
+    if problems:
+        raise RequestError.invalid(problems)
+    return TrackingSettings(msg.warm_start, t0, steps, ratio)
+
+
+def decode_intrinsics(msg: pb.CameraIntrinsics) -> CameraIntrinsics:
+    problems = []
+    for name in ("fx", "fy"):
+        value = getattr(msg, name)
+        if not (math.isfinite(value) and value > 0):
+            problems.append((f"intrinsics.{name}", f"must be a finite number > 0, got {value}"))
+    for name in ("cx", "cy"):
+        if not math.isfinite(getattr(msg, name)):
+            problems.append((f"intrinsics.{name}", f"must be finite, got {getattr(msg, name)}"))
+    for name in ("width", "height"):
+        if getattr(msg, name) == 0:
+            problems.append((f"intrinsics.{name}", "must be ≥ 1 pixel"))
+    if problems:
+        raise RequestError.invalid(problems)
+    return CameraIntrinsics(msg.fx, msg.fy, msg.cx, msg.cy, msg.width, msg.height)
+
+
+def decode_depth(msg: pb.DepthImage, intrinsics: CameraIntrinsics) -> np.ndarray:
+    """``(H, W)`` float32 metres, 0 where there is no measurement."""
+    problems = []
+    dtype = _DEPTH_DTYPES.get(msg.encoding)
+    if dtype is None:
+        problems.append(("depth.encoding", "must be DEPTH_ENCODING_UINT16 or DEPTH_ENCODING_FLOAT32"))
+    if msg.unit not in _METRES_PER_UNIT:
+        problems.append(("depth.unit", "must be DEPTH_UNIT_METRE or DEPTH_UNIT_MILLIMETRE (no default: "
+                                       "a wrong unit silently scales every pose)"))
+    scale = msg.scale or 1.0
+    if not (math.isfinite(scale) and scale > 0):
+        problems.append(("depth.scale", f"must be a finite number > 0 (or 0 for 1), got {msg.scale}"))
+    if dtype is not None:
+        expected = intrinsics.width * intrinsics.height * dtype.itemsize
+        if len(msg.data) != expected:
+            problems.append(("depth.data", f"{len(msg.data)} bytes; expected width × height × {dtype.itemsize} = "
+                                           f"{intrinsics.width} × {intrinsics.height} × {dtype.itemsize} = {expected}"))
+    if problems:
+        raise RequestError.invalid(problems)
+    values = np.frombuffer(msg.data, dtype=dtype).reshape(intrinsics.height, intrinsics.width)
+    if dtype.kind == "f":
+        bad = int(np.count_nonzero(~(values >= 0) | ~np.isfinite(values)))  # NaN fails both tests
+        if bad:
+            raise RequestError.invalid([("depth.data", f"{bad} values are negative, NaN or infinite; "
+                                                       "send 0 for pixels without a measurement")])
+    return values.astype(np.float32) * np.float32(scale * _METRES_PER_UNIT[msg.unit])
+
+
+def decode_mask(msg: pb.Mask, intrinsics: CameraIntrinsics, where: str) -> np.ndarray:
+    """``(H, W)`` bool. Raises RequestError (INVALID_ARGUMENT) naming ``where``."""
+    shape = (intrinsics.height, intrinsics.width)
+    kind = msg.WhichOneof("encoding")
+    if kind == "raw":
+        if len(msg.raw) != shape[0] * shape[1]:
+            raise RequestError.invalid([(f"{where}.raw", f"{len(msg.raw)} bytes; expected width × height = "
+                                                         f"{shape[1]} × {shape[0]} = {shape[0] * shape[1]}")])
+        return np.frombuffer(msg.raw, dtype=np.uint8).reshape(shape) != 0
+    if kind == "png":
+        try:
+            image = Image.open(io.BytesIO(msg.png), formats=["PNG"])
+            # The header gives the size: check it before decoding, so a huge image costs nothing.
+            if image.size != (shape[1], shape[0]):
+                raise RequestError.invalid([(f"{where}.png", f"image is {image.size[0]} × {image.size[1]}; "
+                                                             f"expected {shape[1]} × {shape[0]}")])
+            if image.mode not in _MASK_MODES:
+                raise RequestError.invalid([(f"{where}.png", f"expected a single-channel image, got mode {image.mode}")])
+            return np.asarray(image) != 0
+        except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as e:
+            raise RequestError.invalid([(f"{where}.png", f"not a readable PNG ({e})")]) from None
+    raise RequestError.invalid([(where, "no mask: set raw or png")])
+
+
+def prepare_frame(request: pb.EstimatePoseRequest, objects: Mapping[int, ServedObject],
+                  defaults: Defaults, limits: Limits) -> PreparedFrame:
+    """Check and decode a frame. Raises RequestError for the frame; object problems stay on
+    their :class:`PreparedObject`."""
+    queries = request.objects
+    problems = []
+    if not queries:
+        problems.append(("objects", "no object query: ask for at least one object"))
+    if len(queries) > limits.max_objects_per_request:
+        problems.append(("objects", f"{len(queries)} queries exceed this server's limit of "
+                                    f"{limits.max_objects_per_request}"))
+    seen: dict[tuple[int, int], int] = {}
+    for i, q in enumerate(queries):
+        key = (q.object_id, q.instance)
+        if key in seen:
+            problems.append((f"objects[{i}]", f"repeats (object_id {q.object_id}, instance {q.instance}) of "
+                                              f"objects[{seen[key]}]; set instance to tell them apart"))
+        seen.setdefault(key, i)
+    if problems:
+        raise RequestError.invalid(problems)
+    params = resolve_params(request.params, defaults, limits)
+    total = params.particles * len(queries)
+    if total > limits.max_batch_particles:
+        raise RequestError.invalid([("params.particles", f"{len(queries)} objects × {params.particles} particles = "
+                                                         f"{total} exceed one batch ({limits.max_batch_particles})")])
+    intrinsics = decode_intrinsics(request.intrinsics)
+    depth = decode_depth(request.depth, intrinsics)
+    frame = PreparedFrame(request.request_id, params)
+    for i, q in enumerate(queries):
+        frame.objects.append(_prepare_object(i, q, objects, depth, intrinsics, limits))
+    return frame
+
+
+def _prepare_object(i: int, q: pb.ObjectQuery, objects: Mapping[int, ServedObject], depth: np.ndarray,
+                    intrinsics: CameraIntrinsics, limits: Limits) -> PreparedObject:
+    obj = PreparedObject(q.object_id, q.instance, served=objects.get(q.object_id))
+    where = f"objects[{i}]"
+    if obj.served is None:
+        known = ", ".join(str(k) for k in sorted(objects))
+        obj.error = RequestError(grpc.StatusCode.NOT_FOUND, f"no object {q.object_id} on this server (known: {known})",
+                                 [(f"{where}.object_id", f"unknown object {q.object_id}")])
+        return obj
+    try:
+        mask = decode_mask(q.mask, intrinsics, f"{where}.mask")
+    except RequestError as e:
+        obj.error = e
+        return obj
+    masked = int(np.count_nonzero(mask))
+    if masked == 0:
+        obj.error = RequestError.invalid([(f"{where}.mask", "no pixel is set")])
+        return obj
+    points = backproject(depth, mask, intrinsics)
+    obj.valid_pixels = len(points)
+    if len(points) < limits.min_scene_points:
+        obj.error = RequestError(
+            grpc.StatusCode.FAILED_PRECONDITION,
+            f"{where}: {len(points)} of the {masked} masked pixels have valid depth; at least "
+            f"{limits.min_scene_points} are needed",
+            [(f"{where}.mask", f"{len(points)} valid depth pixels under the mask")],
+        )
+        return obj
+    obj.scene_points = points
+    return obj
+

@@ -1,0 +1,135 @@
+"""Fixtures for the service tests: a tiny random model, two small objects, a running server on
+127.0.0.1, and rendered frames of the objects.
+
+Everything is small (tiny model, 4 particles × 5 steps, 160×120 images) so that the whole
+suite runs in well under two minutes on two shared cores.
+"""
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+import grpc
+
+from client import Frame, InferenceParams, Intrinsics, ObjectQuery, PoseClient
+from client.stubs import pose_estimator_pb2_grpc as pb_grpc
+from model.checkpoint import save_checkpoint
+from model.config import tiny
+from model.data.depth_render import PosedMesh
+from model.data.depth_render import render as render_meshes
+from model.data.objects import ContinuousSymmetry, make_object, save_models
+from model.data.pointcloud import CameraIntrinsics
+from model.network import ScoreModel
+from server.app import PoseServer
+from server.config import ServerConfig
+from server.synthetic import View, render_view
+
+# Several threads per torch operator fight over two shared cores and run many times slower.
+torch.set_num_threads(1)
+
+CAMERA = CameraIntrinsics(fx=150.0, fy=150.0, cx=80.0, cy=60.0, width=160, height=120)
+INTRINSICS = Intrinsics(CAMERA.fx, CAMERA.fy, CAMERA.cx, CAMERA.cy, CAMERA.width, CAMERA.height)
+BOX, CYLINDER = 1, 2
+
+
+@pytest.fixture(scope="session")
+def checkpoint(tmp_path_factory) -> Path:
+    torch.manual_seed(0)
+    return save_checkpoint(ScoreModel(tiny()), tmp_path_factory.mktemp("model") / "tiny", {"step": 0})
+
+
+@pytest.fixture(scope="session")
+def objects_dir(tmp_path_factory) -> Path:
+    """A BOP models folder: a 6×4×3 cm box (id 1) and a cylinder (id 2, symmetric about z)."""
+    box = trimesh.creation.box((0.06, 0.04, 0.03))
+    cyl = trimesh.creation.cylinder(radius=0.02, height=0.05, sections=24)
+    folder = tmp_path_factory.mktemp("objects")
+    save_models(folder, [
+        make_object(BOX, "box", box.vertices, box.faces),
+        make_object(CYLINDER, "cylinder", cyl.vertices, cyl.faces,
+                    symmetries_continuous=(ContinuousSymmetry(np.array([0.0, 0.0, 1.0]), np.zeros(3)),)),
+    ])
+    return folder
+
+
+@pytest.fixture(scope="session")
+def base_config(checkpoint, objects_dir) -> ServerConfig:
+    return ServerConfig(
+        port=0, metrics_port=0, checkpoint=str(checkpoint), objects=str(objects_dir), device="cpu",
+        torch_threads=1, default_particles=4, default_steps=5, max_queue_delay_ms=1.0, grace_s=2.0,
+        min_scene_points=8, log_level="WARNING",
+    )
+
+
+@pytest.fixture
+def make_server(base_config) -> Iterator:
+    """``make_server(start=True, **config overrides)``; every server made is stopped afterwards."""
+    made: list[PoseServer] = []
+
+    def make(start: bool = True, **overrides) -> PoseServer:
+        server = PoseServer(dataclasses.replace(base_config, **overrides))
+        made.append(server)
+        if start:
+            server.start()
+            assert server.ready.wait(30), "the server did not warm up"
+        return server
+
+    yield make
+    for server in made:
+        server.stop(grace=0)
+
+
+@pytest.fixture(scope="module")
+def server(base_config) -> Iterator[PoseServer]:
+    """One shared server for tests that do not change its state."""
+    s = PoseServer(base_config)
+    s.start()
+    assert s.ready.wait(30)
+    yield s
+    s.stop(grace=0)
+
+
+@pytest.fixture
+def client(server) -> Iterator[PoseClient]:
+    with PoseClient(f"127.0.0.1:{server.port}", timeout=30) as c:
+        yield c
+
+
+def raw_stub(server) -> pb_grpc.PoseEstimatorStub:
+    """A plain generated stub, for what the typed client does not expose (futures, cancel)."""
+    return pb_grpc.PoseEstimatorStub(grpc.insecure_channel(f"127.0.0.1:{server.port}"))
+
+
+def box_pose(shift: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    angle = np.radians(30.0)
+    R = np.array([[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0], [0.0, 0.0, 1.0]])
+    R = R @ np.array([[1.0, 0.0, 0.0], [0.0, np.cos(0.5), -np.sin(0.5)], [0.0, np.sin(0.5), np.cos(0.5)]])
+    return R, np.array([shift, 0.0, 0.35])
+
+
+def render(server_or_objects, obj_id: int = BOX, shift: float = 0.0) -> View:
+    objects = server_or_objects.objects if hasattr(server_or_objects, "objects") else server_or_objects
+    return render_view(objects[obj_id].model, *box_pose(shift), CAMERA)
+
+
+def frame_of(view: View, obj_id: int = BOX, params: InferenceParams = InferenceParams(seed=1),
+             request_id: str = "r", **kwargs) -> Frame:
+    return Frame(depth=view.depth_mm, depth_unit="mm", intrinsics=INTRINSICS,
+                 objects=[ObjectQuery(obj_id, view.mask)], params=params, request_id=request_id, **kwargs)
+
+
+def two_objects(server) -> tuple[np.ndarray, dict[int, np.ndarray]]:
+    """Depth (uint16 mm) of the box and the cylinder side by side, and each one's visible mask."""
+    R, _ = box_pose()
+    placed = [(BOX, np.array([-0.035, 0.0, 0.35])), (CYLINDER, np.array([0.035, 0.0, 0.35]))]
+    meshes = [PosedMesh.from_pose(server.objects[i].model.vertices, server.objects[i].model.faces, R, t)
+              for i, t in placed]
+    rendering = render_meshes(meshes, CAMERA)
+    depth = np.round(rendering.depth.astype(np.float64) * 1000).astype(np.uint16)
+    return depth, {obj_id: rendering.visible_mask(k) for k, (obj_id, _) in enumerate(placed)}

@@ -1,0 +1,178 @@
+"""Configuration, start-up failures, graceful shutdown, the ``serve`` process, and TLS."""
+from __future__ import annotations
+
+import argparse
+import datetime
+import ipaddress
+import json
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import grpc
+import pytest
+from cryptography import x509
+from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.x509.oid import NameOID
+
+from client import PoseClient, PoseServiceError, TlsConfig
+from client.stubs import pose_estimator_pb2 as pb
+from server import app
+from server.config import ConfigError, ServerConfig, add_arguments, config_from_args, config_from_mapping
+from server.objects import load_objects
+from conftest import frame_of, render
+from test_service_batching import hold_model
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def parse(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    return parser.parse_args(argv)
+
+
+def test_config_file_then_flags(tmp_path):
+    (tmp_path / "a.toml").write_text('port = 6001\nmax-queue-delay-ms = 2\nbf16 = true\n')
+    (tmp_path / "a.json").write_text(json.dumps({"port": 6001, "max_queue_delay_ms": 2.0, "bf16": True}))
+    from_toml = config_from_args(parse(["--config", str(tmp_path / "a.toml")]))
+    assert from_toml == config_from_args(parse(["--config", str(tmp_path / "a.json")]))
+    assert (from_toml.port, from_toml.max_queue_delay_ms, from_toml.bf16) == (6001, 2.0, True)
+    overridden = config_from_args(parse(["--config", str(tmp_path / "a.toml"), "--port", "7000", "--no-bf16"]))
+    assert (overridden.port, overridden.max_queue_delay_ms, overridden.bf16) == (7000, 2.0, False)
+    assert config_from_args(parse([])) == ServerConfig()
+
+
+@pytest.mark.parametrize("values, message", [
+    ({"prot": 1}, "unknown key 'prot'"),
+    ({"port": "50051"}, "port must be int"),
+    ({"max_particles": 512}, "exceeds max_batch_particles"),
+    ({"tls_cert": "c.pem"}, "tls_cert and tls_key go together"),
+    ({"tracking_start_time": 0.0}, "tracking_start_time must be in (0, 1]"),
+])
+def test_bad_settings_are_refused_with_the_reason(values, message):
+    with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(")", r"\)").replace("[", r"\[")):
+        config_from_mapping(values)
+
+
+def test_the_defaults_serve_the_bundled_objects_and_model():
+    config = ServerConfig()
+    assert Path(config.objects) == REPO / "assets" / "objects"
+    assert Path(config.checkpoint) == REPO / "assets" / "model" / "default.safetensors"
+    assert (config.host, config.port, config.device) == ("127.0.0.1", 50051, "auto")
+
+
+def test_a_missing_checkpoint_fails_at_once_with_a_clear_message(tmp_path, objects_dir, capsys):
+    code = app.run(parse(["--checkpoint", str(tmp_path / "none.safetensors"), "--objects", str(objects_dir)]))
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "none.safetensors not found" in err and "--checkpoint" in err
+
+
+def test_a_bad_objects_folder_fails_with_a_clear_message(tmp_path, checkpoint):
+    with pytest.raises(ConfigError, match="models_info.json is missing"):
+        app.PoseServer(ServerConfig(checkpoint=str(checkpoint), objects=str(tmp_path), port=0, metrics_port=-1))
+
+
+def test_graceful_shutdown_finishes_in_flight_work_and_refuses_new_calls(make_server):
+    server = make_server()
+    gate, stub, _, in_flight = hold_model(server)
+    stopper = threading.Thread(target=server.stop, kwargs={"grace": 20.0})
+    stopper.start()
+    while True:  # once stop has begun, new calls are refused
+        try:
+            stub.GetServerInfo(pb.GetServerInfoRequest(), timeout=5)
+        except grpc.RpcError as e:
+            assert e.code() == grpc.StatusCode.UNAVAILABLE
+            break
+    gate.release.set()
+    response = in_flight.result(timeout=20)
+    assert response.results[0].status.code == 0 and len(response.results[0].hypotheses) == 4
+    stopper.join(20)
+    assert not stopper.is_alive()
+
+
+def test_serve_process_logs_json_serves_and_stops_on_sigterm(tmp_path, checkpoint, objects_dir):
+    config = tmp_path / "serve.toml"
+    config.write_text(f'checkpoint = "{checkpoint}"\nobjects = "{objects_dir}"\nport = 0\nmetrics_port = -1\n'
+                      'default_particles = 4\ndefault_steps = 3\ntorch_threads = 1\n')
+    process = subprocess.Popen([sys.executable, "-m", "server", "--config", str(config), "--grace-s", "2"],
+                               cwd=REPO, stderr=subprocess.PIPE, text=True)
+    lines = []
+    try:
+        for line in process.stderr:
+            lines.append(json.loads(line))
+            if lines[-1]["msg"] == "serving":
+                break
+        port = next(entry["port"] for entry in lines if entry["msg"] == "listening")
+        with PoseClient(f"127.0.0.1:{port}", timeout=30) as c:
+            assert c.estimate(frame_of(render(load_objects(objects_dir, 256)))).ok
+        process.send_signal(signal.SIGTERM)
+        lines += [json.loads(line) for line in process.stderr]
+        assert process.wait(20) == 0
+    finally:
+        if process.poll() is None:
+            process.kill()
+    messages = [entry["msg"] for entry in lines]
+    assert messages[:2] == ["listening", "serving"] and messages[-2:] == ["stopping", "stopped"]
+    frame = next(entry for entry in lines if entry["msg"] == "frame")
+    assert frame["method"] == "EstimatePose" and frame["code"] == "OK" and frame["level"] == "INFO"
+
+
+# -- TLS ---------------------------------------------------------------------------------------
+def _certificate(subject: str, key, issuer_key, issuer_name, ca: bool, ip: str | None = None) -> x509.Certificate:
+    now = datetime.datetime.now(datetime.timezone.utc)
+    builder = (x509.CertificateBuilder()
+               .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, subject)]))
+               .issuer_name(issuer_name or x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, subject)]))
+               .public_key(key.public_key()).serial_number(x509.random_serial_number())
+               .not_valid_before(now - datetime.timedelta(minutes=1)).not_valid_after(now + datetime.timedelta(days=1))
+               .add_extension(x509.BasicConstraints(ca=ca, path_length=None), critical=True))
+    if ip:
+        builder = builder.add_extension(x509.SubjectAlternativeName([x509.IPAddress(ipaddress.ip_address(ip))]),
+                                        critical=False)
+    return builder.sign(issuer_key, hashes.SHA256())
+
+
+@pytest.fixture(scope="module")
+def pki(tmp_path_factory) -> dict[str, Path]:
+    folder = tmp_path_factory.mktemp("pki")
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca = _certificate("test CA", ca_key, ca_key, None, ca=True)
+    files = {"ca": ca}
+    for name, ip in (("server", "127.0.0.1"), ("client", None)):
+        key = ec.generate_private_key(ec.SECP256R1())
+        files[name] = _certificate(name, key, ca_key, ca.subject, ca=False, ip=ip)
+        (folder / f"{name}.key").write_bytes(key.private_bytes(
+            serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()))
+    paths = {}
+    for name, cert in files.items():
+        paths[name] = folder / f"{name}.pem"
+        paths[name].write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+        if name != "ca":
+            paths[f"{name}_key"] = folder / f"{name}.key"
+    return paths
+
+
+def test_tls_serves_verified_clients_only(make_server, pki):
+    server = make_server(tls_cert=str(pki["server"]), tls_key=str(pki["server_key"]))
+    with PoseClient(f"127.0.0.1:{server.port}", tls=TlsConfig(ca=pki["ca"]), timeout=10) as c:
+        assert c.health() == "SERVING" and c.estimate(frame_of(render(server))).ok
+    with PoseClient(f"127.0.0.1:{server.port}", timeout=3) as plaintext:
+        with pytest.raises(PoseServiceError) as e:
+            plaintext.health()
+        assert e.value.code == grpc.StatusCode.UNAVAILABLE
+
+
+def test_mutual_tls_needs_a_client_certificate(make_server, pki):
+    server = make_server(tls_cert=str(pki["server"]), tls_key=str(pki["server_key"]), tls_client_ca=str(pki["ca"]))
+    with PoseClient(f"127.0.0.1:{server.port}", tls=TlsConfig(ca=pki["ca"]), timeout=3) as anonymous:
+        with pytest.raises(PoseServiceError) as e:
+            anonymous.health()
+        assert e.value.code == grpc.StatusCode.UNAVAILABLE
+    tls = TlsConfig(ca=pki["ca"], cert=pki["client"], key=pki["client_key"])
+    with PoseClient(f"127.0.0.1:{server.port}", tls=tls, timeout=10) as c:
+        assert c.health() == "SERVING"

@@ -1,0 +1,129 @@
+"""Unary calls over a real socket: estimation, several objects, per-object and frame errors,
+information RPCs."""
+from __future__ import annotations
+
+import grpc
+import numpy as np
+import pytest
+from grpc_status import rpc_status
+
+from client import Frame, InferenceParams, ObjectQuery, PoseClient, PoseServiceError
+from client.convert import frame_to_proto
+from conftest import BOX, CYLINDER, INTRINSICS, frame_of, raw_stub, render, two_objects
+
+
+def test_estimate_one_object(server, client):
+    view = render(server)
+    result = client.estimate(frame_of(view, params=InferenceParams(particles=6, steps=4, seed=3), request_id="one"))
+    assert result.ok and result.request_id == "one"
+    (obj,) = result.objects
+    assert obj.ok and obj.object_id == BOX and obj.tracking == ""
+    assert obj.scene_points == int(view.mask.sum())
+    assert [h.rank for h in obj.hypotheses] == [1, 2, 3, 4, 5, 6]
+    scores = [h.score_norm for h in obj.hypotheses]
+    assert scores == sorted(scores)  # ranked by score norm, the default rule
+    for h in obj.hypotheses:
+        np.testing.assert_allclose(h.R @ h.R.T, np.eye(3), atol=1e-4)
+        assert 0.0 < h.t[2] < 2.0 and h.latent_distance > 0
+    assert result.params.particles == 6 and result.params.steps == 4 and result.params.seed == 3
+    t = result.timing
+    assert t.batch_requests == 1 and t.batch_particles == 6
+    assert t.total_ms >= t.inference_ms > 0 and t.preprocess_ms > 0 and t.queue_ms >= 0
+
+
+def test_defaults_fill_unset_params_and_seed_is_echoed(server, client):
+    result = client.estimate(frame_of(render(server), params=InferenceParams()))
+    assert (result.params.particles, result.params.steps, result.params.render_interval) == (4, 5, 1)
+    assert result.params.selection == "score" and result.params.seed is not None
+    again = client.estimate(frame_of(render(server), params=InferenceParams(seed=result.params.seed)))
+    np.testing.assert_allclose(again.objects[0].best.t, result.objects[0].best.t)
+
+
+def test_latent_selection_and_hypothesis_count(server, client):
+    result = client.estimate(frame_of(render(server), params=InferenceParams(
+        particles=5, selection="latent", num_hypotheses=2, seed=1)))
+    hyps = result.objects[0].hypotheses
+    assert len(hyps) == 2 and hyps[0].latent_distance <= hyps[1].latent_distance
+
+
+def test_several_objects_in_one_frame_share_a_batch(server, client):
+    depth, masks = two_objects(server)
+    frame = Frame(depth, "mm", INTRINSICS, [ObjectQuery(BOX, masks[BOX]), ObjectQuery(CYLINDER, masks[CYLINDER])],
+                  InferenceParams(particles=4, steps=3, seed=5))
+    result = client.estimate(frame)
+    assert [o.object_id for o in result.objects] == [BOX, CYLINDER]
+    assert all(o.ok and len(o.hypotheses) == 4 for o in result.objects)
+    assert result.timing.batch_particles == 8
+    # A request's result does not depend on what shared its batch.
+    alone = client.estimate(Frame(depth, "mm", INTRINSICS, [ObjectQuery(CYLINDER, masks[CYLINDER])],
+                                  InferenceParams(particles=4, steps=3, seed=5)))
+    np.testing.assert_allclose(alone.objects[0].best.t, result.objects[1].best.t, atol=1e-5)
+
+
+def test_bad_objects_fail_alone(server, client):
+    view = render(server)
+    empty = np.zeros_like(view.mask)
+    frame = Frame(view.depth_mm, "mm", INTRINSICS, [
+        ObjectQuery(BOX, view.mask), ObjectQuery(42, view.mask), ObjectQuery(BOX, empty, instance=1),
+        ObjectQuery(CYLINDER, ~view.mask & (view.depth_mm == 0)),
+    ], InferenceParams(seed=1))
+    ok, unknown, empty_mask, no_depth = client.estimate(frame).objects
+    assert ok.ok and ok.best is not None
+    assert unknown.code == grpc.StatusCode.NOT_FOUND and "no object 42" in unknown.message
+    assert [v.field for v in unknown.violations] == ["objects[1].object_id"]
+    assert empty_mask.code == grpc.StatusCode.INVALID_ARGUMENT and empty_mask.hypotheses == []
+    assert no_depth.code == grpc.StatusCode.FAILED_PRECONDITION and "0 of the" in no_depth.message
+
+
+def test_frame_errors_carry_bad_request_details_and_the_server_keeps_serving(server, client):
+    view = render(server)
+    bad = frame_of(view, params=InferenceParams(particles=10_000, steps=4))
+    with pytest.raises(PoseServiceError) as e:
+        client.estimate(bad)
+    assert e.value.code == grpc.StatusCode.INVALID_ARGUMENT
+    assert [v.field for v in e.value.violations] == ["params.particles"]
+
+    # The same details, read by a plain gRPC client with grpcio-status.
+    request = frame_to_proto(frame_of(view))
+    request.depth.data = request.depth.data[:-2]
+    request.intrinsics.fx = float("nan")
+    stub = raw_stub(server)
+    with pytest.raises(grpc.RpcError) as raw:
+        stub.EstimatePose(request, timeout=10)
+    status = rpc_status.from_call(raw.value)
+    assert status.code == grpc.StatusCode.INVALID_ARGUMENT.value[0] and "intrinsics.fx" in status.message
+
+    request.intrinsics.fx = INTRINSICS.fx
+    with pytest.raises(grpc.RpcError) as raw:
+        stub.EstimatePose(request, timeout=10)  # the truncated depth alone
+    assert [v.field for v in PoseServiceError.from_rpc_error(raw.value).violations] == ["depth.data"]
+    assert client.estimate(frame_of(view)).ok
+
+
+def test_messages_over_the_size_limit_are_refused(make_server):
+    server = make_server(max_receive_message_bytes=60_000)
+    view = render(server)
+    with PoseClient(f"127.0.0.1:{server.port}", timeout=10) as c:
+        # 160 × 120 float32 depth is 76.8 kB; as uint16 (38.4 kB + a PNG mask) it still fits.
+        with pytest.raises(PoseServiceError) as e:
+            c.estimate(Frame(view.depth_mm.astype(np.float32), "mm", INTRINSICS, [ObjectQuery(BOX, view.mask)]))
+        assert e.value.code == grpc.StatusCode.RESOURCE_EXHAUSTED
+        assert c.estimate(frame_of(view)).ok
+
+
+def test_list_objects_and_server_info(server, client):
+    objects = client.list_objects()
+    assert [(o.object_id, o.name, o.symmetric) for o in objects] == [(BOX, "box", False), (CYLINDER, "cylinder", True)]
+    box = objects[0]
+    np.testing.assert_allclose(box.bbox_size, [0.06, 0.04, 0.03], atol=1e-6)
+    assert box.diameter == pytest.approx(np.linalg.norm([0.06, 0.04, 0.03]), rel=1e-6)
+    assert box.cloud_points == 12  # a box mesh has 12 triangles
+    info = client.server_info()
+    assert info.model_name == "tiny" and info.model_version.startswith("sha256:")
+    assert info.model_config["encoder"]["latent_vectors"] == 8
+    assert info.model_metadata == {"step": "0"}
+    assert info.device == "cpu"
+    assert info.defaults.particles == 4 and info.defaults.steps == 5 and info.defaults.selection == "score"
+    assert info.limits.max_batch_particles == 256 and info.limits.max_queue_size == 64
+    assert info.tracking_defaults.start_time == pytest.approx(0.15)
+    assert [o.object_id for o in info.objects] == [BOX, CYLINDER]
