@@ -25,11 +25,12 @@ def test_demo_without_the_trained_model_says_what_it_needs(tmp_path, objects_dir
 
 
 def test_bench_tracking_compares_per_frame_with_tracking(checkpoint, objects_dir, capsys):
-    code = bench_tracking.main(["--checkpoint", str(checkpoint), "--objects", str(objects_dir), "--frames", "4",
-                                "--particles", "4", "--steps", "6", "--torch-threads", "1", "--device", "cpu"])
+    code = bench_tracking.main(["--checkpoint", str(checkpoint), "--objects", str(objects_dir), "--frames", "2",
+                                "--rounds", "2", "--particles", "4", "--steps", "6", "--torch-threads", "1",
+                                "--device", "cpu"])
     out = capsys.readouterr().out
     assert code == 0, out
     rows = {line.split()[0]: line for line in out.splitlines() if line.startswith(("per-frame", "tracking"))}
     assert "full 4" in rows["per-frame"]
-    assert "initialised 1" in rows["tracking"]
+    assert "initialised 2" in rows["tracking"]  # each round's stream starts a new track
     assert "warm start 1 steps from t = 0.15" in out
