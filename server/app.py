@@ -220,7 +220,10 @@ def run(args: argparse.Namespace) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: server.shutdown_requested.set())
     server.start()
-    server.shutdown_requested.wait()
+    # A signal may land on one of gRPC's threads; Python runs its handler only when the main
+    # thread next executes bytecode, which an untimed wait would never let it do.
+    while not server.shutdown_requested.wait(timeout=0.5):
+        pass
     server.stop()
     return 1 if server.warmup_error is not None else 0
 

@@ -7,6 +7,7 @@ suite runs in well under two minutes on two shared cores.
 from __future__ import annotations
 
 import dataclasses
+import logging
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -36,6 +37,16 @@ torch.set_num_threads(1)
 CAMERA = CameraIntrinsics(fx=150.0, fy=150.0, cx=80.0, cy=60.0, width=160, height=120)
 INTRINSICS = Intrinsics(CAMERA.fx, CAMERA.fy, CAMERA.cx, CAMERA.cy, CAMERA.width, CAMERA.height)
 BOX, CYLINDER = 1, 2
+
+
+@pytest.fixture(autouse=True)
+def _restore_logging():
+    """The commands under test configure the root logger; put it back after each test."""
+    root = logging.getLogger()
+    handlers, level = root.handlers[:], root.level
+    yield
+    root.handlers[:] = handlers
+    root.setLevel(level)
 
 
 @pytest.fixture(scope="session")

@@ -86,7 +86,8 @@ def test_graceful_shutdown_finishes_in_flight_work_and_refuses_new_calls(make_se
         try:
             stub.GetServerInfo(pb.GetServerInfoRequest(), timeout=5)
         except grpc.RpcError as e:
-            assert e.code() == grpc.StatusCode.UNAVAILABLE
+            # A call that races the shutdown is cancelled; later ones find no server.
+            assert e.code() in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.CANCELLED)
             break
     gate.release.set()
     response = in_flight.result(timeout=20)
@@ -111,8 +112,9 @@ def test_serve_process_logs_json_serves_and_stops_on_sigterm(tmp_path, checkpoin
         with PoseClient(f"127.0.0.1:{port}", timeout=30) as c:
             assert c.estimate(frame_of(render(load_objects(objects_dir, 256)))).ok
         process.send_signal(signal.SIGTERM)
-        lines += [json.loads(line) for line in process.stderr]
-        assert process.wait(20) == 0
+        _, rest = process.communicate(timeout=20)
+        lines += [json.loads(line) for line in rest.splitlines()]
+        assert process.returncode == 0
     finally:
         if process.poll() is None:
             process.kill()
