@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml requirements.lock
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m model.demo
+	$(PY) -m server.demo
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -11,7 +11,8 @@ import sys
 # command name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "make-dataset": ("model.data.generate", "render a BOP-format dataset of the bundled objects"),
-    "demo": ("model.demo", "run the estimator end to end on a synthetic scene"),
+    "train": ("model.train", "train the score model by denoising score matching"),
+    "evaluate": ("model.evaluate", "run the estimator on a BOP split and score it"),
     "serve": ("server.app", "serve the gRPC pose-estimation API"),
     "bench-tracking": ("server.bench_tracking", "compare streaming-as-tracking with per-frame estimation"),
 }

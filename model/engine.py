@@ -11,6 +11,7 @@ requests shared its batch.
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections import defaultdict
 from contextlib import nullcontext
@@ -21,7 +22,8 @@ import numpy as np
 import torch
 
 from .checkpoint import load_checkpoint
-from .config import ModelConfig
+from .config import DiffusionConfig, ModelConfig
+from .diffusion import perturb
 from .network import ScoreModel
 from .render import partial_render
 from .sampler import SamplerConfig, initial_particles, langevin, step_noise
@@ -63,6 +65,24 @@ class ObjectCloud:
             raise ValueError(f"object normals: shape {self.normals.shape} differs from points {self.points.shape}")
 
 
+@dataclass(frozen=True)
+class WarmStart:
+    """Start the diffusion at ``start_time`` around a known pose ``(R (3, 3), t (3,) m)`` (camera
+    frame) and run ``steps`` steps from there, instead of the full search from the prior (tracking:
+    the noise level then matches how far the object can have moved since the last frame)."""
+
+    R: np.ndarray
+    t: np.ndarray
+    start_time: float
+    steps: int
+
+    def __post_init__(self):
+        if not 0.0 < self.start_time <= 1.0:
+            raise ValueError(f"warm start start_time must be in (0, 1], got {self.start_time}")
+        if self.steps < 1:
+            raise ValueError(f"warm start steps must be ≥ 1, got {self.steps}")
+
+
 @dataclass
 class EstimationRequest:
     """``scene_points (P, 3)``: the object's observed surface in the camera frame, metres."""
@@ -70,6 +90,7 @@ class EstimationRequest:
     scene_points: np.ndarray
     obj: ObjectCloud
     params: InferenceParams = field(default_factory=InferenceParams)
+    warm_start: WarmStart | None = None
 
     def __post_init__(self):
         p = np.asarray(self.scene_points)
@@ -112,6 +133,7 @@ class PoseEstimator:
         sampler: defaults for everything :class:`InferenceParams` does not set (step rule, noise).
         bf16: encode under bf16 autocast (fast on AMX CPUs and on GPUs; ~1 % latent error).
         encoder_batch: clouds per encoder call; small batches are faster on CPU (memory-bound).
+        compile: ``torch.compile`` the encoder (about 3× on CPU after a ~30 s first call per shape).
     """
 
     def __init__(
@@ -121,12 +143,15 @@ class PoseEstimator:
         sampler: SamplerConfig = SamplerConfig(),
         bf16: bool = False,
         encoder_batch: int = 8,
+        compile: bool = False,
     ):
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
         self.sampler = sampler
         self.bf16 = bf16
         self.encoder_batch = encoder_batch
+        self.compiled = compile
+        self._encode = torch.compile(self.model.encode, dynamic=False) if compile else self.model.encode
         self.object_encodes = 0  # running count, for tests and metrics
 
     @property
@@ -147,7 +172,11 @@ class PoseEstimator:
         out = []
         with autocast:
             for chunk in clouds.split(self.encoder_batch):
-                out.append(self.model.encode(chunk).float())
+                n = len(chunk)
+                if self.compiled and n < self.encoder_batch:
+                    # A compiled encoder recompiles for every new batch size: pad the last chunk.
+                    chunk = torch.cat([chunk, chunk[:1].expand(self.encoder_batch - n, -1, -1)])
+                out.append(self._encode(chunk)[:n].float())
         return torch.cat(out) if out else clouds.new_zeros(0, self.config.encoder.latent_vectors, 3)
 
     # -- estimation -----------------------------------------------------------------------------
@@ -156,22 +185,29 @@ class PoseEstimator:
 
     @torch.inference_mode()
     def estimate_batch(self, requests: list[EstimationRequest]) -> list[EstimationResult]:
-        """Estimate every request; those with the same (steps, k) share one sampler run."""
+        """Estimate every request; those with the same schedule (steps, k, start time) share one
+        sampler run."""
         results: list[EstimationResult | None] = [None] * len(requests)
-        by_schedule: dict[tuple[int, int], list[int]] = defaultdict(list)
+        by_schedule: dict[tuple[int, int, float], list[int]] = defaultdict(list)
         for i, r in enumerate(requests):
-            by_schedule[(r.params.steps, r.params.render_interval)].append(i)
-        for (steps, k), indices in by_schedule.items():
+            ws = r.warm_start
+            key = (ws.steps, r.params.render_interval, ws.start_time) if ws else (
+                r.params.steps, r.params.render_interval, self.config.diffusion.t_max)
+            by_schedule[key].append(i)
+        for (steps, k, start_time), indices in by_schedule.items():
             start = time.perf_counter()
-            batch = [requests[i] for i in indices]
-            outputs = self._run(batch, SamplerConfig(**{**self.sampler.__dict__, "steps": steps, "render_interval": k}))
+            sampler = dataclasses.replace(self.sampler, steps=steps, render_interval=k)
+            diffusion = dataclasses.replace(self.config.diffusion, t_max=start_time)
+            outputs = self._run([requests[i] for i in indices], sampler, diffusion)
             seconds = time.perf_counter() - start
             for i, out in zip(indices, outputs):
                 out.seconds = seconds
                 results[i] = out
         return results  # type: ignore[return-value]
 
-    def _run(self, requests: list[EstimationRequest], sampler: SamplerConfig) -> list[EstimationResult]:
+    def _run(
+        self, requests: list[EstimationRequest], sampler: SamplerConfig, diffusion: DiffusionConfig
+    ) -> list[EstimationResult]:
         cfg = self.config
         unit = cfg.cloud.unit_m
         dev = self.device
@@ -182,7 +218,15 @@ class PoseEstimator:
             centroid = scene.mean(0)
             scenes.append(scene - centroid)
             centroids.append(centroid)
-            R, t = initial_particles(req.params.particles, sampler, cfg.diffusion, gen)
+            n = req.params.particles
+            if req.warm_start is None:
+                R, t = initial_particles(n, sampler, diffusion, gen)
+            else:
+                # Forward-noised copies of the given pose at the start time.
+                ws = req.warm_start
+                R_prior = torch.as_tensor(ws.R, dtype=torch.float32).expand(n, 3, 3)
+                t_prior = (torch.as_tensor(ws.t, dtype=torch.float32) / unit - centroid).expand(n, 3)
+                R, t, _ = perturb(R_prior, t_prior, torch.full((n,), diffusion.t_max), diffusion, gen)
             R0.append(R)
             t0.append(t)
             noise.append(step_noise(req.params.particles, sampler, gen))
@@ -207,7 +251,7 @@ class PoseEstimator:
 
         out = langevin(
             score_fn, latent_fn, torch.cat(R0).to(dev), torch.cat(t0).to(dev),
-            torch.cat(noise, dim=1), groups_t, sampler, cfg.diffusion,
+            torch.cat(noise, dim=1), groups_t, sampler, diffusion,
         )
         score_norm = out.score.norm(dim=-1)
         latent_dist = latent_distance(z_s, out.z_o) * unit

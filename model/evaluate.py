@@ -218,18 +218,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--limit", type=int, default=None, help="evaluate only the first N targets")
     p.add_argument("--bf16", action="store_true", help="encode under bf16 autocast")
+    p.add_argument("--compile", action="store_true", help="torch.compile the encoder")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     p.add_argument("--device", default="cpu")
 
 
 def run(args: argparse.Namespace) -> int:
-    estimator = PoseEstimator.from_checkpoint(args.checkpoint, device=args.device, bf16=args.bf16)
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    estimator = PoseEstimator.from_checkpoint(args.checkpoint, device=args.device, bf16=args.bf16, compile=args.compile)
     params = InferenceParams(particles=args.particles, steps=args.steps, render_interval=args.render_interval,
                              selection=args.selection, seed=args.seed)
     results = run_evaluation(estimator, args.data, args.split, params, limit=args.limit)
     args.out.mkdir(parents=True, exist_ok=True)
     summary = summarise(results)
     summary["settings"] = {**asdict(params), "checkpoint": str(args.checkpoint), "data": str(args.data),
-                           "split": args.split, "bf16": args.bf16, "device": args.device}
+                           "split": args.split, "bf16": args.bf16, "compile": args.compile, "device": args.device}
     write_csv(args.out / "results.csv", results, args.selection)
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
     plot_recall(args.out / "recall.png", results)

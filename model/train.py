@@ -389,7 +389,8 @@ def average_gradients(model: torch.nn.Module) -> None:
 
 def add_arguments(p) -> None:
     p.add_argument("--config", default="cpu", help="model config: paper, cpu, tiny or a JSON file")
-    p.add_argument("--data", type=Path, required=True, help="BOP dataset root (models/ and the train split)")
+    p.add_argument("--data", type=Path, nargs="+", required=True,
+                   help="BOP dataset root(s) (models/ and the train split)")
     p.add_argument("--split", default="train")
     p.add_argument("--online", action="store_true",
                    help="render fresh scenes of DATA/models on the fly instead of reading the split")
@@ -421,7 +422,7 @@ def run(args) -> int:
     if args.online:
         from model.data.objects import load_models
 
-        source = OnlineScenes(load_models(args.data / "models"))
+        source = OnlineScenes(load_models(args.data[0] / "models"))
     else:
         source = BopScenes(args.data, args.split)
     if args.resume and has_checkpoint(args.out, "last"):

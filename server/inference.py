@@ -1,6 +1,7 @@
 """The model side of the server: loading the estimator, the jobs the batcher runs, warm-up."""
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from dataclasses import dataclass
@@ -11,11 +12,10 @@ import torch
 
 from client.stubs import pose_estimator_pb2 as pb
 from model.checkpoint import CheckpointError, checkpoint_paths, load_checkpoint
-from model.engine import EstimationRequest, EstimationResult, InferenceParams, PoseEstimator
+from model.engine import EstimationRequest, EstimationResult, InferenceParams, PoseEstimator, WarmStart
 
 from .config import ConfigError
 from .objects import ServedObject
-from .tracking import WarmStart, warm_start_batch
 
 
 @dataclass(frozen=True)
@@ -31,18 +31,10 @@ class Job:
 
 
 def run_jobs(estimator: PoseEstimator, jobs: list[Job]) -> list[EstimationResult]:
-    """Results in job order; full searches and warm starts each go through one batched call."""
-    results: list[EstimationResult | None] = [None] * len(jobs)
-    full = [i for i, job in enumerate(jobs) if job.warm_start is None]
-    warm = [i for i, job in enumerate(jobs) if job.warm_start is not None]
-    if full:
-        for i, result in zip(full, estimator.estimate_batch([jobs[i].request for i in full])):
-            results[i] = result
-    if warm:
-        outputs = warm_start_batch(estimator, [jobs[i].request for i in warm], [jobs[i].warm_start for i in warm])
-        for i, result in zip(warm, outputs):
-            results[i] = result
-    return results  # type: ignore[return-value]
+    """Results in job order, full searches and warm starts together in one batched call."""
+    return estimator.estimate_batch(
+        [dataclasses.replace(job.request, warm_start=job.warm_start) for job in jobs]
+    )
 
 
 def resolve_device(name: str) -> str:

@@ -18,14 +18,14 @@ from grpc_status import rpc_status
 from client.convert import pose_to_proto
 from client.stubs import pose_estimator_pb2 as pb
 from client.stubs import pose_estimator_pb2_grpc as pb_grpc
-from model.engine import EstimationRequest, EstimationResult
+from model.engine import EstimationRequest, EstimationResult, WarmStart
 
 from .batcher import BatchFailed, Batcher, BatchStats, Closed, Expired, QueueFull, WorkItem
 from .inference import Job
 from .logs import event
 from .metrics import Metrics
 from .objects import ServedObject
-from .tracking import Track, WarmStart, is_lost
+from .tracking import Track, is_lost
 from .validation import (
     Defaults,
     Limits,

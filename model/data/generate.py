@@ -141,7 +141,7 @@ def write_image(
     rng: np.random.Generator,
 ) -> None:
     """Draw, render, add sensor noise to and annotate one image, and hand it to the writer."""
-    scene, view = _draw_visible_scene(target, others, config, intrinsics, min_target_visib, rng)
+    scene, view = draw_visible_scene(target, others, config, intrinsics, min_target_visib, rng)
     depth = view.depth if noise is None else apply_sensor_noise(view.depth, view.normal, intrinsics, noise, rng)
     gts, infos, masks, masks_visib = [], [], [], []
     for index, placement in enumerate(scene.placements):
@@ -176,10 +176,12 @@ def mask_bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
     return (int(cols[0]), int(rows[0]), int(cols[-1] - cols[0]), int(rows[-1] - rows[0]))
 
 
-def _draw_visible_scene(
+def draw_visible_scene(
     target: ObjectModel, others: list[ObjectModel], config: SceneConfig, intrinsics: CameraIntrinsics,
     min_target_visib: float, rng: np.random.Generator,
 ) -> tuple[Scene, Rendering]:
+    """A random scene whose target shows at least ``min_target_visib`` of itself, rendered
+    (noise-free); after a few failed draws, the target alone."""
     for _ in range(_SCENE_TRIES):
         scene = sample_scene(target, others, config, rng, near=_NEAR_M)
         view = render([p.posed() for p in scene.placements], intrinsics, plane=scene.plane, near=_NEAR_M)

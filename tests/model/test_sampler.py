@@ -39,8 +39,7 @@ def test_latent_transform_equals_reencoding_while_visible_set_is_unchanged(tiny_
 @pytest.mark.parametrize("k, expected", [(1, 101), (10, 11), (7, 15)])
 def test_render_interval_sets_the_number_of_encoder_calls(estimator, box_object, box_scene, k, expected):
     calls = []
-    encode = estimator.model.encode
-    estimator.model.encode = lambda x: calls.append(len(x)) or encode(x)
+    estimator.model.encoder.register_forward_hook(lambda module, args, out: calls.append(len(args[0])))
     params = InferenceParams(particles=3, steps=100, render_interval=k)
     result = estimator.estimate(EstimationRequest(box_scene, box_object, params))
     # One scene encode plus ⌊100/k⌋ + 1 object renders of all 3 particles.

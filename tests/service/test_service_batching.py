@@ -12,7 +12,7 @@ from prometheus_client.parser import text_string_to_metric_families
 
 from client import InferenceParams, PoseClient, PoseServiceError
 from client.convert import frame_to_proto
-from conftest import frame_of, raw_stub, render
+from service_helpers import frame_of, raw_stub, render
 
 
 def scrape(server) -> dict[tuple[str, tuple], float]:

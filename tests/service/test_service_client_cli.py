@@ -14,7 +14,7 @@ from client import Hypothesis, ObjectInfo
 from client.cli import main
 from client.overlay import draw_overlay
 from model.data import generate
-from conftest import BOX, INTRINSICS, box_pose, render
+from service_helpers import BOX, INTRINSICS, box_pose, render
 
 
 def test_estimate_writes_json_and_an_overlay(server, tmp_path, capsys):

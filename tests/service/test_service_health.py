@@ -16,7 +16,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha.proto_reflection_descriptor_database import ProtoReflectionDescriptorDatabase
 
 from client import PoseClient, PoseServiceError
-from conftest import frame_of, render
+from service_helpers import frame_of, render
 
 GRPCURL = shutil.which("grpcurl") or str(Path(sys.executable).parent / "grpcurl")
 SERVICE = "particlepose.v1.PoseEstimator"

@@ -23,7 +23,7 @@ from client.stubs import pose_estimator_pb2 as pb
 from server import app
 from server.config import ConfigError, ServerConfig, add_arguments, config_from_args, config_from_mapping
 from server.objects import load_objects
-from conftest import frame_of, render
+from service_helpers import frame_of, render
 from test_service_batching import hold_model
 
 REPO = Path(__file__).resolve().parents[2]

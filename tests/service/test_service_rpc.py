@@ -9,7 +9,7 @@ from grpc_status import rpc_status
 
 from client import Frame, InferenceParams, ObjectQuery, PoseClient, PoseServiceError
 from client.convert import frame_to_proto
-from conftest import BOX, CYLINDER, INTRINSICS, frame_of, raw_stub, render, two_objects
+from service_helpers import BOX, CYLINDER, INTRINSICS, frame_of, raw_stub, render, two_objects
 
 
 def test_estimate_one_object(server, client):

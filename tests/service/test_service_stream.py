@@ -11,8 +11,8 @@ from client.stubs import pose_estimator_pb2 as pb
 from model.data.pointcloud import backproject
 from model.engine import EstimationRequest
 from model.engine import InferenceParams as EngineParams
-from server.tracking import WarmStart, warm_start_batch
-from conftest import BOX, CAMERA, box_pose, frame_of, raw_stub, render
+from model.engine import WarmStart
+from service_helpers import BOX, CAMERA, box_pose, frame_of, raw_stub, render
 
 PARAMS = InferenceParams(particles=4, steps=6, seed=2)
 
@@ -48,10 +48,12 @@ def test_a_frame_the_client_cannot_encode_raises_its_own_error(server, client):
 
 
 def test_warm_start_tracks_from_the_previous_pose(server, client):
+    encodes_before = server.estimator.object_encodes
     results = list(client.stream(sequence(server, 4), TrackingOptions()))
     assert [r.objects[0].tracking for r in results] == ["initialised", "tracked", "tracked", "tracked"]
-    # The warm start ran ceil(0.15 × 6) = 1 step instead of 6.
-    assert results[1].timing.inference_ms < results[0].timing.inference_ms
+    # Render interval 1: the full search encodes at each of its 6 steps and at the end (7); each
+    # warm start runs ceil(0.15 × 6) = 1 step, so 2 encodes.
+    assert server.estimator.object_encodes - encodes_before == 7 + 3 * 2
     for prev, cur in zip(results, results[1:]):
         # One small step from particles drawn around the previous pose stays near it.
         assert np.linalg.norm(cur.objects[0].best.t - prev.objects[0].best.t) < 0.1
@@ -83,10 +85,11 @@ def test_warm_start_particles_start_around_the_given_pose(server):
     request = EstimationRequest(scene, cloud, EngineParams(particles=16, steps=1, seed=0))
     # At t_start = t_min the forward noise (std 0.4° and 0.2 mm here) and the step are tiny:
     # every particle stays put.
-    (result,) = warm_start_batch(server.estimator, [request], [WarmStart(R, t, start_time=1e-5, steps=1)])
+    request.warm_start = WarmStart(R, t, start_time=1e-5, steps=1)
+    (result,) = server.estimator.estimate_batch([request])
     for h in result.hypotheses:
         assert np.linalg.norm(h.t - t) < 0.002
         assert np.degrees(np.arccos(np.clip((np.trace(h.R.T @ R) - 1) / 2, -1, 1))) < 3.0
-    again = warm_start_batch(server.estimator, [request], [WarmStart(R, t, start_time=1e-5, steps=1)])[0]
+    again = server.estimator.estimate_batch([request])[0]
     np.testing.assert_array_equal(again.best.t, result.best.t)  # seeded: deterministic
     assert [h.rank for h in result.hypotheses] == list(range(1, 17))
