@@ -1,6 +1,7 @@
 """Training and evaluation end to end on a tiny BOP dataset written by make-dataset."""
 import json
 import os
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -114,8 +115,12 @@ assert torch.equal(gathered[0], gathered[1]), 'ranks diverged'
 print('rank', dist_rank, 'in sync')
 """)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
+    with socket.socket() as s:  # a free port for the rendezvous (torchrun's port 0 does not work)
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
     proc = subprocess.run(
-        [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=0", str(script)],
+        [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_addr=127.0.0.1",
+         f"--master_port={port}", str(script)],
         capture_output=True, text=True, timeout=300, env=env, cwd=ROOT,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
