@@ -112,7 +112,7 @@ flat = torch.cat([p.detach().reshape(-1) for p in model.parameters()])
 gathered = [torch.zeros_like(flat) for _ in range(2)]
 dist.all_gather(gathered, flat)
 assert torch.equal(gathered[0], gathered[1]), 'ranks diverged'
-print('rank', dist_rank, 'in sync')
+open({str(tmp_path)!r} + f'/rank{{dist_rank}}.ok', 'w').write('in sync')
 """)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
     with socket.socket() as s:  # a free port for the rendezvous (torchrun's port 0 does not work)
@@ -124,5 +124,5 @@ print('rank', dist_rank, 'in sync')
         capture_output=True, text=True, timeout=300, env=env, cwd=ROOT,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "rank 0 in sync" in proc.stdout and "rank 1 in sync" in proc.stdout
+    assert (tmp_path / "rank0.ok").is_file() and (tmp_path / "rank1.ok").is_file()
     assert (tmp_path / "out" / "last.safetensors").is_file()
