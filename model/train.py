@@ -430,5 +430,10 @@ def run(args) -> int:
     else:
         model = ScoreModel(load_config(args.config))
     report = fit(model, source, config, args.out, resume=args.resume, device=args.device)
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        dist.barrier()
+        dist.destroy_process_group()  # a live process group at exit aborts the process
     print(f"trained to step {report.steps} in {report.seconds:.0f} s; checkpoints in {args.out}")
     return 0

@@ -113,6 +113,11 @@ gathered = [torch.zeros_like(flat) for _ in range(2)]
 dist.all_gather(gathered, flat)
 assert torch.equal(gathered[0], gathered[1]), 'ranks diverged'
 open({str(tmp_path)!r} + f'/rank{{dist_rank}}.ok', 'w').write('in sync')
+dist.barrier()
+dist.destroy_process_group()
+# gloo's threads sometimes abort in interpreter teardown ('terminate called without an active
+# exception') after all the work is done and checked; leave without running the C++ destructors.
+__import__('os')._exit(0)
 """)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
     with socket.socket() as s:  # a free port for the rendezvous (torchrun's port 0 does not work)
