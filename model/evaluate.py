@@ -84,16 +84,16 @@ def run_evaluation(
 
         bar = tqdm(desc="evaluate", unit="target", total=limit)
     for (scene_id, im_id), group in groupby(targets, key=lambda g: (g.scene_id, g.im_id)):
-        group = [g for g in group if backproject(g.depth, g.mask, g.intrinsics).shape[0] > 0]
+        observed = [(g, backproject(g.depth, g.mask, g.intrinsics)) for g in group]
+        observed = [(g, cloud) for g, cloud in observed if len(cloud) > 0]
         if limit is not None:
-            group = group[: max(0, limit - len(results))]
-        if not group:
+            observed = observed[: max(0, limit - len(results))]
+        if not observed:
             if limit is not None and len(results) >= limit:
                 break
             continue
-        requests = [
-            EstimationRequest(backproject(g.depth, g.mask, g.intrinsics), clouds[g.obj_id], params) for g in group
-        ]
+        group = [g for g, _ in observed]
+        requests = [EstimationRequest(cloud, clouds[g.obj_id], params) for g, cloud in observed]
         start = time.perf_counter()
         outputs = estimator.estimate_batch(requests)
         seconds = time.perf_counter() - start
