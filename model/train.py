@@ -23,9 +23,9 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from .checkpoint import checkpoint_paths, load_checkpoint, save_checkpoint
-from .config import ModelConfig
 from .diffusion import DSMLoss, dsm_loss, perturb, sample_times
 from .network import ScoreModel
+from .data.pointcloud import sample_points
 from .render import partial_render, training_threshold
 from .train_data import SceneSource, TrainScene
 
@@ -70,9 +70,7 @@ class Batch:
 def make_batch(scenes: list[TrainScene], n_points: int, unit_m: float, rng: np.random.Generator) -> Batch:
     clouds, cams, Rs, ts = [], [], [], []
     for s in scenes:
-        count = len(s.points)
-        index = rng.choice(count, n_points, replace=count < n_points)
-        pts = s.points[index] / unit_m
+        pts = sample_points(s.points, n_points, rng) / unit_m
         centroid = pts.mean(0)
         clouds.append(pts - centroid)
         cams.append(-centroid)
