@@ -92,11 +92,14 @@ class PoseClient:
     """A connection to one server. Thread-safe; close it (or use ``with``) when done.
 
     Args:
-        target: ``host:port``.
+        target: ``host:port``, or any gRPC target such as ``dns:///name:port``.
         tls: TLS settings; ``None`` for a plaintext channel.
         timeout: default deadline of a unary call in seconds (``None``: no deadline).
         mask_encoding: how masks travel: ``"png"`` (small) or ``"raw"`` (no encoding cost).
         max_message_bytes: the largest message sent or received.
+        lb_policy: gRPC's load-balancing policy across the addresses ``target`` resolves to:
+            ``"round_robin"`` spreads calls over every replica behind a ``dns:///`` name of a
+            headless Service; ``None`` keeps gRPC's default, ``pick_first`` (one address).
     """
 
     def __init__(
@@ -107,11 +110,14 @@ class PoseClient:
         timeout: float | None = 60.0,
         mask_encoding: MaskEncoding = "png",
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+        lb_policy: str | None = None,
     ):
         options = [
             ("grpc.max_send_message_length", max_message_bytes),
             ("grpc.max_receive_message_length", max_message_bytes),
         ]
+        if lb_policy is not None:
+            options.append(("grpc.lb_policy_name", lb_policy))
         if tls is None:
             self._channel = grpc.insecure_channel(target, options=options)
         else:

@@ -1,0 +1,48 @@
+"""tools/memory_estimate.py, whose table the README's GPU memory figures come from: it must count
+real allocations, and see at least the tensors that are certainly alive at once."""
+from __future__ import annotations
+
+import importlib.util
+
+import torch
+
+from deploy_helpers import REPO
+from model.config import tiny
+from model.engine import PoseEstimator
+from model.network import ScoreModel
+
+MIB = 1024 * 1024
+
+
+def load_tool():
+    spec = importlib.util.spec_from_file_location("memory_estimate", REPO / "tools" / "memory_estimate.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_peak_counts_the_largest_live_set_not_the_total():
+    tool = load_tool()
+
+    def work():
+        a = torch.ones(8 * MIB, dtype=torch.uint8)
+        del a  # freed before b: the peak is a alone, not a + b
+        b = torch.ones(4 * MIB, dtype=torch.uint8)
+        return b
+
+    peak = tool.peak_allocated_bytes(work)
+    assert 8 * MIB <= peak < 9 * MIB
+
+
+def test_batch_peak_covers_one_encoder_chunk_and_grows_with_particles():
+    tool = load_tool()
+    config = tiny()
+    estimator = PoseEstimator(ScoreModel(config), device="cpu", encoder_batch=4)
+    obj = tool.sphere_object(points=512)
+    small, large = tool.batch_peak(estimator, 1, obj), tool.batch_peak(estimator, 64, obj)
+    # The stem's output for one chunk, (chunk, N, k, 3, stem) float32, is alive all at once.
+    e = config.encoder
+    stem = estimator.encoder_batch * config.cloud.points * e.knn * 3 * e.stem_channels * 4
+    assert small >= stem
+    # 64 renders of (N, 3) against 1, and their latents: more particles, more memory.
+    assert large > small
