@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 
+import pytest
 import torch
 
 from deploy_helpers import REPO
@@ -34,15 +35,25 @@ def test_peak_counts_the_largest_live_set_not_the_total():
     assert 8 * MIB <= peak < 9 * MIB
 
 
-def test_batch_peak_covers_one_encoder_chunk_and_grows_with_particles():
+@pytest.fixture
+def one_thread():
+    # Memory does not depend on the thread count; one thread keeps this test from stalling on a
+    # machine whose cores are busy (torch's thread pool waits on preempted threads).
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def test_batch_peak_covers_one_encoder_chunk_and_grows_with_particles(one_thread):
     tool = load_tool()
     config = tiny()
     estimator = PoseEstimator(ScoreModel(config), device="cpu", encoder_batch=4)
     obj = tool.sphere_object(points=512)
-    small, large = tool.batch_peak(estimator, 1, obj), tool.batch_peak(estimator, 64, obj)
+    small, large = tool.batch_peak(estimator, 1, obj), tool.batch_peak(estimator, 32, obj)
     # The stem's output for one chunk, (chunk, N, k, 3, stem) float32, is alive all at once.
     e = config.encoder
     stem = estimator.encoder_batch * config.cloud.points * e.knn * 3 * e.stem_channels * 4
     assert small >= stem
-    # 64 renders of (N, 3) against 1, and their latents: more particles, more memory.
+    # 32 renders of (N, 3) against 1, and their latents: more particles, more memory.
     assert large > small
