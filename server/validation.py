@@ -30,6 +30,11 @@ _SELECTION_NAMES = {value: name for name, value in SELECTIONS.items()}
 _METRES_PER_UNIT = {pb.DEPTH_UNIT_METRE: 1.0, pb.DEPTH_UNIT_MILLIMETRE: 1e-3}
 _DEPTH_DTYPES = {pb.DEPTH_ENCODING_UINT16: np.dtype("<u2"), pb.DEPTH_ENCODING_FLOAT32: np.dtype("<f4")}
 _MASK_MODES = ("1", "L", "I", "I;16", "I;16B", "I;16L")
+# Beyond these a request is a mistake (or an attack), and its back-projected points would reach
+# magnitudes where the model's float32 arithmetic overflows.
+MAX_IMAGE_SIDE = 16384
+FOCAL_RANGE_PX = (1.0, 1e6)
+MAX_DEPTH_M = 1000.0
 
 
 class RequestError(Exception):
@@ -166,16 +171,25 @@ def resolve_tracking(msg: pb.TrackingOptions, params: InferenceParams, start_tim
 
 def decode_intrinsics(msg: pb.CameraIntrinsics) -> CameraIntrinsics:
     problems = []
+    low, high = FOCAL_RANGE_PX
     for name in ("fx", "fy"):
         value = getattr(msg, name)
-        if not (math.isfinite(value) and value > 0):
-            problems.append((f"intrinsics.{name}", f"must be a finite number > 0, got {value}"))
-    for name in ("cx", "cy"):
-        if not math.isfinite(getattr(msg, name)):
-            problems.append((f"intrinsics.{name}", f"must be finite, got {getattr(msg, name)}"))
+        if not (math.isfinite(value) and low <= value <= high):
+            problems.append((f"intrinsics.{name}",
+                             f"must be a finite number of pixels in [{low:g}, {high:g}], got {value}"))
     for name in ("width", "height"):
-        if getattr(msg, name) == 0:
-            problems.append((f"intrinsics.{name}", "must be ≥ 1 pixel"))
+        value = getattr(msg, name)
+        if not 1 <= value <= MAX_IMAGE_SIDE:
+            # uint32 on the wire: a client that sends -n gets 2³² − n here.
+            wrapped = f" (that is {value - 2**32} sent as uint32)" if value >= 2**31 else ""
+            problems.append((f"intrinsics.{name}", f"must be in [1, {MAX_IMAGE_SIDE}] pixels, got {value}{wrapped}"))
+    for name, side in (("cx", "width"), ("cy", "height")):
+        value, size = getattr(msg, name), getattr(msg, side)
+        if not math.isfinite(value):
+            problems.append((f"intrinsics.{name}", f"must be finite, got {value}"))
+        # Against a bad size, that size's own error is the one to report.
+        elif 1 <= size <= MAX_IMAGE_SIDE and not 0.0 <= value <= size:
+            problems.append((f"intrinsics.{name}", f"must lie in the image, in [0, {side} = {size}], got {value}"))
     if problems:
         raise RequestError.invalid(problems)
     return CameraIntrinsics(msg.fx, msg.fy, msg.cx, msg.cy, msg.width, msg.height)
@@ -206,7 +220,14 @@ def decode_depth(msg: pb.DepthImage, intrinsics: CameraIntrinsics) -> np.ndarray
         if bad:
             raise RequestError.invalid([("depth.data", f"{bad} values are negative, NaN or infinite; "
                                                        "send 0 for pixels without a measurement")])
-    return values.astype(np.float32) * np.float32(scale * _METRES_PER_UNIT[msg.unit])
+    # In float64: a huge scale must show up as a far depth here, not overflow to inf (or 0 × inf = NaN).
+    metres = values.astype(np.float64) * (scale * _METRES_PER_UNIT[msg.unit])
+    far = int(np.count_nonzero(~(metres <= MAX_DEPTH_M)))
+    if far:
+        raise RequestError.invalid([("depth.data", f"{far} values are beyond {MAX_DEPTH_M:g} m once scaled "
+                                                   f"(× scale {scale:g} in {pb.DepthUnit.Name(msg.unit)}); "
+                                                   "check depth.scale and depth.unit")])
+    return metres.astype(np.float32)
 
 
 def decode_mask(msg: pb.Mask, intrinsics: CameraIntrinsics, where: str) -> np.ndarray:
@@ -272,7 +293,8 @@ def _prepare_object(i: int, q: pb.ObjectQuery, objects: Mapping[int, ServedObjec
     where = f"objects[{i}]"
     if obj.served is None:
         known = ", ".join(str(k) for k in sorted(objects))
-        obj.error = RequestError(grpc.StatusCode.NOT_FOUND, f"no object {q.object_id} on this server (known: {known})",
+        obj.error = RequestError(grpc.StatusCode.NOT_FOUND,
+                                 f"{where}.object_id: no object {q.object_id} on this server (known: {known})",
                                  [(f"{where}.object_id", f"unknown object {q.object_id}")])
         return obj
     try:
@@ -289,7 +311,7 @@ def _prepare_object(i: int, q: pb.ObjectQuery, objects: Mapping[int, ServedObjec
     if len(points) < limits.min_scene_points:
         obj.error = RequestError(
             grpc.StatusCode.FAILED_PRECONDITION,
-            f"{where}: {len(points)} of the {masked} masked pixels have valid depth; at least "
+            f"{where}.mask: {len(points)} of the {masked} masked pixels have valid depth; at least "
             f"{limits.min_scene_points} are needed",
             [(f"{where}.mask", f"{len(points)} valid depth pixels under the mask")],
         )
