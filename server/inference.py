@@ -59,6 +59,7 @@ def load_estimator(checkpoint: str | Path, device: str, bf16: bool) -> tuple[Pos
                 "(a NAME.safetensors beside its NAME.json)"
             )
         model, metadata = load_checkpoint(weights)
+        _require_finite(model, weights)
     except CheckpointError as e:
         raise ConfigError(str(e)) from e
     estimator = PoseEstimator(model, device=device, bf16=bf16)
@@ -77,6 +78,15 @@ def warmup_job(obj: ServedObject, params: InferenceParams) -> Job:
     it runs every code path a request does, so the first real request pays no start-up cost."""
     scene = obj.cloud.points + np.array([0.0, 0.0, 0.5])
     return Job(EstimationRequest(scene_points=scene, obj=obj.cloud, params=params))
+
+
+def _require_finite(model: torch.nn.Module, weights: Path) -> None:
+    """safetensors has no checksum: damage inside the data section loads without complaint and
+    would serve NaN poses, so look at the values themselves."""
+    bad = [name for name, p in model.state_dict().items() if p.is_floating_point() and not torch.isfinite(p).all()]
+    if bad:
+        raise ConfigError(f"checkpoint {weights}: NaN or infinite weights in {bad[:5]}{' …' if len(bad) > 5 else ''} "
+                          "(a damaged file?)")
 
 
 def _file_sha256(path: Path) -> str:

@@ -33,6 +33,8 @@ class Metrics:
         self.batch_failures = Counter("particlepose_batch_failures", "batches whose inference raised", registry=r)
         self.queue_depth = Gauge("particlepose_queue_depth", "frames waiting for a batch", registry=r)
         self.tracking = Counter("particlepose_tracking_objects", "tracked objects by outcome", ["state"], registry=r)
+        self.active_streams = Gauge("particlepose_active_streams", "StreamEstimatePose calls in progress", registry=r)
+        self.active_tracks = Gauge("particlepose_active_tracks", "objects tracked across the open streams", registry=r)
         self._http = None
 
     def serve(self, host: str, port: int) -> int:

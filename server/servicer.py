@@ -116,14 +116,24 @@ class PoseEstimatorServicer(pb_grpc.PoseEstimatorServicer):
         self._metrics.requests.labels(method).inc()
         watch = _Watch(self._batcher, context)
         tracks: dict[tuple[int, int], Track] = {}
-        for message in request_iterator:
-            try:
-                response = self._frame(method, message.frame, context, watch, tracks, message.tracking)
-            except RequestError as e:
-                if e.code in _STREAM_FATAL:
-                    context.abort_with_status(rpc_status.to_status(e.to_status()))
-                response = pb.EstimatePoseResponse(request_id=message.frame.request_id, status=e.to_status())
-            yield response
+        self._metrics.active_streams.inc()
+        # However the stream ends (client gone mid-frame, abort, generator closed unconsumed),
+        # its tracks and its place among the active streams are given back.
+        try:
+            for message in request_iterator:
+                before = len(tracks)
+                try:
+                    response = self._frame(method, message.frame, context, watch, tracks, message.tracking)
+                except RequestError as e:
+                    if e.code in _STREAM_FATAL:
+                        context.abort_with_status(rpc_status.to_status(e.to_status()))
+                    response = pb.EstimatePoseResponse(request_id=message.frame.request_id, status=e.to_status())
+                finally:
+                    self._metrics.active_tracks.inc(len(tracks) - before)
+                yield response
+        finally:
+            self._metrics.active_tracks.dec(len(tracks))
+            self._metrics.active_streams.dec()
 
     def ListObjects(self, request: pb.ListObjectsRequest, context: grpc.ServicerContext) -> pb.ListObjectsResponse:
         self._metrics.requests.labels("ListObjects").inc()
