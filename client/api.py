@@ -100,6 +100,8 @@ class PoseClient:
         lb_policy: gRPC's load-balancing policy across the addresses ``target`` resolves to:
             ``"round_robin"`` spreads calls over every replica behind a ``dns:///`` name of a
             headless Service; ``None`` keeps gRPC's default, ``pick_first`` (one address).
+        token: bearer token sent with every call, for servers started with one (use TLS off
+            loopback: the token is only as secret as the channel).
     """
 
     def __init__(
@@ -111,6 +113,7 @@ class PoseClient:
         mask_encoding: MaskEncoding = "png",
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         lb_policy: str | None = None,
+        token: str | None = None,
     ):
         options = [
             ("grpc.max_send_message_length", max_message_bytes),
@@ -128,6 +131,7 @@ class PoseClient:
         self._health = health_pb2_grpc.HealthStub(self._channel)
         self.timeout = timeout
         self.mask_encoding = mask_encoding
+        self._metadata = (("authorization", f"Bearer {token}"),) if token else None
 
     def __enter__(self) -> "PoseClient":
         return self
@@ -149,7 +153,8 @@ class PoseClient:
         """Estimate the frame's objects. Raises :class:`PoseServiceError` when the call fails;
         an object that could not be estimated has its own non-OK ``code`` instead."""
         request = frame_to_proto(frame, self.mask_encoding)
-        response = self._call(lambda: self._stub.EstimatePose(request, timeout=timeout or self.timeout))
+        response = self._call(lambda: self._stub.EstimatePose(request, timeout=timeout or self.timeout,
+                                                                metadata=self._metadata))
         return frame_result_from_proto(response)
 
     def stream(
@@ -168,7 +173,7 @@ class PoseClient:
                 failure.append(e)
                 raise
 
-        responses = self._stub.StreamEstimatePose(requests(), timeout=timeout)
+        responses = self._stub.StreamEstimatePose(requests(), timeout=timeout, metadata=self._metadata)
         while True:
             try:
                 response = next(responses)
@@ -182,12 +187,14 @@ class PoseClient:
 
     # -- information ----------------------------------------------------------------------------
     def list_objects(self) -> list[ObjectInfo]:
-        response = self._call(lambda: self._stub.ListObjects(pb.ListObjectsRequest(), timeout=self.timeout))
+        response = self._call(lambda: self._stub.ListObjects(pb.ListObjectsRequest(), timeout=self.timeout,
+                                                             metadata=self._metadata))
         return [object_info_from_proto(o) for o in response.objects]
 
     def server_info(self) -> ServerInfo:
         return server_info_from_proto(
-            self._call(lambda: self._stub.GetServerInfo(pb.GetServerInfoRequest(), timeout=self.timeout))
+            self._call(lambda: self._stub.GetServerInfo(pb.GetServerInfoRequest(), timeout=self.timeout,
+                                                        metadata=self._metadata))
         )
 
     def health(self, service: str = "") -> str:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections import deque
 from collections.abc import Iterator
@@ -20,6 +21,8 @@ from .bop import SceneFrame, csv_rows, read_png, read_scene, write_csv
 from .convert import result_to_dict
 from .overlay import draw_overlay
 from .types import Frame, InferenceParams, Intrinsics, ObjectQuery, TrackingOptions
+
+TOKEN_ENV = "PARTICLEPOSE_AUTH_TOKEN"  # the variable the server reads too
 
 
 def _add_params(parser: argparse.ArgumentParser) -> None:
@@ -45,6 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--tls-cert", type=Path, help="client certificate, for servers that ask for one")
     parser.add_argument("--tls-key", type=Path, help="the client certificate's key")
     parser.add_argument("--tls-server-name", help="name to check the server certificate against")
+    parser.add_argument("--auth-token-file", type=Path,
+                        help=f"file holding the server's bearer token (default: ${TOKEN_ENV}, if set)")
     sub = parser.add_subparsers(dest="command", required=True)
 
     est = sub.add_parser("estimate", help="one frame from files, results as JSON")
@@ -140,8 +145,15 @@ def main(argv: list[str] | None = None) -> int:
     tls = None
     if args.tls_ca or args.tls_cert:
         tls = TlsConfig(ca=args.tls_ca, cert=args.tls_cert, key=args.tls_key, server_name=args.tls_server_name)
+    token = os.environ.get(TOKEN_ENV) or None
+    if args.auth_token_file:
+        try:
+            token = args.auth_token_file.read_text().strip()
+        except OSError as e:
+            raise SystemExit(f"particlepose-client: --auth-token-file: cannot read {args.auth_token_file} "
+                             f"({e.strerror})") from None
     try:
-        with PoseClient(args.target, tls=tls, timeout=args.timeout) as client:
+        with PoseClient(args.target, tls=tls, timeout=args.timeout, token=token) as client:
             if args.command == "estimate":
                 return _estimate(client, args)
             if args.command == "stream":

@@ -31,7 +31,7 @@ from client.stubs import pose_estimator_pb2 as pb
 from client.stubs import pose_estimator_pb2_grpc as pb_grpc
 from model.engine import InferenceParams
 
-from . import logs
+from . import auth, logs
 from .batcher import Batcher, BatcherConfig
 from .config import ConfigError, ServerConfig, add_arguments as add_config_arguments, config_from_args
 from .inference import load_estimator, resolve_device, run_jobs, warmup_job
@@ -93,6 +93,7 @@ class PoseServer:
             ],
             # Beyond this, calls are refused with RESOURCE_EXHAUSTED instead of waiting unseen.
             maximum_concurrent_rpcs=config.workers,
+            interceptors=auth.interceptors(config, self.metrics),
         )
         servicer = PoseEstimatorServicer(
             objects=self.objects, batcher=self.batcher, metrics=self.metrics, defaults=self._defaults, limits=limits,

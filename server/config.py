@@ -68,6 +68,11 @@ class ServerConfig:
     tls_cert: str = _opt("", "server certificate chain (PEM); with tls_key, serves TLS")
     tls_key: str = _opt("", "server private key (PEM)")
     tls_client_ca: str = _opt("", "CA bundle (PEM) that client certificates must chain to (mutual TLS)")
+    # repr=False: a config printed in a log or a traceback must not show the secret.
+    auth_token: str = field(default="", repr=False, metadata={
+        "help": "bearer token every call but health checks must send (visible to ps: prefer auth_token_file "
+                "or $PARTICLEPOSE_AUTH_TOKEN)"})
+    auth_token_file: str = _opt("", "file holding the bearer token (surrounding whitespace ignored)")
     grace_s: float = _opt(10.0, "on shutdown, how long in-flight calls may take to finish")
     log_level: str = _opt("INFO", "DEBUG, INFO, WARNING or ERROR")
 
@@ -105,6 +110,8 @@ class ServerConfig:
             problems.append("tls_cert and tls_key go together")
         if self.tls_client_ca and not self.tls_cert:
             problems.append("tls_client_ca needs tls_cert and tls_key")
+        if self.auth_token and self.auth_token_file:
+            problems.append("auth_token and auth_token_file exclude each other")
         if self.log_level.upper() not in ("DEBUG", "INFO", "WARNING", "ERROR"):
             problems.append(f"log_level must be DEBUG, INFO, WARNING or ERROR, got {self.log_level!r}")
         if problems:

@@ -24,7 +24,7 @@ from model.network import ScoreModel
 from server.app import PoseServer
 from server.config import ServerConfig
 
-from service_helpers import BOX, CYLINDER
+from service_helpers import BOX, CYLINDER, make_pki
 
 # Several threads per torch operator fight over two shared cores and run many times slower.
 torch.set_num_threads(1)
@@ -60,6 +60,12 @@ def objects_dir(tmp_path_factory) -> Path:
                     symmetries_continuous=(ContinuousSymmetry(np.array([0.0, 0.0, 1.0]), np.zeros(3)),)),
     ])
     return folder
+
+
+@pytest.fixture(scope="session")
+def pki(tmp_path_factory) -> dict[str, Path]:
+    """Certificates for TLS and mutual TLS, see :func:`service_helpers.make_pki`."""
+    return make_pki(tmp_path_factory.mktemp("pki"))
 
 
 @pytest.fixture(scope="session")

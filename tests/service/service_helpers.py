@@ -1,9 +1,16 @@
 """Constants and helpers shared by the service tests (fixtures live in conftest.py)."""
 from __future__ import annotations
 
-import numpy as np
+import datetime
+import ipaddress
+from pathlib import Path
 
 import grpc
+import numpy as np
+from cryptography import x509
+from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.x509.oid import NameOID
 
 from client import Frame, InferenceParams, Intrinsics, ObjectQuery
 from client.stubs import pose_estimator_pb2_grpc as pb_grpc
@@ -49,3 +56,41 @@ def two_objects(server) -> tuple[np.ndarray, dict[int, np.ndarray]]:
     rendering = render_meshes(meshes, CAMERA)
     depth = np.round(rendering.depth.astype(np.float64) * 1000).astype(np.uint16)
     return depth, {obj_id: rendering.visible_mask(k) for k, (obj_id, _) in enumerate(placed)}
+
+
+def _certificate(subject: str, key, issuer_key, issuer_name, ca: bool, ip: str | None = None) -> x509.Certificate:
+    now = datetime.datetime.now(datetime.timezone.utc)
+    builder = (x509.CertificateBuilder()
+               .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, subject)]))
+               .issuer_name(issuer_name or x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, subject)]))
+               .public_key(key.public_key()).serial_number(x509.random_serial_number())
+               .not_valid_before(now - datetime.timedelta(minutes=1)).not_valid_after(now + datetime.timedelta(days=1))
+               .add_extension(x509.BasicConstraints(ca=ca, path_length=None), critical=True))
+    if ip:
+        builder = builder.add_extension(x509.SubjectAlternativeName([x509.IPAddress(ipaddress.ip_address(ip))]),
+                                        critical=False)
+    return builder.sign(issuer_key, hashes.SHA256())
+
+
+def make_pki(folder: Path) -> dict[str, Path]:
+    """PEM files: a CA (``ca``) with a server certificate for 127.0.0.1 (``server``,
+    ``server_key``) and a client certificate (``client``, ``client_key``); and a second, unrelated
+    CA (``rogue_ca``) with a client certificate of its own (``rogue_client``, ``rogue_client_key``)."""
+    paths: dict[str, Path] = {}
+
+    def write(name: str, cert: x509.Certificate, key=None) -> None:
+        paths[name] = folder / f"{name}.pem"
+        paths[name].write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+        if key is not None:
+            paths[f"{name}_key"] = folder / f"{name}.key"
+            paths[f"{name}_key"].write_bytes(key.private_bytes(
+                serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()))
+
+    for prefix, leaves in (("", (("server", "127.0.0.1"), ("client", None))), ("rogue_", (("client", None),))):
+        ca_key = ec.generate_private_key(ec.SECP256R1())
+        ca = _certificate(f"{prefix}test CA", ca_key, ca_key, None, ca=True)
+        write(f"{prefix}ca", ca)
+        for name, ip in leaves:
+            key = ec.generate_private_key(ec.SECP256R1())
+            write(f"{prefix}{name}", _certificate(f"{prefix}{name}", key, ca_key, ca.subject, ca=False, ip=ip), key)
+    return paths

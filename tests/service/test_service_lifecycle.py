@@ -2,8 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import datetime
-import ipaddress
 import json
 import signal
 import subprocess
@@ -13,10 +11,6 @@ from pathlib import Path
 
 import grpc
 import pytest
-from cryptography import x509
-from cryptography.hazmat.primitives import hashes, serialization
-from cryptography.hazmat.primitives.asymmetric import ec
-from cryptography.x509.oid import NameOID
 
 from client import PoseClient, PoseServiceError, TlsConfig
 from client.stubs import pose_estimator_pb2 as pb
@@ -125,40 +119,6 @@ def test_serve_process_logs_json_serves_and_stops_on_sigterm(tmp_path, checkpoin
 
 
 # -- TLS ---------------------------------------------------------------------------------------
-def _certificate(subject: str, key, issuer_key, issuer_name, ca: bool, ip: str | None = None) -> x509.Certificate:
-    now = datetime.datetime.now(datetime.timezone.utc)
-    builder = (x509.CertificateBuilder()
-               .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, subject)]))
-               .issuer_name(issuer_name or x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, subject)]))
-               .public_key(key.public_key()).serial_number(x509.random_serial_number())
-               .not_valid_before(now - datetime.timedelta(minutes=1)).not_valid_after(now + datetime.timedelta(days=1))
-               .add_extension(x509.BasicConstraints(ca=ca, path_length=None), critical=True))
-    if ip:
-        builder = builder.add_extension(x509.SubjectAlternativeName([x509.IPAddress(ipaddress.ip_address(ip))]),
-                                        critical=False)
-    return builder.sign(issuer_key, hashes.SHA256())
-
-
-@pytest.fixture(scope="module")
-def pki(tmp_path_factory) -> dict[str, Path]:
-    folder = tmp_path_factory.mktemp("pki")
-    ca_key = ec.generate_private_key(ec.SECP256R1())
-    ca = _certificate("test CA", ca_key, ca_key, None, ca=True)
-    files = {"ca": ca}
-    for name, ip in (("server", "127.0.0.1"), ("client", None)):
-        key = ec.generate_private_key(ec.SECP256R1())
-        files[name] = _certificate(name, key, ca_key, ca.subject, ca=False, ip=ip)
-        (folder / f"{name}.key").write_bytes(key.private_bytes(
-            serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()))
-    paths = {}
-    for name, cert in files.items():
-        paths[name] = folder / f"{name}.pem"
-        paths[name].write_bytes(cert.public_bytes(serialization.Encoding.PEM))
-        if name != "ca":
-            paths[f"{name}_key"] = folder / f"{name}.key"
-    return paths
-
-
 def test_tls_serves_verified_clients_only(make_server, pki):
     server = make_server(tls_cert=str(pki["server"]), tls_key=str(pki["server_key"]))
     with PoseClient(f"127.0.0.1:{server.port}", tls=TlsConfig(ca=pki["ca"]), timeout=10) as c:
