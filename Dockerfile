@@ -9,7 +9,7 @@
 # /opt/particlepose/assets/objects and /opt/particlepose/assets/model (see README "Deploy on a GPU").
 #
 # The CUDA "base" flavour, not "runtime": the PyTorch CUDA wheel brings its own cuBLAS, cuDNN
-# etc. as nvidia-* wheels, so the runtime image's copies would be ~3 GB of dead weight. The base
+# etc. as nvidia-* wheels, so the runtime image's copies would be gigabytes of dead weight. The base
 # image still sets what the NVIDIA container toolkit needs (NVIDIA_VISIBLE_DEVICES, the
 # driver-capabilities variable) to mount the host driver. The host driver must support CUDA 12.8.
 
