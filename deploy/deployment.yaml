@@ -52,6 +52,11 @@ spec:
           imagePullPolicy: IfNotPresent
           # Appended to the image's ENTRYPOINT (particlepose serve --device auto --host 0.0.0.0 ...).
           args: ["--config", "/etc/particlepose/server.toml"]
+          # A bearer token for every call but health checks (so the probes need none):
+          # env:
+          #   - name: PARTICLEPOSE_AUTH_TOKEN
+          #     valueFrom:
+          #       secretKeyRef: {name: particlepose-auth, key: token}
           ports:
             - name: grpc
               containerPort: 50051
