@@ -11,6 +11,7 @@ requests shared its batch.
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import time
 from collections import defaultdict
@@ -24,6 +25,7 @@ import torch
 from .checkpoint import load_checkpoint
 from .config import DiffusionConfig, ModelConfig
 from .diffusion import perturb
+from .latent_cache import LatentCacheConfig, LatentTable, build_table, load_or_build, model_digest, table_key
 from .network import ScoreModel
 from .render import partial_render
 from .sampler import SamplerConfig, initial_particles, langevin, step_noise
@@ -134,6 +136,9 @@ class PoseEstimator:
         bf16: encode under bf16 autocast (fast on AMX CPUs and on GPUs; ~1 % latent error).
         encoder_batch: clouds per encoder call; small batches are faster on CPU (memory-bound).
         compile: ``torch.compile`` the encoder (about 3× on CPU after a ~30 s first call per shape).
+        latent_cache: look object latents up in per-object tables (:mod:`model.latent_cache`)
+            instead of rendering and encoding them: every step sees a fresh latent, as k = 1 does,
+            and ``render_interval`` is ignored. ``None`` renders every k-th step.
     """
 
     def __init__(
@@ -144,6 +149,7 @@ class PoseEstimator:
         bf16: bool = False,
         encoder_batch: int = 8,
         compile: bool = False,
+        latent_cache: LatentCacheConfig | None = None,
     ):
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
@@ -153,6 +159,9 @@ class PoseEstimator:
         self.compiled = compile
         self._encode = torch.compile(self.model.encode, dynamic=False) if compile else self.model.encode
         self.object_encodes = 0  # running count, for tests and metrics
+        self.latent_cache = latent_cache
+        self._tables: dict[bytes, LatentTable] = {}  # object cloud bytes -> its table
+        self._model_hash: str | None = None
 
     @property
     def config(self) -> ModelConfig:
@@ -174,10 +183,38 @@ class PoseEstimator:
             for chunk in clouds.split(self.encoder_batch):
                 n = len(chunk)
                 if self.compiled and n < self.encoder_batch:
-                    # A compiled encoder recompiles for every new batch size: pad the last chunk.
-                    chunk = torch.cat([chunk, chunk[:1].expand(self.encoder_batch - n, -1, -1)])
+                    # A compiled encoder recompiles for every new batch size: pad a short chunk to
+                    # a power of two, so a single scene costs one cloud, not encoder_batch.
+                    size = min(self.encoder_batch, 1 << (n - 1).bit_length())
+                    chunk = torch.cat([chunk, chunk[:1].expand(size - n, -1, -1)])
                 out.append(self._encode(chunk)[:n].float())
         return torch.cat(out) if out else clouds.new_zeros(0, self.config.encoder.latent_vectors, 3)
+
+    # -- latent cache ---------------------------------------------------------------------------
+    def with_latent_cache(self, config: LatentCacheConfig | None) -> "PoseEstimator":
+        """This estimator (same model and compiled encoder) with another latent-cache setting."""
+        other = copy.copy(self)
+        other.latent_cache, other._tables = config, {}
+        return other
+
+    @torch.inference_mode()
+    def prepare(self, obj: ObjectCloud) -> LatentTable:
+        """The object's latent table: from memory, from the disk cache, or encoded now (about
+        ``directions`` encoder passes). A no-op cost after the first call per object."""
+        if self.latent_cache is None:
+            raise RuntimeError("prepare: this estimator has no latent cache configured")
+        points, normals = self._object_tensors(obj)
+        memo = points.cpu().numpy().tobytes() + normals.cpu().numpy().tobytes()
+        if memo not in self._tables:
+            if self._model_hash is None:
+                self._model_hash = model_digest(self.model, self.config.to_dict())
+            key = table_key(self._model_hash, points, normals, self.latent_cache, self.bf16)
+            table = load_or_build(
+                key, lambda: build_table(points, normals, self.encode, self.config.cloud.points,
+                                         self.config.cloud.unit_m, self.latent_cache), self.latent_cache)
+            self._tables[memo] = LatentTable(table.directions.to(self.device), table.latents.to(self.device),
+                                             table.neighbours)
+        return self._tables[memo]
 
     # -- estimation -----------------------------------------------------------------------------
     def estimate(self, request: EstimationRequest) -> EstimationResult:
@@ -191,8 +228,8 @@ class PoseEstimator:
         by_schedule: dict[tuple[int, int, float], list[int]] = defaultdict(list)
         for i, r in enumerate(requests):
             ws = r.warm_start
-            key = (ws.steps, r.params.render_interval, ws.start_time) if ws else (
-                r.params.steps, r.params.render_interval, self.config.diffusion.t_max)
+            k = 1 if self.latent_cache else r.params.render_interval
+            key = (ws.steps, k, ws.start_time) if ws else (r.params.steps, k, self.config.diffusion.t_max)
             by_schedule[key].append(i)
         for (steps, k, start_time), indices in by_schedule.items():
             start = time.perf_counter()
@@ -238,7 +275,12 @@ class PoseEstimator:
         z_s = self.encode(torch.stack(scenes).to(dev))[groups_t]  # (P, D, 3)
         cameras = [-c for c in centroid_t]  # the camera centre in each scene-centred frame
 
+        tables = [self.prepare(req.obj) for req in requests] if self.latent_cache else None
+
         def latent_fn(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+            if tables is not None:
+                return torch.cat([tab.latent(Rg, tg, cam) for tab, Rg, tg, cam
+                                  in zip(tables, R.split(counts), t.split(counts), cameras)])
             renders = [
                 partial_render(pts, nrm, Rg, tg, cfg.cloud.points, camera=cam.expand(len(tg), 3))
                 for (pts, nrm), Rg, tg, cam in zip(objects, R.split(counts), t.split(counts), cameras)
@@ -270,7 +312,8 @@ class PoseEstimator:
                 )
                 for r, i in enumerate(keep.tolist())
             ]
-            results.append(EstimationResult(hyps, req.params.selection, out.encodes, 0.0))
+            encodes = 0 if tables is not None else out.encodes
+            results.append(EstimationResult(hyps, req.params.selection, encodes, 0.0))
         return results
 
     def _object_tensors(self, obj: ObjectCloud) -> tuple[torch.Tensor, torch.Tensor]:

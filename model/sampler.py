@@ -43,12 +43,16 @@ class SamplerConfig:
     noise_scale: float = 0.01
     noise_free_steps: int = 5
     init_rotation: Literal["uniform", "wrapped_normal"] = "uniform"
+    # Diffusion time of the final score that ranks the particles (0: the schedule's last, t_min).
+    rank_time: float = 0.0
 
     def __post_init__(self):
         if self.steps < 1:
             raise ValueError(f"steps must be ≥ 1, got {self.steps}")
         if self.render_interval < 1:
             raise ValueError(f"render_interval must be ≥ 1, got {self.render_interval}")
+        if not 0.0 <= self.rank_time <= 1.0:
+            raise ValueError(f"rank_time must be in [0, 1], got {self.rank_time}")
 
 
 @dataclass
@@ -57,7 +61,7 @@ class SamplerResult:
 
     R: torch.Tensor  # (P, 3, 3)
     t: torch.Tensor  # (P, 3)
-    score: torch.Tensor  # (P, 6) at the final pose, time t_min
+    score: torch.Tensor  # (P, 6) at the final pose, time rank_time (t_min by default)
     z_o: torch.Tensor  # (P, D, 3) object latent at the final pose
     encodes: int  # number of object render+encode calls
 
@@ -128,7 +132,7 @@ def langevin(
             delta = delta + torch.sqrt(2.0 * alpha) * config.noise_scale * noise[step].to(device, dtype)
         t = t + delta[:, :3]
         R = R @ so3_exp(delta[:, 3:])
-    final_time = torch.full((P,), diffusion.t_min, dtype=dtype, device=device)
+    final_time = torch.full((P,), config.rank_time or diffusion.t_min, dtype=dtype, device=device)
     s = score_fn(z_o, R, t, final_time)
     return SamplerResult(R=R, t=t, score=s, z_o=z_o, encodes=encodes)
 

@@ -34,7 +34,7 @@ from model.engine import InferenceParams
 from . import auth, logs
 from .batcher import Batcher, BatcherConfig
 from .config import ConfigError, ServerConfig, add_arguments as add_config_arguments, config_from_args
-from .inference import load_estimator, resolve_device, run_jobs, warmup_job
+from .inference import Job, latent_cache_config, load_estimator, resolve_device, run_jobs, warmup_job
 from .logs import event
 from .metrics import Metrics
 from .objects import load_objects
@@ -63,7 +63,8 @@ class PoseServer:
         self.config = config
         if config.torch_threads:
             torch.set_num_threads(config.torch_threads)
-        self.estimator, model_info = load_estimator(config.checkpoint, resolve_device(config.device), config.bf16)
+        self.estimator, model_info = load_estimator(
+            config.checkpoint, resolve_device(config.device), config.bf16, latent_cache_config(config))
         self.objects = load_objects(config.objects, self.estimator.config.cloud.object_points)
         self.metrics = Metrics()
         self.batcher = Batcher(
@@ -163,7 +164,13 @@ class PoseServer:
         first = self.objects[min(self.objects)]
         # Two steps run every code path (render, encode, score, update) at a fraction of the cost.
         job = warmup_job(first, InferenceParams(particles=d.particles, steps=min(d.steps, 2), render_interval=1))
-        self.batcher.start(warmup=lambda: run_jobs(self.estimator, [job]), on_ready=self._on_ready)
+        self.batcher.start(warmup=lambda: self._warm_up(job), on_ready=self._on_ready)
+
+    def _warm_up(self, job: Job) -> None:
+        if self.estimator.latent_cache is not None:
+            for served in self.objects.values():  # tables before SERVING: no request pays for one
+                self.estimator.prepare(served.cloud)
+        run_jobs(self.estimator, [job])
 
     def _on_ready(self, error: BaseException | None) -> None:
         if error is not None:

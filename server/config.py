@@ -44,6 +44,11 @@ class ServerConfig:
     checkpoint: str = _opt(str(DEFAULT_CHECKPOINT), "model checkpoint (.safetensors with its .json)")
     device: str = _opt("auto", "auto, cpu, cuda or cuda:N")
     bf16: bool = _opt(False, "encode under bf16 autocast (fast on GPUs and AMX CPUs)")
+    latent_cache: bool = _opt(False, "look object latents up in per-object tables built at start-up instead of "
+                                     "rendering and encoding them (k = 1 fidelity at k ≫ 10 speed)")
+    latent_cache_directions: int = _opt(2562, "viewing directions per object table")
+    latent_cache_dir: str = _opt("", "where tables persist, keyed by checkpoint and mesh hashes "
+                                     "(empty: $PARTICLEPOSE_CACHE_DIR or ~/.cache/particlepose/latents)")
     torch_threads: int = _opt(0, "CPU threads of torch's operators (0: torch's default); 1 avoids "
                                  "oversubscription on a shared machine")
     workers: int = _opt(16, "RPC threads = most RPCs in progress at once (streams hold one each)")
@@ -90,6 +95,8 @@ class ServerConfig:
         for name in ("max_queue_delay_ms", "grace_s"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 problems.append(f"{name} must be ≥ 0, got {getattr(self, name)}")
+        if self.latent_cache_directions < 4:
+            problems.append(f"latent_cache_directions must be ≥ 4, got {self.latent_cache_directions}")
         if self.torch_threads < 0:
             problems.append(f"torch_threads must be ≥ 0, got {self.torch_threads}")
         if self.default_num_hypotheses < 0:

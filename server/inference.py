@@ -13,8 +13,9 @@ import torch
 from client.stubs import pose_estimator_pb2 as pb
 from model.checkpoint import CheckpointError, checkpoint_paths, load_checkpoint
 from model.engine import EstimationRequest, EstimationResult, InferenceParams, PoseEstimator, WarmStart
+from model.latent_cache import LatentCacheConfig, default_cache_dir
 
-from .config import ConfigError
+from .config import ConfigError, ServerConfig
 from .objects import ServedObject
 
 
@@ -48,7 +49,17 @@ def resolve_device(name: str) -> str:
     return name
 
 
-def load_estimator(checkpoint: str | Path, device: str, bf16: bool) -> tuple[PoseEstimator, pb.ModelInfo]:
+def latent_cache_config(config: ServerConfig) -> LatentCacheConfig | None:
+    """The estimator's latent-cache settings, ``None`` when the server renders instead."""
+    if not config.latent_cache:
+        return None
+    return LatentCacheConfig(directions=config.latent_cache_directions,
+                             cache_dir=Path(config.latent_cache_dir) if config.latent_cache_dir else default_cache_dir())
+
+
+def load_estimator(
+    checkpoint: str | Path, device: str, bf16: bool, latent_cache: LatentCacheConfig | None = None
+) -> tuple[PoseEstimator, pb.ModelInfo]:
     """The estimator and what GetServerInfo says of its model. Raises ConfigError with the reason
     when the checkpoint cannot be loaded."""
     try:
@@ -62,7 +73,7 @@ def load_estimator(checkpoint: str | Path, device: str, bf16: bool) -> tuple[Pos
         _require_finite(model, weights)
     except CheckpointError as e:
         raise ConfigError(str(e)) from e
-    estimator = PoseEstimator(model, device=device, bf16=bf16)
+    estimator = PoseEstimator(model, device=device, bf16=bf16, latent_cache=latent_cache)
     info = pb.ModelInfo(
         name=model.config.name,
         version="sha256:" + _file_sha256(weights)[:16],

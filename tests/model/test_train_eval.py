@@ -131,3 +131,25 @@ __import__('os')._exit(0)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert (tmp_path / "rank0.ok").is_file() and (tmp_path / "rank1.ok").is_file()
     assert (tmp_path / "out" / "last.safetensors").is_file()
+
+
+def test_bench_compares_modes_and_drives_the_server(dataset, tmp_path):
+    save_checkpoint(ScoreModel(tiny()), tmp_path / "m")
+    out = tmp_path / "bench"
+    assert cli(["bench", "--data", str(dataset), "--checkpoint", str(tmp_path / "m"), "--out", str(out),
+                "--limit", "2", "--particles", "3", "--steps", "12", "--clients", "1", "3", "--requests", "2",
+                "--cache-directions", "16", "--cache-dir", str(tmp_path / "cache"), "--threads", "1"]) == 0
+    report = json.loads((out / "bench.json").read_text())
+    modes = {r["mode"]: r for r in report["modes"]}
+    assert set(modes) == {"k1", "k10", "cache"}
+    # Object encodes per pose: ⌊L/k⌋ + 1 when rendering, none with the cache.
+    assert modes["k1"]["encodes_per_pose"] == 13 and modes["k10"]["encodes_per_pose"] == 2
+    assert modes["cache"]["encodes_per_pose"] == 0 and modes["cache"]["table_build_s_per_object"] > 0
+    assert all(r["targets"] == 2 and 0 <= r["acc_score"] <= r["acc_oracle"] <= 1 for r in modes.values())
+    assert report["cache_speedup_vs_k1"] == pytest.approx(
+        modes["k1"]["seconds_per_pose"] / modes["cache"]["seconds_per_pose"])
+    assert [(r["clients"], r["requests"]) for r in report["server"]] == [(1, 2), (3, 6)]
+    for r in report["server"]:
+        assert 0 < r["p50_ms"] <= r["p99_ms"] and r["poses_per_s"] > 0 and 1 <= r["mean_batch_requests"] <= r["clients"]
+    # One table per object, built in part 1 and loaded by the server in part 2.
+    assert len(list((tmp_path / "cache").glob("*.safetensors"))) == len(load_models(dataset / "models"))

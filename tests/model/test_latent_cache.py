@@ -1,0 +1,127 @@
+import logging
+
+import numpy as np
+import pytest
+import torch
+
+from model.engine import EstimationRequest, InferenceParams, PoseEstimator
+from model.latent_cache import LatentCacheConfig, fibonacci_sphere
+from model.render import partial_render
+from model.se3 import random_rotation
+
+SMALL = LatentCacheConfig(directions=64, neighbours=3)
+
+
+class EncoderCalls:
+    """Counts clouds passed through the encoder."""
+
+    def __init__(self, model):
+        self.clouds = 0
+        model.encoder.register_forward_hook(self._hook)
+
+    def _hook(self, module, args, output):
+        self.clouds += args[0].shape[0]
+
+
+def test_fibonacci_directions_are_unit_and_evenly_spread():
+    d = fibonacci_sphere(500)
+    assert torch.allclose(d.norm(dim=1), torch.ones(500), atol=1e-6)
+    cos = d @ d.T - 2 * torch.eye(500)
+    nearest = torch.arccos(cos.max(1).values.clamp(-1, 1))
+    spacing = np.sqrt(4 * np.pi / 500)  # the side of an equal-area cell
+    assert nearest.max() < 1.2 * spacing and nearest.min() > 0.5 * spacing
+    assert torch.allclose(d.mean(0), torch.zeros(3), atol=5e-3)  # no hemisphere favoured
+
+
+def test_lookup_at_a_table_direction_equals_render_and_encode(tiny_model, box_object):
+    est = PoseEstimator(tiny_model, latent_cache=SMALL)
+    table = est.prepare(box_object)
+    points, normals = est._object_tensors(box_object)
+    unit = est.config.cloud.unit_m
+    R = random_rotation(5, torch.Generator().manual_seed(3))
+    camera = torch.tensor([0.2, -0.1, -1.4])
+    # Poses that put the camera exactly at table directions 0, 7, 21, 40, 63 at the table distance.
+    d = table.directions[[0, 7, 21, 40, 63]]
+    t = camera - (R @ (d * (SMALL.distance_m / unit))[..., None])[..., 0]
+    with torch.inference_mode():
+        rendered = est.encode(partial_render(points, normals, R, t, est.config.cloud.points,
+                                             camera=camera.expand(5, 3)))
+        looked_up = table.latent(R, t, camera)
+    assert torch.allclose(looked_up, rendered, atol=1e-3 * rendered.abs().max())
+
+
+def test_lookup_blends_only_the_nearest_directions(tiny_model, box_object):
+    table = PoseEstimator(tiny_model, latent_cache=SMALL).prepare(box_object)
+    a, b = table.directions[10], table.directions[11]
+    between = (a + b) / (a + b).norm()
+    blended = table.lookup(between[None])[0]
+    # Halfway between two entries, the latent is a convex blend dominated by those two.
+    lo = torch.minimum(table.latents[10], table.latents[11]) - 1e-5
+    hi = torch.maximum(table.latents[10], table.latents[11]) + 1e-5
+    inside = ((blended >= lo) & (blended <= hi)).float().mean()
+    assert inside > 0.5
+    nearest = PoseEstimator(tiny_model, latent_cache=LatentCacheConfig(directions=64, neighbours=1))
+    assert torch.equal(nearest.prepare(box_object).lookup(a[None])[0], table.latents[10])
+
+
+def test_cached_estimates_encode_only_the_scene_and_are_deterministic(tiny_model, box_object, box_scene):
+    est = PoseEstimator(tiny_model, latent_cache=SMALL)
+    est.prepare(box_object)
+    calls = EncoderCalls(tiny_model)
+    params = InferenceParams(particles=6, steps=12, render_interval=1, seed=4)
+    first = est.estimate(EstimationRequest(box_scene, box_object, params))
+    assert calls.clouds == 1  # the scene; every step looks the object latent up
+    assert first.object_encodes == 0
+    again = est.estimate(EstimationRequest(box_scene, box_object, params))
+    for h1, h2 in zip(first.hypotheses, again.hypotheses):
+        np.testing.assert_array_equal(h1.R, h2.R)
+        assert h1.score_norm == h2.score_norm
+    # k does not matter with the cache: every step already sees the latent at its own pose.
+    k10 = est.estimate(EstimationRequest(box_scene, box_object, InferenceParams(
+        particles=6, steps=12, render_interval=10, seed=4)))
+    np.testing.assert_array_equal(k10.best.t, first.best.t)
+
+
+def test_disk_cache_is_reused_and_keyed_by_weights_and_object(tmp_path, tiny_model, box_object):
+    config = LatentCacheConfig(directions=32, cache_dir=tmp_path)
+    built = PoseEstimator(tiny_model, latent_cache=config).prepare(box_object)
+    assert len(list(tmp_path.glob("*.safetensors"))) == 1
+
+    calls = EncoderCalls(tiny_model)
+    loaded = PoseEstimator(tiny_model, latent_cache=config).prepare(box_object)
+    assert calls.clouds == 0
+    assert torch.equal(loaded.latents, built.latents)
+
+    with torch.no_grad():
+        next(tiny_model.parameters()).add_(0.01)  # other weights: a new key, a new table
+    PoseEstimator(tiny_model, latent_cache=config).prepare(box_object)
+    assert calls.clouds == 32
+    assert len(list(tmp_path.glob("*.safetensors"))) == 2
+
+    smaller = type(box_object)(box_object.points[:300], box_object.normals[:300])
+    PoseEstimator(tiny_model, latent_cache=config).prepare(smaller)
+    assert len(list(tmp_path.glob("*.safetensors"))) == 3
+
+
+def test_a_corrupt_cache_file_is_rebuilt_and_reported(tmp_path, tiny_model, box_object, caplog):
+    config = LatentCacheConfig(directions=32, cache_dir=tmp_path)
+    good = PoseEstimator(tiny_model, latent_cache=config).prepare(box_object)
+    (path,) = tmp_path.glob("*.safetensors")
+    path.write_bytes(b"not a safetensors file")
+    with caplog.at_level(logging.WARNING, logger="model.latent_cache"):
+        rebuilt = PoseEstimator(tiny_model, latent_cache=config).prepare(box_object)
+    assert "unreadable" in caplog.text
+    assert torch.equal(rebuilt.latents, good.latents)
+    assert path.read_bytes() != b"not a safetensors file"
+
+
+def test_prepare_without_a_cache_is_an_error(tiny_model, box_object):
+    with pytest.raises(RuntimeError, match="no latent cache"):
+        PoseEstimator(tiny_model).prepare(box_object)
+
+
+@pytest.mark.parametrize("kwargs, field", [({"directions": 2}, "directions"), ({"distance_m": 0}, "distance_m"),
+                                           ({"neighbours": 0}, "neighbours")])
+def test_bad_cache_settings_name_the_field(kwargs, field):
+    with pytest.raises(ValueError, match=field):
+        LatentCacheConfig(**kwargs)
