@@ -1,6 +1,6 @@
-"""The server's configuration: one flat dataclass whose fields are both the command-line flags
-and the keys of a ``--config`` file (JSON or TOML); flags override the file, the file overrides
-the defaults.
+"""The server's configuration: one flat dataclass whose fields are the command-line flags, the
+keys of a ``--config`` file (JSON or TOML) and ``PARTICLEPOSE_<SETTING>`` environment variables.
+Flags override the environment, the environment overrides the file, the file the defaults.
 
 Example:
     >>> ServerConfig(port=6000).port
@@ -14,6 +14,7 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import tomllib
 import typing
 from dataclasses import dataclass, field
@@ -174,6 +175,32 @@ def read_config_file(path: str | Path) -> dict[str, Any]:
     return data
 
 
+ENV_PREFIX = "PARTICLEPOSE_"
+_TRUE, _FALSE = ("1", "true", "yes", "on"), ("0", "false", "no", "off")
+
+
+def config_from_env(environ: Mapping[str, str]) -> dict[str, Any]:
+    """Typed settings from ``PARTICLEPOSE_<SETTING>`` variables, e.g. ``PARTICLEPOSE_MAX_QUEUE_SIZE=8``.
+    Other variables with the prefix are not settings and are left alone (``auth_token`` is read by
+    :mod:`server.auth`, after the token file). Raises ConfigError for a value of the wrong type."""
+    values: dict[str, Any] = {}
+    for name, (kind, _) in _fields().items():
+        var = ENV_PREFIX + name.upper()
+        if name == "auth_token" or var not in environ:
+            continue
+        raw = environ[var].strip()
+        try:
+            if kind is bool:
+                if raw.lower() not in _TRUE + _FALSE:
+                    raise ValueError
+                values[name] = raw.lower() in _TRUE
+            else:
+                values[name] = kind(raw)
+        except ValueError:
+            raise ConfigError(f"server config: ${var} must be {kind.__name__}, got {raw!r}") from None
+    return values
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """``--config FILE`` and one flag per setting; unset flags stay ``None`` so that the file's
     values show through."""
@@ -187,7 +214,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
             parser.add_argument(flag, type=kind, default=None, metavar=name.split("_")[-1].upper(), help=help_text)
 
 
-def config_from_args(args: argparse.Namespace) -> ServerConfig:
+def config_from_args(args: argparse.Namespace, environ: Mapping[str, str] | None = None) -> ServerConfig:
+    """Defaults, then the ``--config`` file, then the environment (``os.environ`` unless given),
+    then the flags."""
     base = config_from_mapping(read_config_file(args.config)) if args.config else ServerConfig()
+    base = config_from_mapping(config_from_env(os.environ if environ is None else environ), base)
     flags = {name: getattr(args, name) for name in _fields() if getattr(args, name, None) is not None}
     return config_from_mapping(flags, base)

@@ -1,0 +1,36 @@
+"""Server settings from PARTICLEPOSE_<SETTING> environment variables, between the file and the flags."""
+from __future__ import annotations
+
+import argparse
+
+import pytest
+
+from server.config import ConfigError, add_arguments, config_from_args
+
+
+def parse(argv):
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    return parser.parse_args(argv)
+
+
+def test_environment_overrides_the_file_and_flags_override_the_environment(tmp_path):
+    (tmp_path / "c.toml").write_text('port = 6000\nmax_queue_size = 5\nbf16 = false\n')
+    env = {"PARTICLEPOSE_PORT": "6100", "PARTICLEPOSE_BF16": "true", "PARTICLEPOSE_MAX_QUEUE_DELAY_MS": "2.5",
+           "PARTICLEPOSE_CACHE_DIR": "/elsewhere"}  # not a server setting: ignored
+    config = config_from_args(parse(["--config", str(tmp_path / "c.toml")]), env)
+    assert (config.port, config.max_queue_size, config.bf16, config.max_queue_delay_ms) == (6100, 5, True, 2.5)
+    flagged = config_from_args(parse(["--config", str(tmp_path / "c.toml"), "--port", "6200", "--no-bf16"]), env)
+    assert (flagged.port, flagged.bf16) == (6200, False)
+
+
+@pytest.mark.parametrize("var, value", [("PARTICLEPOSE_PORT", "fifty"), ("PARTICLEPOSE_LATENT_CACHE", "maybe"),
+                                        ("PARTICLEPOSE_GRACE_S", "")])
+def test_a_badly_typed_variable_names_itself(var, value):
+    with pytest.raises(ConfigError, match=var):
+        config_from_args(parse([]), {var: value})
+
+
+def test_environment_values_are_validated_like_any_other():
+    with pytest.raises(ConfigError, match="max_queue_size"):
+        config_from_args(parse([]), {"PARTICLEPOSE_MAX_QUEUE_SIZE": "0"})
