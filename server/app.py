@@ -85,6 +85,7 @@ class PoseServer:
                                   config.default_selection, config.default_num_hypotheses)
         limits = Limits(config.max_particles, config.max_steps, config.max_objects_per_request,
                         config.max_batch_particles, config.min_scene_points)
+        self.auth_token = auth.resolve_token(config)  # None: calls need no token
         self._server = grpc.server(
             futures.ThreadPoolExecutor(max_workers=config.workers, thread_name_prefix="rpc"),
             options=[
@@ -94,7 +95,7 @@ class PoseServer:
             ],
             # Beyond this, calls are refused with RESOURCE_EXHAUSTED instead of waiting unseen.
             maximum_concurrent_rpcs=config.workers,
-            interceptors=auth.interceptors(config, self.metrics),
+            interceptors=auth.interceptors(self.auth_token, self.metrics),
         )
         servicer = PoseEstimatorServicer(
             objects=self.objects, batcher=self.batcher, metrics=self.metrics, defaults=self._defaults, limits=limits,
@@ -205,7 +206,7 @@ def serving(server: PoseServer, timeout: float | None = None, ready_timeout: flo
     and stop the server afterwards."""
     server.start()
     try:
-        with PoseClient(f"127.0.0.1:{server.port}", timeout=timeout) as client:
+        with PoseClient(f"127.0.0.1:{server.port}", timeout=timeout, token=server.auth_token) as client:
             client.wait_until_serving(timeout=ready_timeout)
             yield client
     finally:

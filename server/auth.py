@@ -103,6 +103,5 @@ def _refusal(handler: grpc.RpcMethodHandler | None, message: str) -> grpc.RpcMet
                 response_serializer=handler.response_serializer)
 
 
-def interceptors(config: ServerConfig, metrics: Metrics) -> list[grpc.ServerInterceptor]:
-    token = resolve_token(config)
+def interceptors(token: str | None, metrics: Metrics) -> list[grpc.ServerInterceptor]:
     return [] if token is None else [BearerTokenInterceptor(token, metrics)]

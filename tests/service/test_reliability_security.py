@@ -114,6 +114,12 @@ def test_a_token_server_refuses_calls_without_the_token_but_answers_health(token
     assert m[("particlepose_errors_total", (("code", "UNAUTHENTICATED"), ("method", "EstimatePose")))] == 3
 
 
+def test_the_in_process_client_of_a_token_server_carries_its_token(make_server, monkeypatch):
+    monkeypatch.setenv(TOKEN_ENV, TOKEN)  # as the demo and the benchmark find it in a deployment's shell
+    with app.serving(make_server(start=False), timeout=10) as c:
+        assert [o.object_id for o in c.list_objects()] == [1, 2]
+
+
 def test_the_client_command_sends_the_token_from_a_file(make_server, tmp_path, capsys):
     server = make_server(auth_token=TOKEN)
     (tmp_path / "token").write_text(f"  {TOKEN}\n")
