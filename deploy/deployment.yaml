@@ -90,15 +90,16 @@ spec:
             periodSeconds: 5
             timeoutSeconds: 3
             failureThreshold: 2
-          # Liveness restarts a wedged server. Lenient on purpose: a check also fails while all
-          # `workers` RPC threads are busy (the health service shares the server's RPC limit), and
-          # a busy server must not be killed for that.
+          # Liveness restarts a wedged server. Health checks run on spare RPC threads outside the
+          # `workers` limit, so a pod whose every slot is busy still passes; a failure means the
+          # process stopped answering. 3 × 10 s rides out a long GC pause or a CPU-starved moment
+          # without restarting a pod whose model took minutes to load.
           livenessProbe:
             grpc:
               port: 50051
-            periodSeconds: 20
+            periodSeconds: 10
             timeoutSeconds: 5
-            failureThreshold: 6
+            failureThreshold: 3
           securityContext:
             allowPrivilegeEscalation: false
             readOnlyRootFilesystem: true

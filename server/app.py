@@ -35,6 +35,7 @@ from . import auth, logs
 from .batcher import Batcher, BatcherConfig
 from .config import ConfigError, ServerConfig, add_arguments as add_config_arguments, config_from_args
 from .inference import Job, latent_cache_config, load_estimator, resolve_device, run_jobs, warmup_job
+from .limits import InFlightLimitInterceptor
 from .logs import event
 from .metrics import Metrics
 from .objects import load_objects
@@ -43,6 +44,27 @@ from .validation import Defaults, Limits
 
 log = logging.getLogger(__name__)
 SERVICE = pb.DESCRIPTOR.services_by_name["PoseEstimator"].full_name
+# RPC threads beyond `workers`. At most `workers` of them run PoseEstimator calls (the limit
+# interceptor refuses the rest); the spare ones keep answering health checks and reflection, and
+# refusing further calls, while every slot is held, e.g. by long tracking streams. A few suffice:
+# each of those is answered at once, without waiting for the model.
+SPARE_RPC_THREADS = 4
+# gRPC's value for "no limit" on connection ages (a C int of milliseconds).
+_GRPC_INT_MAX = 2**31 - 1
+
+
+def connection_age_options(config: ServerConfig) -> list[tuple[str, int]]:
+    """gRPC server options for ``max_connection_age_s`` (none when it is 0, i.e. off): after that
+    age the server sends GOAWAY, so clients reconnect and re-resolve the name (and so find pods
+    added since); calls still open then get ``grace_s`` more before the connection closes."""
+    if config.max_connection_age_s == 0:
+        return []
+
+    def ms(seconds: float) -> int:
+        return min(_GRPC_INT_MAX, max(1, round(seconds * 1000)))
+
+    return [("grpc.max_connection_age_ms", ms(config.max_connection_age_s)),
+            ("grpc.max_connection_age_grace_ms", ms(config.grace_s))]
 
 
 def _version() -> str:
@@ -86,16 +108,20 @@ class PoseServer:
         limits = Limits(config.max_particles, config.max_steps, config.max_objects_per_request,
                         config.max_batch_particles, config.min_scene_points)
         self.auth_token = auth.resolve_token(config)  # None: calls need no token
+        # No maximum_concurrent_rpcs: gRPC would count health checks against it too. The limit
+        # interceptor refuses PoseEstimator calls beyond `workers` instead, and the spare threads
+        # serve what it does not count (health, reflection) and the refusals themselves.
+        self._limit = InFlightLimitInterceptor(config.workers, self.metrics)
         self._server = grpc.server(
-            futures.ThreadPoolExecutor(max_workers=config.workers, thread_name_prefix="rpc"),
+            futures.ThreadPoolExecutor(max_workers=config.workers + SPARE_RPC_THREADS, thread_name_prefix="rpc"),
             options=[
                 ("grpc.max_receive_message_length", config.max_receive_message_bytes),
                 ("grpc.max_send_message_length", config.max_send_message_bytes),
                 ("grpc.so_reuseport", 0),  # a port in use must fail to bind, not be shared
+                *connection_age_options(config),
             ],
-            # Beyond this, calls are refused with RESOURCE_EXHAUSTED instead of waiting unseen.
-            maximum_concurrent_rpcs=config.workers,
-            interceptors=auth.interceptors(self.auth_token, self.metrics),
+            # Authentication first: a call without the token is refused before it takes a slot.
+            interceptors=[*auth.interceptors(self.auth_token, self.metrics), self._limit],
         )
         servicer = PoseEstimatorServicer(
             objects=self.objects, batcher=self.batcher, metrics=self.metrics, defaults=self._defaults, limits=limits,

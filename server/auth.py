@@ -28,7 +28,7 @@ TOKEN_ENV = "PARTICLEPOSE_AUTH_TOKEN"
 OPEN_PREFIXES = ("/grpc.health.v1.Health/",)
 # It travels as a gRPC metadata value, which must be printable ASCII.
 _TOKEN = re.compile(r"[\x21-\x7e]+")
-_HANDLERS = {
+HANDLERS = {
     (False, False): grpc.unary_unary_rpc_method_handler,
     (False, True): grpc.unary_stream_rpc_method_handler,
     (True, False): grpc.stream_unary_rpc_method_handler,
@@ -98,7 +98,7 @@ def _refusal(handler: grpc.RpcMethodHandler | None, message: str) -> grpc.RpcMet
 
     if handler is None:
         return grpc.unary_unary_rpc_method_handler(refuse)
-    make = _HANDLERS[(handler.request_streaming, handler.response_streaming)]
+    make = HANDLERS[(handler.request_streaming, handler.response_streaming)]
     return make(refuse, request_deserializer=handler.request_deserializer,
                 response_serializer=handler.response_serializer)
 

@@ -52,7 +52,8 @@ class ServerConfig:
                                      "(empty: $PARTICLEPOSE_CACHE_DIR or ~/.cache/particlepose/latents)")
     torch_threads: int = _opt(0, "CPU threads of torch's operators (0: torch's default); 1 avoids "
                                  "oversubscription on a shared machine")
-    workers: int = _opt(16, "RPC threads = most RPCs in progress at once (streams hold one each)")
+    workers: int = _opt(16, "most PoseEstimator RPCs in progress at once (a stream holds one for its life); "
+                            "beyond it a call gets RESOURCE_EXHAUSTED; health checks and reflection do not count")
     max_batch_particles: int = _opt(256, "pose particles per device batch")
     max_queue_delay_ms: float = _opt(5.0, "how long the first frame of a batch waits for more")
     max_queue_size: int = _opt(64, "frames waiting for a batch before RESOURCE_EXHAUSTED")
@@ -79,7 +80,10 @@ class ServerConfig:
         "help": "bearer token every call but health checks must send (visible to ps: prefer auth_token_file "
                 "or $PARTICLEPOSE_AUTH_TOKEN)"})
     auth_token_file: str = _opt("", "file holding the bearer token (surrounding whitespace ignored)")
-    grace_s: float = _opt(10.0, "on shutdown, how long in-flight calls may take to finish")
+    grace_s: float = _opt(10.0, "on shutdown (and when a connection reaches max_connection_age_s), how long "
+                                "in-flight calls may take to finish")
+    max_connection_age_s: float = _opt(0.0, "close each client connection after this long (GOAWAY, then grace_s for "
+                                            "its open calls), so clients reconnect and re-resolve DNS (0: never)")
     log_level: str = _opt("INFO", "DEBUG, INFO, WARNING or ERROR")
 
     def __post_init__(self) -> None:
@@ -93,7 +97,7 @@ class ServerConfig:
             low = -1 if name == "metrics_port" else 0
             if not low <= getattr(self, name) <= 65535:
                 problems.append(f"{name} must be in [{low}, 65535], got {getattr(self, name)}")
-        for name in ("max_queue_delay_ms", "grace_s"):
+        for name in ("max_queue_delay_ms", "grace_s", "max_connection_age_s"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 problems.append(f"{name} must be ≥ 0, got {getattr(self, name)}")
         if self.latent_cache_directions < 4:

@@ -35,6 +35,8 @@ class Metrics:
         self.tracking = Counter("particlepose_tracking_objects", "tracked objects by outcome", ["state"], registry=r)
         self.active_streams = Gauge("particlepose_active_streams", "StreamEstimatePose calls in progress", registry=r)
         self.active_tracks = Gauge("particlepose_active_tracks", "objects tracked across the open streams", registry=r)
+        self.rpcs_in_flight = Gauge("particlepose_rpcs_in_flight",
+                                    "PoseEstimator RPCs in progress, streams included (at most `workers`)", registry=r)
         self._http = None
 
     def serve(self, host: str, port: int) -> int:
