@@ -25,7 +25,9 @@ import torch
 from .checkpoint import load_checkpoint
 from .config import DiffusionConfig, ModelConfig
 from .diffusion import perturb
-from .latent_cache import LatentCacheConfig, LatentTable, build_table, load_or_build, model_digest, table_key
+from .latent_cache import (
+    LatentCacheConfig, LatentTable, build_table, load_or_build, model_digest, posed_latents, table_key,
+)
 from .network import ScoreModel
 from .render import partial_render
 from .sampler import SamplerConfig, initial_particles, langevin, step_noise
@@ -216,6 +218,16 @@ class PoseEstimator:
                                              table.neighbours)
         return self._tables[memo]
 
+    @torch.inference_mode()
+    def warm_up_encoder(self) -> None:
+        """Encode a batch of every chunk size a compiled encoder meets (powers of two up to
+        ``encoder_batch``), so that no request pays for a compilation. No-op when not compiled."""
+        size = 1
+        while self.compiled and size <= self.encoder_batch:
+            gen = torch.Generator().manual_seed(size)
+            self.encode(torch.randn(size, self.config.cloud.points, 3, generator=gen).to(self.device) * 0.1)
+            size *= 2
+
     # -- estimation -----------------------------------------------------------------------------
     def estimate(self, request: EstimationRequest) -> EstimationResult:
         return self.estimate_batch([request])[0]
@@ -276,11 +288,11 @@ class PoseEstimator:
         cameras = [-c for c in centroid_t]  # the camera centre in each scene-centred frame
 
         tables = [self.prepare(req.obj) for req in requests] if self.latent_cache else None
+        particle_cameras = -centroid_t[groups_t]
 
         def latent_fn(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
             if tables is not None:
-                return torch.cat([tab.latent(Rg, tg, cam) for tab, Rg, tg, cam
-                                  in zip(tables, R.split(counts), t.split(counts), cameras)])
+                return posed_latents(tables, R, t, particle_cameras, counts)
             renders = [
                 partial_render(pts, nrm, Rg, tg, cfg.cloud.points, camera=cam.expand(len(tg), 3))
                 for (pts, nrm), Rg, tg, cam in zip(objects, R.split(counts), t.split(counts), cameras)

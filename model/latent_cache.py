@@ -65,30 +65,103 @@ def fibonacci_sphere(n: int) -> torch.Tensor:
     return torch.stack([r * torch.cos(phi), r * torch.sin(phi), z], dim=1).float()
 
 
-@dataclass(frozen=True)
-class LatentTable:
-    """``directions (n, 3)`` unit vectors and ``latents (n, D, 3)``, object frame, network units."""
+class DirectionGrid:
+    """Nearest table directions by a cube map: each of ``6·cells²`` cells keeps the ``candidates``
+    table directions nearest its centre, so a lookup compares a direction with those only, not
+    with the whole table (a ``topk`` over thousands of directions per particle per step was the
+    cached sampler's largest cost). With the default sizes every 3-nearest set is among the
+    candidates (a test checks this on random directions).
 
-    directions: torch.Tensor
-    latents: torch.Tensor
-    neighbours: int
+    ``directions (n, 3)`` unit vectors.
+    """
+
+    def __init__(self, directions: torch.Tensor, candidates: int = 16):
+        self.directions = directions
+        # A cell a little smaller than the spacing between directions (~ the table's mean spacing
+        # over a cube face of (π/2)² sr), so that 16 candidates cover every 3-nearest set.
+        self.cells = cells = max(4, math.ceil(1.2 * math.sqrt(len(directions) / 6)))
+        u = (torch.arange(cells, dtype=directions.dtype, device=directions.device) + 0.5) / cells * 2 - 1
+        uu, vv = torch.meshgrid(u, u, indexing="ij")
+        centres = []
+        for axis in range(3):
+            for sign in (-1.0, 1.0):
+                c = torch.empty(cells, cells, 3, dtype=directions.dtype, device=directions.device)
+                c[..., axis] = sign
+                c[..., _OTHER_AXES[axis][0]], c[..., _OTHER_AXES[axis][1]] = uu, vv
+                centres.append(c.reshape(-1, 3))
+        centres = torch.nn.functional.normalize(torch.cat(centres), dim=1)
+        self.candidates = (centres @ directions.T).topk(min(candidates, len(directions)), dim=1).indices
+
+    def cell(self, d: torch.Tensor) -> torch.Tensor:
+        """Cube-map cell of unit vectors ``d (P, 3) -> (P,)`` long."""
+        major, axis = d.abs().max(dim=1)
+        sign = (d.gather(1, axis[:, None])[:, 0] > 0).long()
+        others = _OTHER_AXES_T.to(d.device)[axis]  # (P, 2)
+        uv = d.gather(1, others) / major.clamp_min(1e-12)[:, None]
+        iuv = ((uv + 1) / 2 * self.cells).long().clamp(0, self.cells - 1)
+        return ((axis * 2 + sign) * self.cells + iuv[:, 0]) * self.cells + iuv[:, 1]
+
+    def nearest(self, d: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The ``k`` nearest table directions of ``d (P, 3)``: ``index (P, k)`` and ``cos (P, k)``."""
+        cand = self.candidates[self.cell(d)]  # (P, C)
+        cos = (self.directions[cand] * d[:, None, :]).sum(-1)
+        top, j = cos.topk(k, dim=1)
+        return cand.gather(1, j), top
+
+
+_OTHER_AXES = ((1, 2), (0, 2), (0, 1))
+_OTHER_AXES_T = torch.tensor(_OTHER_AXES)
+
+
+class LatentTable:
+    """``directions (n, 3)`` unit vectors and ``latents (n, D, 3)``, object frame, network units;
+    a lookup blends the ``neighbours`` nearest directions by inverse angle."""
+
+    def __init__(self, directions: torch.Tensor, latents: torch.Tensor, neighbours: int):
+        self.directions, self.latents, self.neighbours = directions, latents, neighbours
+        self.grid = DirectionGrid(directions)
+
+    def blend(self, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Table rows and weights for unit directions ``d (P, 3)``: ``index, weight (P, k)``."""
+        index, cos = self.grid.nearest(d, self.neighbours)
+        weight = 1.0 / (torch.arccos(cos.clamp(-1.0, 1.0)) + 1e-4)
+        return index, weight / weight.sum(1, keepdim=True)
 
     def lookup(self, d: torch.Tensor) -> torch.Tensor:
         """Object-frame latent for unit viewing directions ``d (P, 3) -> (P, D, 3)``."""
-        cos = d @ self.directions.T  # (P, n)
-        if self.neighbours == 1:
-            return self.latents[cos.argmax(1)]
-        top, index = cos.topk(self.neighbours, dim=1)
-        weight = 1.0 / (torch.arccos(top.clamp(-1.0, 1.0)) + 1e-4)
-        weight = weight / weight.sum(1, keepdim=True)
+        index, weight = self.blend(d)
         return torch.einsum("pk,pkdc->pdc", weight, self.latents[index])
 
     def latent(self, R: torch.Tensor, t: torch.Tensor, camera: torch.Tensor) -> torch.Tensor:
         """``z_o = R·L(d) + t`` for poses ``R (P, 3, 3)``, ``t (P, 3)`` and the camera centre
-        ``camera (3,)``, all in one frame. ``-> (P, D, 3)``."""
-        toward = ((camera - t)[:, None, :] @ R)[:, 0]  # Rᵀ(c − t): the camera in the object frame
-        d = toward / toward.norm(dim=1, keepdim=True).clamp_min(1e-12)
-        return transform_points(R, t, self.lookup(d))
+        ``camera (3,)`` or ``(P, 3)``, all in one frame. ``-> (P, D, 3)``."""
+        return posed_latents([self], R, t, camera.expand_as(t), [len(t)])
+
+
+def viewing_directions(R: torch.Tensor, t: torch.Tensor, camera: torch.Tensor) -> torch.Tensor:
+    """Unit vector towards the camera in each object frame, ``Rᵀ(c − t)/‖·‖``.
+    ``R (P, 3, 3)``, ``t, camera (P, 3) -> (P, 3)``."""
+    toward = ((camera - t)[:, None, :] @ R)[:, 0]
+    return toward / toward.norm(dim=1, keepdim=True).clamp_min(1e-12)
+
+
+def posed_latents(tables: list[LatentTable], R: torch.Tensor, t: torch.Tensor, camera: torch.Tensor,
+                  counts: list[int]) -> torch.Tensor:
+    """``z_o = R·L(d) + t`` for consecutive groups of particles, group ``g`` (``counts[g]``
+    particles) looked up in ``tables[g]``. Tables built with the same settings share their
+    directions, so the nearest-direction search runs once for all particles.
+    ``R (P, 3, 3)``, ``t, camera (P, 3) -> (P, D, 3)``."""
+    d = viewing_directions(R, t, camera)
+    first = tables[0]
+    if all(tab.directions is first.directions or torch.equal(tab.directions, first.directions) for tab in tables):
+        index, weight = first.blend(d)
+        rows = [tab.latents[i] for tab, i in zip(tables, index.split(counts))]
+    else:
+        blends = [tab.blend(dg) for tab, dg in zip(tables, d.split(counts))]
+        weight = torch.cat([w for _, w in blends])
+        rows = [tab.latents[i] for tab, (i, _) in zip(tables, blends)]
+    L = torch.einsum("pk,pkdc->pdc", weight, torch.cat(rows))
+    return transform_points(R, t, L)
 
 
 def build_table(

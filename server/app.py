@@ -86,7 +86,7 @@ class PoseServer:
         if config.torch_threads:
             torch.set_num_threads(config.torch_threads)
         self.estimator, model_info = load_estimator(
-            config.checkpoint, resolve_device(config.device), config.bf16, latent_cache_config(config))
+            config.checkpoint, resolve_device(config.device), config.bf16, latent_cache_config(config), config.compile)
         self.objects = load_objects(config.objects, self.estimator.config.cloud.object_points)
         self.metrics = Metrics()
         self.batcher = Batcher(
@@ -194,6 +194,7 @@ class PoseServer:
         self.batcher.start(warmup=lambda: self._warm_up(job), on_ready=self._on_ready)
 
     def _warm_up(self, job: Job) -> None:
+        self.estimator.warm_up_encoder()
         if self.estimator.latent_cache is not None:
             for served in self.objects.values():  # tables before SERVING: no request pays for one
                 self.estimator.prepare(served.cloud)

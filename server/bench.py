@@ -46,14 +46,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", type=Path, default=DEFAULT_CHECKPOINT)
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--limit", type=int, default=40, help="test targets per mode")
-    p.add_argument("--modes", nargs="+", choices=tuple(MODES), default=list(MODES))
+    p.add_argument("--modes", nargs="*", choices=tuple(MODES), default=list(MODES), help="(none: skip part 1)")
     p.add_argument("--particles", type=int, default=20)
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--clients", type=int, nargs="*", default=[1, 4, 16], help="concurrent clients (none: skip)")
     p.add_argument("--requests", type=int, default=8, help="requests per client")
     p.add_argument("--bf16", action="store_true", help="encode under bf16 autocast")
-    p.add_argument("--compile", action="store_true", help="torch.compile the encoder (part 1 only)")
+    p.add_argument("--compile", action="store_true", help="torch.compile the encoder")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     p.add_argument("--device", default="cpu")
     add_cache_arguments(p)
@@ -123,7 +123,7 @@ def server_rows(args: argparse.Namespace) -> list[dict]:
     most = max(args.clients)
     config = ServerConfig(
         port=0, metrics_port=-1, checkpoint=str(args.checkpoint), objects=str(args.data / "models"),
-        device=args.device, bf16=args.bf16, torch_threads=args.threads, log_level="WARNING",
+        device=args.device, bf16=args.bf16, compile=args.compile, torch_threads=args.threads, log_level="WARNING",
         latent_cache=True, latent_cache_directions=args.cache_directions,
         latent_cache_dir=str(cache_config(args).cache_dir), workers=most + 2, max_queue_size=2 * most,
         max_batch_particles=most * args.particles, max_particles=args.particles,

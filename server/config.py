@@ -45,6 +45,8 @@ class ServerConfig:
     checkpoint: str = _opt(str(DEFAULT_CHECKPOINT), "model checkpoint (.safetensors with its .json)")
     device: str = _opt("auto", "auto, cpu, cuda or cuda:N")
     bf16: bool = _opt(False, "encode under bf16 autocast (fast on GPUs and AMX CPUs)")
+    compile: bool = _opt(False, "torch.compile the encoder (about 2× faster encodes on CPU); warm-up then "
+                                "compiles every chunk size first, a minute or two")
     latent_cache: bool = _opt(False, "look object latents up in per-object tables built at start-up instead of "
                                      "rendering and encoding them (k = 1 fidelity at k ≫ 10 speed)")
     latent_cache_directions: int = _opt(2562, "viewing directions per object table")

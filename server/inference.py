@@ -58,7 +58,8 @@ def latent_cache_config(config: ServerConfig) -> LatentCacheConfig | None:
 
 
 def load_estimator(
-    checkpoint: str | Path, device: str, bf16: bool, latent_cache: LatentCacheConfig | None = None
+    checkpoint: str | Path, device: str, bf16: bool, latent_cache: LatentCacheConfig | None = None,
+    compile: bool = False,
 ) -> tuple[PoseEstimator, pb.ModelInfo]:
     """The estimator and what GetServerInfo says of its model. Raises ConfigError with the reason
     when the checkpoint cannot be loaded."""
@@ -73,7 +74,7 @@ def load_estimator(
         _require_finite(model, weights)
     except CheckpointError as e:
         raise ConfigError(str(e)) from e
-    estimator = PoseEstimator(model, device=device, bf16=bf16, latent_cache=latent_cache)
+    estimator = PoseEstimator(model, device=device, bf16=bf16, latent_cache=latent_cache, compile=compile)
     info = pb.ModelInfo(
         name=model.config.name,
         version="sha256:" + _file_sha256(weights)[:16],

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from model.engine import EstimationRequest, InferenceParams, PoseEstimator
-from model.latent_cache import LatentCacheConfig, fibonacci_sphere
+from model.latent_cache import DirectionGrid, LatentCacheConfig, fibonacci_sphere
 from model.render import partial_render
 from model.se3 import random_rotation
 
@@ -125,3 +125,12 @@ def test_prepare_without_a_cache_is_an_error(tiny_model, box_object):
 def test_bad_cache_settings_name_the_field(kwargs, field):
     with pytest.raises(ValueError, match=field):
         LatentCacheConfig(**kwargs)
+
+
+@pytest.mark.parametrize("n", [64, 642, LatentCacheConfig.directions, 10242])
+def test_the_cube_map_finds_the_exact_nearest_directions(n):
+    grid = DirectionGrid(fibonacci_sphere(n))
+    d = torch.nn.functional.normalize(torch.randn(20000, 3, generator=torch.Generator().manual_seed(0)), dim=1)
+    index, cos = grid.nearest(d, 3)
+    exact_cos, exact = (d @ grid.directions.T).topk(3, dim=1)
+    assert torch.equal(index, exact) or torch.allclose(cos, exact_cos, atol=1e-6)  # ties may swap
