@@ -4,8 +4,9 @@
 #   docker build -t particlepose:0.1.0 .
 #   docker run --rm --gpus all -p 50051:50051 -p 9464:9464 particlepose:0.1.0
 #
-# Settings: append `particlepose serve` flags after the image name (the last one given wins),
-# or mount a JSON/TOML file and pass `--config FILE`. Objects and checkpoint: mount over
+# Settings: append `particlepose serve` flags after the image name (the last one given wins), set
+# PARTICLEPOSE_<SETTING> variables (`-e PARTICLEPOSE_LATENT_CACHE=true`), or mount a JSON/TOML file
+# and pass `--config FILE`; flags beat variables, variables beat the file. Objects and checkpoint: mount over
 # /opt/particlepose/assets/objects and /opt/particlepose/assets/model (see README "Deploy on a GPU").
 #
 # The CUDA "base" flavour, not "runtime": the PyTorch CUDA wheel brings its own cuBLAS, cuDNN
