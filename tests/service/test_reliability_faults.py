@@ -79,7 +79,8 @@ def test_an_exception_in_one_batch_fails_only_the_requests_in_that_batch(make_se
         assert "inference failed: RuntimeError: CUDA error" in e.value.details()
     after = send(3).result()
     assert after.results[0].status.code == 0 and len(after.results[0].hypotheses) == 4
-    assert fault.batches == [[1], [POISON, 2], [3]]
+    # The two queued calls race to the server, so their order inside the shared batch varies.
+    assert [sorted(b) for b in fault.batches] == [[1], sorted([POISON, 2]), [3]]
     with PoseClient(f"127.0.0.1:{server.port}", timeout=10) as c:
         assert c.health() == "SERVING"
     assert scrape(server)[("particlepose_batch_failures_total", ())] == 1
