@@ -203,19 +203,21 @@ class PoseEstimator:
     def prepare(self, obj: ObjectCloud) -> LatentTable:
         """The object's latent table: from memory, from the disk cache, or encoded now (about
         ``directions`` encoder passes). A no-op cost after the first call per object."""
+        return self._table(*self._object_tensors(obj))
+
+    def _table(self, points: torch.Tensor, normals: torch.Tensor) -> LatentTable:
+        """:meth:`prepare` for the network-unit cloud of :meth:`_object_tensors`."""
         if self.latent_cache is None:
             raise RuntimeError("prepare: this estimator has no latent cache configured")
-        points, normals = self._object_tensors(obj)
         memo = points.cpu().numpy().tobytes() + normals.cpu().numpy().tobytes()
         if memo not in self._tables:
             if self._model_hash is None:
                 self._model_hash = model_digest(self.model, self.config.to_dict())
             key = table_key(self._model_hash, points, normals, self.latent_cache, self.bf16)
-            table = load_or_build(
+            self._tables[memo] = load_or_build(
                 key, lambda: build_table(points, normals, self.encode, self.config.cloud.points,
-                                         self.config.cloud.unit_m, self.latent_cache), self.latent_cache)
-            self._tables[memo] = LatentTable(table.directions.to(self.device), table.latents.to(self.device),
-                                             table.neighbours)
+                                         self.config.cloud.unit_m, self.latent_cache), self.latent_cache,
+                points.device)  # the tensors' own device ('cuda:0', not 'cuda'): one grid per device
         return self._tables[memo]
 
     @torch.inference_mode()
@@ -287,7 +289,7 @@ class PoseEstimator:
         z_s = self.encode(torch.stack(scenes).to(dev))[groups_t]  # (P, D, 3)
         cameras = [-c for c in centroid_t]  # the camera centre in each scene-centred frame
 
-        tables = [self.prepare(req.obj) for req in requests] if self.latent_cache else None
+        tables = [self._table(pts, nrm) for pts, nrm in objects] if self.latent_cache else None
         particle_cameras = -centroid_t[groups_t]
 
         def latent_fn(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:

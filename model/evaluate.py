@@ -96,8 +96,8 @@ def run_evaluation(
             continue
         group = [g for g, _ in observed]
         requests = [EstimationRequest(cloud, clouds[g.obj_id], params) for g, cloud in observed]
-        for r in requests:
-            if estimator.latent_cache is not None:
+        if estimator.latent_cache is not None:
+            for r in requests:
                 estimator.prepare(r.obj)  # a one-off per object, not part of any image's time
         outputs, seconds = [], 0.0  # the image's time: its one batch, or its targets' own times summed
         for batch in ([[r] for r in requests] if per_target else [requests]):

@@ -16,6 +16,7 @@ Example:
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import logging
@@ -32,7 +33,7 @@ from .render import partial_render
 from .se3 import transform_points
 
 log = logging.getLogger(__name__)
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the file holds the latents only; directions are derived from the size
 
 
 @dataclass(frozen=True)
@@ -113,13 +114,25 @@ _OTHER_AXES = ((1, 2), (0, 2), (0, 1))
 _OTHER_AXES_T = torch.tensor(_OTHER_AXES)
 
 
-class LatentTable:
-    """``directions (n, 3)`` unit vectors and ``latents (n, D, 3)``, object frame, network units;
-    a lookup blends the ``neighbours`` nearest directions by inverse angle."""
+@functools.lru_cache(maxsize=None)
+def direction_grid(n: int, device: torch.device) -> DirectionGrid:
+    """The grid of the ``n`` Fibonacci directions on ``device``, one shared by every table of that
+    size, so that a batch's tables share one nearest-direction search."""
+    return DirectionGrid(fibonacci_sphere(n).to(device))
 
-    def __init__(self, directions: torch.Tensor, latents: torch.Tensor, neighbours: int):
-        self.directions, self.latents, self.neighbours = directions, latents, neighbours
-        self.grid = DirectionGrid(directions)
+
+class LatentTable:
+    """``latents (n, D, 3)`` (object frame, network units) at the directions of ``grid``; a lookup
+    blends the ``neighbours`` nearest directions by inverse angle."""
+
+    def __init__(self, grid: DirectionGrid, latents: torch.Tensor, neighbours: int):
+        if len(latents) != len(grid.directions):
+            raise ValueError(f"latent table: {len(latents)} latents for {len(grid.directions)} directions")
+        self.grid, self.latents, self.neighbours = grid, latents, neighbours
+
+    @property
+    def directions(self) -> torch.Tensor:
+        return self.grid.directions
 
     def blend(self, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Table rows and weights for unit directions ``d (P, 3)``: ``index, weight (P, k)``."""
@@ -148,18 +161,14 @@ def viewing_directions(R: torch.Tensor, t: torch.Tensor, camera: torch.Tensor) -
 def posed_latents(tables: list[LatentTable], R: torch.Tensor, t: torch.Tensor, camera: torch.Tensor,
                   counts: list[int]) -> torch.Tensor:
     """``z_o = R·L(d) + t`` for consecutive groups of particles, group ``g`` (``counts[g]``
-    particles) looked up in ``tables[g]``. Tables built with the same settings share their
-    directions, so the nearest-direction search runs once for all particles.
+    particles) looked up in ``tables[g]``. The tables share one direction grid (those of one
+    :class:`LatentCacheConfig` do), so the nearest-direction search runs once for all particles.
     ``R (P, 3, 3)``, ``t, camera (P, 3) -> (P, D, 3)``."""
-    d = viewing_directions(R, t, camera)
     first = tables[0]
-    if all(tab.directions is first.directions or torch.equal(tab.directions, first.directions) for tab in tables):
-        index, weight = first.blend(d)
-        rows = [tab.latents[i] for tab, i in zip(tables, index.split(counts))]
-    else:
-        blends = [tab.blend(dg) for tab, dg in zip(tables, d.split(counts))]
-        weight = torch.cat([w for _, w in blends])
-        rows = [tab.latents[i] for tab, (i, _) in zip(tables, blends)]
+    if any(tab.grid is not first.grid or tab.neighbours != first.neighbours for tab in tables):
+        raise ValueError("posed_latents: the tables differ in their directions or neighbours")
+    index, weight = first.blend(viewing_directions(R, t, camera))
+    rows = [tab.latents[i] for tab, i in zip(tables, index.split(counts))]
     L = torch.einsum("pk,pkdc->pdc", weight, torch.cat(rows))
     return transform_points(R, t, L)
 
@@ -172,12 +181,12 @@ def build_table(
 
     ``points, normals (M, 3)``; ``encode``: ``(B, N, 3) -> (B, D, 3)``.
     """
-    directions = fibonacci_sphere(config.directions).to(points.device)
-    n = len(directions)
+    grid = direction_grid(config.directions, points.device)
+    n = len(grid.directions)
     eye = torch.eye(3, device=points.device).expand(n, 3, 3)
     renders = partial_render(points, normals, eye, torch.zeros(n, 3, device=points.device), n_points,
-                             camera=directions * (config.distance_m / unit_m))
-    return LatentTable(directions, encode(renders), config.neighbours)
+                             camera=grid.directions * (config.distance_m / unit_m))
+    return LatentTable(grid, encode(renders), config.neighbours)
 
 
 def model_digest(model: torch.nn.Module, model_config: dict) -> str:
@@ -201,24 +210,26 @@ def table_key(model_hash: str, points: torch.Tensor, normals: torch.Tensor, conf
     return h.hexdigest()
 
 
-def load_or_build(key: str, build: Callable[[], LatentTable], config: LatentCacheConfig) -> LatentTable:
-    """The table for ``key`` from ``config.cache_dir`` if present there, else built (and saved)."""
+def load_or_build(key: str, build: Callable[[], LatentTable], config: LatentCacheConfig,
+                  device: torch.device) -> LatentTable:
+    """The table for ``key`` from ``config.cache_dir`` (onto ``device``) if present there, else
+    built (and saved)."""
     path = None if config.cache_dir is None else Path(config.cache_dir) / f"{key[:40]}.safetensors"
     if path is not None and path.exists():
         try:
             saved = load_file(str(path))
             if saved["key"].numpy().tobytes().decode() == key:
-                return LatentTable(saved["directions"], saved["latents"], config.neighbours)
+                return LatentTable(direction_grid(config.directions, device), saved["latents"].to(device),
+                                   config.neighbours)
             log.warning("latent cache %s belongs to another model or object; rebuilding it", path)
-        except (SafetensorError, KeyError, UnicodeDecodeError, OSError) as exc:
+        except (SafetensorError, KeyError, UnicodeDecodeError, OSError, ValueError) as exc:
             log.warning("latent cache %s is unreadable (%s); rebuilding it", path, exc)
     table = build()
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp")
         key_bytes = torch.frombuffer(bytearray(key.encode()), dtype=torch.uint8)
-        save_file({"directions": table.directions.cpu().contiguous(), "latents": table.latents.cpu().contiguous(),
-                   "key": key_bytes}, str(tmp))
+        save_file({"latents": table.latents.cpu().contiguous(), "key": key_bytes}, str(tmp))
         tmp.replace(path)  # atomic: a concurrent reader never sees half a file
     return table
 

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from model.engine import EstimationRequest, InferenceParams, PoseEstimator
-from model.latent_cache import DirectionGrid, LatentCacheConfig, fibonacci_sphere
+from model.latent_cache import DirectionGrid, LatentCacheConfig, fibonacci_sphere, posed_latents
 from model.render import partial_render
 from model.se3 import random_rotation
 
@@ -134,3 +134,14 @@ def test_the_cube_map_finds_the_exact_nearest_directions(n):
     index, cos = grid.nearest(d, 3)
     exact_cos, exact = (d @ grid.directions.T).topk(3, dim=1)
     assert torch.equal(index, exact) or torch.allclose(cos, exact_cos, atol=1e-6)  # ties may swap
+
+
+def test_tables_of_one_size_share_a_grid_and_mixed_sizes_are_refused(tiny_model, box_object):
+    a = PoseEstimator(tiny_model, latent_cache=SMALL).prepare(box_object)
+    smaller = type(box_object)(box_object.points[:300], box_object.normals[:300])
+    b = PoseEstimator(tiny_model, latent_cache=SMALL).prepare(smaller)
+    assert a.grid is b.grid  # one nearest-direction search serves both in a batch
+    other = PoseEstimator(tiny_model, latent_cache=LatentCacheConfig(directions=32)).prepare(box_object)
+    R, t = torch.eye(3).expand(2, 3, 3), torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, 1.2]])
+    with pytest.raises(ValueError, match="differ in their directions"):
+        posed_latents([a, other], R, t, torch.zeros(2, 3), [1, 1])
