@@ -12,6 +12,7 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "make-dataset": ("model.data.generate", "render a BOP-format dataset of the bundled objects"),
     "train": ("model.train", "train the score model by denoising score matching"),
+    "train-head": ("model.head_train", "train the score head alone on frozen encoder latents (stage 3)"),
     "evaluate": ("model.evaluate", "run the estimator on a BOP split and score it"),
     "serve": ("server.app", "serve the gRPC pose-estimation API"),
     "bench": ("server.bench", "latent cache against k = 1 and k = 10, and server throughput under load"),

@@ -26,7 +26,7 @@ from .checkpoint import load_checkpoint
 from .config import DiffusionConfig, ModelConfig
 from .diffusion import perturb
 from .latent_cache import (
-    LatentCacheConfig, LatentTable, build_table, load_or_build, model_digest, posed_latents, table_key,
+    LatentCacheConfig, LatentTable, build_table, encoder_digest, load_or_build, posed_latents, table_key,
 )
 from .network import ScoreModel
 from .render import partial_render
@@ -163,7 +163,7 @@ class PoseEstimator:
         self.object_encodes = 0  # running count, for tests and metrics
         self.latent_cache = latent_cache
         self._tables: dict[bytes, LatentTable] = {}  # object cloud bytes -> its table
-        self._model_hash: str | None = None
+        self._encoder_hash: str | None = None
 
     @property
     def config(self) -> ModelConfig:
@@ -211,9 +211,9 @@ class PoseEstimator:
             raise RuntimeError("prepare: this estimator has no latent cache configured")
         memo = points.cpu().numpy().tobytes() + normals.cpu().numpy().tobytes()
         if memo not in self._tables:
-            if self._model_hash is None:
-                self._model_hash = model_digest(self.model, self.config.to_dict())
-            key = table_key(self._model_hash, points, normals, self.latent_cache, self.bf16)
+            if self._encoder_hash is None:
+                self._encoder_hash = encoder_digest(self.model)
+            key = table_key(self._encoder_hash, points, normals, self.latent_cache, self.bf16)
             self._tables[memo] = load_or_build(
                 key, lambda: build_table(points, normals, self.encode, self.config.cloud.points,
                                          self.config.cloud.unit_m, self.latent_cache), self.latent_cache,

@@ -231,9 +231,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_cache_arguments(p)
 
 
-def add_cache_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--latent-cache", action="store_true",
-                   help="look object latents up in per-object tables instead of rendering (ignores k)")
+def add_cache_arguments(p: argparse.ArgumentParser, switch: bool = True) -> None:
+    """The latent-table settings; ``switch`` adds ``--latent-cache`` for commands where it is optional."""
+    if switch:
+        p.add_argument("--latent-cache", action="store_true",
+                       help="look object latents up in per-object tables instead of rendering (ignores k)")
     p.add_argument("--cache-directions", type=int, default=LatentCacheConfig.directions)
     p.add_argument("--cache-dir", type=Path, default=None,
                    help="where tables persist (default: $PARTICLEPOSE_CACHE_DIR or ~/.cache/particlepose/latents)")

@@ -189,20 +189,22 @@ def build_table(
     return LatentTable(grid, encode(renders), config.neighbours)
 
 
-def model_digest(model: torch.nn.Module, model_config: dict) -> str:
-    """SHA-256 of a model's configuration and weights."""
-    h = hashlib.sha256(json.dumps(model_config, sort_keys=True).encode())
-    for name, tensor in sorted(model.state_dict().items()):
+def encoder_digest(model: torch.nn.Module) -> str:
+    """SHA-256 of what a latent depends on in a score model: the encoder's weights and its
+    encoder and cloud settings. The head is left out, so a head-only fine-tune keeps its tables."""
+    config = model.config.to_dict()
+    h = hashlib.sha256(json.dumps({"encoder": config["encoder"], "cloud": config["cloud"]}, sort_keys=True).encode())
+    for name, tensor in sorted(model.encoder.state_dict().items()):
         h.update(name.encode())
         h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
     return h.hexdigest()
 
 
-def table_key(model_hash: str, points: torch.Tensor, normals: torch.Tensor, config: LatentCacheConfig,
+def table_key(encoder_hash: str, points: torch.Tensor, normals: torch.Tensor, config: LatentCacheConfig,
               bf16: bool) -> str:
-    """SHA-256 of everything a table's latents depend on: the model (see :func:`model_digest`),
+    """SHA-256 of everything a table's latents depend on: the encoder (see :func:`encoder_digest`),
     the object cloud and the table settings."""
-    settings = {"format": FORMAT_VERSION, "model": model_hash, "bf16": bf16,
+    settings = {"format": FORMAT_VERSION, "encoder": encoder_hash, "bf16": bf16,
                 "directions": config.directions, "distance_m": config.distance_m}
     h = hashlib.sha256(json.dumps(settings, sort_keys=True).encode())
     for tensor in (points, normals):

@@ -33,13 +33,14 @@ ScoreFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor], tor
 @dataclass(frozen=True)
 class SamplerConfig:
     """``step_rule='sigma2'`` is annealed Langevin's ``α = γ·std(t)²`` per dimension (so a step
-    moves a fraction γ of the way to the mode); ``'score_norm'`` is the paper's code,
+    moves a fraction γ of the way to the mode; γ = 1 is Tweedie's denoising step, straight to the
+    posterior mean, and γ ≥ 2 diverges); ``'score_norm'`` is the paper's code,
     ``α = γ / mean_p ‖s_p‖²`` per group (γ = 0.48 there). ``noise_scale`` is the paper's 0.01."""
 
     steps: int = 100
     render_interval: int = 1
     step_rule: Literal["sigma2", "score_norm"] = "sigma2"
-    step_scale: float = 0.3
+    step_scale: float = 1.0
     noise_scale: float = 0.01
     noise_free_steps: int = 5
     init_rotation: Literal["uniform", "wrapped_normal"] = "uniform"

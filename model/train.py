@@ -56,6 +56,14 @@ class TrainConfig:
     log_every: int = 20
 
 
+def cosine_lr(step: int, lr: float, warmup_steps: int, steps: int) -> float:
+    """Linear warm-up to ``lr`` over ``warmup_steps``, then a cosine decay to 0 at ``steps``."""
+    if step < warmup_steps:
+        return lr * (step + 1) / warmup_steps
+    progress = (step - warmup_steps) / max(1, steps - warmup_steps)
+    return lr * 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+
+
 @dataclass
 class Batch:
     """Network-frame tensors for B scenes."""
@@ -108,11 +116,7 @@ class Trainer:
         self.encode = torch.compile(model.encode, dynamic=False) if config.compile else model.encode
 
     def lr_at(self, step: int) -> float:
-        c = self.config
-        if step < c.warmup_steps:
-            return c.lr * (step + 1) / c.warmup_steps
-        progress = (step - c.warmup_steps) / max(1, c.steps - c.warmup_steps)
-        return c.lr * 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+        return cosine_lr(step, self.config.lr, self.config.warmup_steps, self.config.steps)
 
     def render(self, batch: Batch, rep: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
                threshold: torch.Tensor, gen: torch.Generator | None) -> torch.Tensor:

@@ -1,21 +1,63 @@
-"""Sampler settings on a validation split (not the reported test split): ACC-0.1 by score and oracle."""
-import argparse, dataclasses, time
+"""Sampler settings on a validation split (never the reported test split): ACC-0.1 and AUC per rule.
+
+Each variant is a comma-separated list of SamplerConfig fields, e.g.
+
+    python tools/sweep_sampler.py --checkpoint runs/x/best --data /work/data/eval_hemi --limit 160 \
+        --latent-cache --cache-dir runs/latent_cache  step_scale=0.3  step_scale=0.6,noise_free_steps=10
+"""
+import argparse
+import dataclasses
+import time
 from pathlib import Path
-import numpy as np, torch
+
+import torch
+
 from model.engine import InferenceParams, PoseEstimator
 from model.evaluate import run_evaluation, summarise
+from model.latent_cache import LatentCacheConfig
 from model.sampler import SamplerConfig
 
-p = argparse.ArgumentParser()
-p.add_argument("--checkpoint", required=True); p.add_argument("--data", type=Path, required=True)
-p.add_argument("--limit", type=int, default=30); p.add_argument("--steps", type=int, default=100)
-p.add_argument("--k", type=int, default=1)
-p.add_argument("--scales", type=float, nargs="+", default=[0.1, 0.3, 1.0])
-a = p.parse_args()
-for scale in a.scales:
-    est = PoseEstimator.from_checkpoint(a.checkpoint, bf16=True, compile=True, sampler=SamplerConfig(step_scale=scale))
-    t0 = time.time()
-    res = run_evaluation(est, a.data, "test", InferenceParams(steps=a.steps, render_interval=a.k), limit=a.limit, progress=False)
-    s = summarise(res)
-    print(f"step_scale {scale}: " + " ".join(f"{r} {100*v['mean']['acc']:.1f}%/{v['mean']['auc']:.3f}" for r, v in s["rules"].items())
-          + f"  {(time.time()-t0)/len(res):.1f} s/target", flush=True)
+
+def variant(text: str) -> dict:
+    """``'step_scale=0.6,steps=50'`` -> ``{'step_scale': 0.6, 'steps': 50}``, typed by SamplerConfig."""
+    fields = {f.name: f for f in dataclasses.fields(SamplerConfig)}
+    out = {}
+    for item in filter(None, text.split(",")):
+        name, _, value = item.partition("=")
+        if name not in fields:
+            raise SystemExit(f"unknown sampler setting '{name}'; known: {sorted(fields)}")
+        default = getattr(SamplerConfig, name)
+        out[name] = type(default)(value) if not isinstance(default, str) else value
+    return out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--limit", type=int, default=160)
+    p.add_argument("--k", type=int, default=1, help="render interval (ignored with --latent-cache)")
+    p.add_argument("--latent-cache", action="store_true")
+    p.add_argument("--cache-dir", type=Path, default=None)
+    p.add_argument("--threads", type=int, default=0)
+    p.add_argument("variants", nargs="*", default=[""], help="field=value[,field=value]; none: the defaults")
+    a = p.parse_args()
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    cache = LatentCacheConfig(cache_dir=a.cache_dir) if a.latent_cache else None
+    base = PoseEstimator.from_checkpoint(a.checkpoint, bf16=True, compile=True, latent_cache=cache)
+    for text in a.variants:
+        changes = variant(text)
+        est = base.with_latent_cache(cache)
+        est.sampler = dataclasses.replace(SamplerConfig(), **changes)
+        params = InferenceParams(steps=est.sampler.steps, render_interval=a.k)
+        start = time.time()
+        results = run_evaluation(est, a.data, "test", params, limit=a.limit, progress=False)
+        rules = summarise(results)["rules"]
+        print(f"{text or 'defaults':40s} " + " ".join(
+            f"{r} {100 * v['mean']['acc']:.1f}%/{v['mean']['auc']:.3f}" for r, v in rules.items())
+            + f"  {(time.time() - start) / len(results):.2f} s/target", flush=True)
+
+
+if __name__ == "__main__":
+    main()

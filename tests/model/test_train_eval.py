@@ -24,17 +24,6 @@ from model.train_data import BopScenes
 ROOT = Path(__file__).resolve().parents[2]
 
 
-@pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    out = tmp_path_factory.mktemp("bop")
-    # A quarter-resolution Linemod camera keeps rendering cheap.
-    camera = ["--fx", "143.1", "--fy", "143.4", "--cx", "81.3", "--cy", "60.5", "--width", "160", "--height", "120"]
-    for split, seed in (("train", 1), ("test", 2)):
-        assert cli(["make-dataset", "--out", str(out), "--split", split, "--images-per-object", "2", "--seed",
-                    str(seed), "--obj-ids", "1", "6", "--clutter", "0", *camera]) == 0
-    return out
-
-
 def test_training_steps_reduce_the_loss_on_a_fixed_batch(dataset):
     torch.manual_seed(0)
     source = BopScenes(dataset, "train", progress=False)
