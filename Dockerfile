@@ -52,6 +52,8 @@ RUN pip install --no-deps --no-build-isolation . \
 # checkout made under umask 077 would leave them unreadable to the runtime's non-root user.
 COPY assets/objects /opt/particlepose/assets/objects
 COPY assets/model/default.json assets/model/default.safetensors /opt/particlepose/assets/model/
+# The latent tables of the bundled model and objects, so that start-up encodes none of them.
+COPY assets/model/default.latents /opt/particlepose/assets/model/default.latents
 RUN chmod -R a+rX,go-w /opt/particlepose
 
 # -- runtime -------------------------------------------------------------------------------------

@@ -27,6 +27,7 @@ from .config import DiffusionConfig, ModelConfig
 from .diffusion import perturb
 from .latent_cache import (
     LatentCacheConfig, LatentTable, build_table, encoder_digest, load_or_build, posed_latents, table_key,
+    with_shipped_tables,
 )
 from .network import ScoreModel
 from .render import partial_render
@@ -171,7 +172,9 @@ class PoseEstimator:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str | torch.device = "cpu", **kwargs) -> "PoseEstimator":
+        """The checkpoint's model; a latent cache also reads the tables shipped beside it."""
         model, _ = load_checkpoint(path)
+        kwargs["latent_cache"] = with_shipped_tables(kwargs.get("latent_cache"), path)
         return cls(model, device=device, **kwargs)
 
     # -- encoder --------------------------------------------------------------------------------

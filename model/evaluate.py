@@ -234,8 +234,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def add_cache_arguments(p: argparse.ArgumentParser, switch: bool = True) -> None:
     """The latent-table settings; ``switch`` adds ``--latent-cache`` for commands where it is optional."""
     if switch:
-        p.add_argument("--latent-cache", action="store_true",
-                       help="look object latents up in per-object tables instead of rendering (ignores k)")
+        p.add_argument("--latent-cache", action=argparse.BooleanOptionalAction, default=True,
+                       help="look object latents up in per-object tables (the default; the model's head is "
+                            "trained on them) instead of rendering every k-th step (k is then ignored)")
     p.add_argument("--cache-directions", type=int, default=LatentCacheConfig.directions)
     p.add_argument("--cache-dir", type=Path, default=None,
                    help="where tables persist (default: $PARTICLEPOSE_CACHE_DIR or ~/.cache/particlepose/latents)")

@@ -21,7 +21,7 @@ import hashlib
 import json
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
@@ -47,6 +47,8 @@ class LatentCacheConfig:
     distance_m: float = 0.85
     neighbours: int = 3
     cache_dir: Path | None = None
+    # Searched after cache_dir and never written: tables shipped beside a checkpoint.
+    read_only_dirs: tuple[Path, ...] = ()
 
     def __post_init__(self):
         if self.directions < 4:
@@ -214,10 +216,13 @@ def table_key(encoder_hash: str, points: torch.Tensor, normals: torch.Tensor, co
 
 def load_or_build(key: str, build: Callable[[], LatentTable], config: LatentCacheConfig,
                   device: torch.device) -> LatentTable:
-    """The table for ``key`` from ``config.cache_dir`` (onto ``device``) if present there, else
-    built (and saved)."""
-    path = None if config.cache_dir is None else Path(config.cache_dir) / f"{key[:40]}.safetensors"
-    if path is not None and path.exists():
+    """The table for ``key`` from ``config.cache_dir`` or a read-only folder (onto ``device``) if
+    present there, else built (and saved in ``cache_dir``)."""
+    name = f"{key[:40]}.safetensors"
+    folders = ([Path(config.cache_dir)] if config.cache_dir is not None else []) + [Path(d) for d in config.read_only_dirs]
+    for path in (folder / name for folder in folders):
+        if not path.exists():
+            continue
         try:
             saved = load_file(str(path))
             if saved["key"].numpy().tobytes().decode() == key:
@@ -227,13 +232,30 @@ def load_or_build(key: str, build: Callable[[], LatentTable], config: LatentCach
         except (SafetensorError, KeyError, UnicodeDecodeError, OSError, ValueError) as exc:
             log.warning("latent cache %s is unreadable (%s); rebuilding it", path, exc)
     table = build()
-    if path is not None:
+    if config.cache_dir is not None:
+        path = Path(config.cache_dir) / name
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp")
         key_bytes = torch.frombuffer(bytearray(key.encode()), dtype=torch.uint8)
         save_file({"latents": table.latents.cpu().contiguous(), "key": key_bytes}, str(tmp))
         tmp.replace(path)  # atomic: a concurrent reader never sees half a file
     return table
+
+
+def tables_beside(checkpoint: str | Path) -> Path:
+    """Where tables shipped with a checkpoint live: ``NAME.latents/`` beside ``NAME.safetensors``."""
+    from .checkpoint import checkpoint_paths
+
+    weights, _ = checkpoint_paths(checkpoint)
+    return weights.with_suffix(".latents")
+
+
+def with_shipped_tables(config: LatentCacheConfig | None, checkpoint: str | Path) -> LatentCacheConfig | None:
+    """``config`` that also reads the tables shipped beside ``checkpoint``, if it has any."""
+    shipped = tables_beside(checkpoint)
+    if config is None or not shipped.is_dir():
+        return config
+    return replace(config, read_only_dirs=(*config.read_only_dirs, shipped))
 
 
 def default_cache_dir() -> Path:

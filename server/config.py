@@ -47,8 +47,9 @@ class ServerConfig:
     bf16: bool = _opt(False, "encode under bf16 autocast (fast on GPUs and AMX CPUs)")
     compile: bool = _opt(False, "torch.compile the encoder (about 2× faster encodes on CPU); warm-up then "
                                 "compiles every chunk size first, a minute or two")
-    latent_cache: bool = _opt(False, "look object latents up in per-object tables built at start-up instead of "
-                                     "rendering and encoding them (k = 1 fidelity at k ≫ 10 speed)")
+    latent_cache: bool = _opt(True, "look object latents up in per-object tables built at start-up (once per "
+                                    "model and mesh: tables persist on disk) instead of rendering and encoding "
+                                    "them; k = 1 fidelity at k ≫ 10 speed, and what the bundled head is trained on")
     latent_cache_directions: int = _opt(2562, "viewing directions per object table")
     latent_cache_dir: str = _opt("", "where tables persist, keyed by checkpoint and mesh hashes "
                                      "(empty: $PARTICLEPOSE_CACHE_DIR or ~/.cache/particlepose/latents)")

@@ -13,7 +13,7 @@ import torch
 from client.stubs import pose_estimator_pb2 as pb
 from model.checkpoint import CheckpointError, checkpoint_paths, load_checkpoint
 from model.engine import EstimationRequest, EstimationResult, InferenceParams, PoseEstimator, WarmStart
-from model.latent_cache import LatentCacheConfig, default_cache_dir
+from model.latent_cache import LatentCacheConfig, default_cache_dir, with_shipped_tables
 
 from .config import ConfigError, ServerConfig
 from .objects import ServedObject
@@ -74,7 +74,8 @@ def load_estimator(
         _require_finite(model, weights)
     except CheckpointError as e:
         raise ConfigError(str(e)) from e
-    estimator = PoseEstimator(model, device=device, bf16=bf16, latent_cache=latent_cache, compile=compile)
+    estimator = PoseEstimator(model, device=device, bf16=bf16, compile=compile,
+                              latent_cache=with_shipped_tables(latent_cache, weights))
     info = pb.ModelInfo(
         name=model.config.name,
         version="sha256:" + _file_sha256(weights)[:16],

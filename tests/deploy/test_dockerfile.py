@@ -173,7 +173,9 @@ def test_entrypoint_paths_are_the_bundled_assets_in_the_runtime_image():
     assert files[weights.removesuffix(".safetensors") + ".json"] == REPO / "assets/model/default.json"
     objects = [p for p in files if p.startswith(config.objects + "/")]
     assert {files[p].name for p in objects} >= {"models_info.json", "obj_000001.ply"}
-    for path in (weights, *objects):
+    tables = [p for p in files if p.startswith(weights.removesuffix(".safetensors") + ".latents/")]
+    assert tables and all(files[p].parent == REPO / "assets/model/default.latents" for p in tables)
+    for path in (weights, *objects, *tables):
         assert any(path.startswith(c.rstrip("/") + "/") for c in copied), f"{path} is not copied into the runtime stage"
 
 

@@ -1,11 +1,13 @@
 import logging
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
 from model.engine import EstimationRequest, InferenceParams, PoseEstimator
-from model.latent_cache import DirectionGrid, LatentCacheConfig, fibonacci_sphere, posed_latents
+from model.checkpoint import save_checkpoint
+from model.latent_cache import DirectionGrid, LatentCacheConfig, fibonacci_sphere, posed_latents, tables_beside
 from model.render import partial_render
 from model.se3 import random_rotation
 
@@ -145,3 +147,56 @@ def test_tables_of_one_size_share_a_grid_and_mixed_sizes_are_refused(tiny_model,
     R, t = torch.eye(3).expand(2, 3, 3), torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, 1.2]])
     with pytest.raises(ValueError, match="differ in their directions"):
         posed_latents([a, other], R, t, torch.zeros(2, 3), [1, 1])
+
+
+def test_tables_in_a_read_only_folder_are_used_and_never_written(tmp_path, tiny_model, box_object):
+    shipped = tmp_path / "shipped"
+    PoseEstimator(tiny_model, latent_cache=LatentCacheConfig(directions=32, cache_dir=shipped)).prepare(box_object)
+    (file,) = shipped.glob("*.safetensors")
+    stamp = file.stat().st_mtime_ns
+    calls = EncoderCalls(tiny_model)
+    config = LatentCacheConfig(directions=32, cache_dir=tmp_path / "cache", read_only_dirs=(shipped,))
+    PoseEstimator(tiny_model, latent_cache=config).prepare(box_object)
+    assert calls.clouds == 0 and not (tmp_path / "cache").exists()
+
+    with torch.no_grad():
+        next(tiny_model.encoder.parameters()).add_(0.01)  # the shipped table no longer fits: build, in the cache
+    PoseEstimator(tiny_model, latent_cache=config).prepare(box_object)
+    assert calls.clouds == 32 and len(list((tmp_path / "cache").glob("*.safetensors"))) == 1
+    assert list(shipped.iterdir()) == [file] and file.stat().st_mtime_ns == stamp
+
+
+def test_a_head_change_keeps_the_tables(tmp_path, tiny_model, box_object):
+    config = LatentCacheConfig(directions=32, cache_dir=tmp_path)
+    PoseEstimator(tiny_model, latent_cache=config).prepare(box_object)
+    calls = EncoderCalls(tiny_model)
+    with torch.no_grad():
+        next(tiny_model.score_net.parameters()).add_(0.01)  # latents depend on the encoder only
+    PoseEstimator(tiny_model, latent_cache=config).prepare(box_object)
+    assert calls.clouds == 0 and len(list(tmp_path.glob("*.safetensors"))) == 1
+
+
+def test_from_checkpoint_reads_the_tables_shipped_beside_it(tmp_path, tiny_model):
+    save_checkpoint(tiny_model, tmp_path / "m")
+    assert tables_beside(tmp_path / "m") == tables_beside(tmp_path / "m.safetensors") == tmp_path / "m.latents"
+    config = LatentCacheConfig(directions=32)
+    assert PoseEstimator.from_checkpoint(tmp_path / "m", latent_cache=config).latent_cache.read_only_dirs == ()
+    (tmp_path / "m.latents").mkdir()
+    est = PoseEstimator.from_checkpoint(tmp_path / "m", latent_cache=config)
+    assert est.latent_cache.read_only_dirs == (tmp_path / "m.latents",)
+    assert PoseEstimator.from_checkpoint(tmp_path / "m").latent_cache is None
+
+
+def test_the_shipped_tables_match_the_bundled_model_and_objects():
+    """After a change of the encoder or a mesh, rerun tools/ship_tables.py (else every server
+    start would encode all tables again)."""
+    from model.data.objects import load_models, object_cloud
+    from model.engine import ObjectCloud
+    from model.evaluate import DEFAULT_CHECKPOINT
+
+    est = PoseEstimator.from_checkpoint(DEFAULT_CHECKPOINT, latent_cache=LatentCacheConfig())
+    calls = EncoderCalls(est.model)
+    models = load_models(Path(__file__).resolve().parents[2] / "assets" / "objects")
+    for obj_id, m in models.items():
+        est.prepare(ObjectCloud(*object_cloud(m, est.config.cloud.object_points)))
+        assert calls.clouds == 0, f"object {obj_id}: no shipped table for the bundled model"

@@ -59,7 +59,7 @@ def test_evaluate_writes_a_csv_whose_rows_recompute_the_summary(dataset, tmp_pat
     save_checkpoint(ScoreModel(tiny()), tmp_path / "m")
     out = tmp_path / "eval"
     assert cli(["evaluate", "--data", str(dataset), "--checkpoint", str(tmp_path / "m"), "--out", str(out),
-                "--particles", "4", "--steps", "5"]) == 0
+                "--particles", "4", "--steps", "5", "--cache-directions", "64"]) == 0
     rows = read_csv(out / "results.csv")
     summary = json.loads((out / "summary.json").read_text())
     assert len(rows) == summary["targets"] > 0
@@ -81,6 +81,16 @@ def test_evaluate_writes_a_csv_whose_rows_recompute_the_summary(dataset, tmp_pat
     for rule in ("score", "latent", "single"):
         assert summary["rules"][rule]["mean"]["auc"] <= summary["rules"]["oracle"]["mean"]["auc"] + 1e-12
     assert summary["rules"]["oracle"]["spearman"] == pytest.approx(1.0)
+    assert summary["settings"]["latent_cache_directions"] == 64  # the cache is the default
+
+
+def test_evaluate_renders_the_object_without_the_cache(dataset, tmp_path):
+    save_checkpoint(ScoreModel(tiny()), tmp_path / "m")
+    out = tmp_path / "eval"
+    assert cli(["evaluate", "--data", str(dataset), "--checkpoint", str(tmp_path / "m"), "--out", str(out),
+                "--particles", "2", "--steps", "3", "--render-interval", "2", "--no-latent-cache", "--limit", "2"]) == 0
+    settings = json.loads((out / "summary.json").read_text())["settings"]
+    assert settings["latent_cache_directions"] is None and settings["render_interval"] == 2
 
 
 def test_data_parallel_training_with_two_cpu_processes(dataset, tmp_path):

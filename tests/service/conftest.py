@@ -73,7 +73,7 @@ def base_config(checkpoint, objects_dir) -> ServerConfig:
     return ServerConfig(
         port=0, metrics_port=0, checkpoint=str(checkpoint), objects=str(objects_dir), device="cpu",
         torch_threads=1, default_particles=4, default_steps=5, max_queue_delay_ms=1.0, grace_s=2.0,
-        min_scene_points=8, log_level="WARNING",
+        min_scene_points=8, log_level="WARNING", latent_cache=False,
     )
 
 
