@@ -12,11 +12,12 @@ stage-1/2 checkpoint does.
 """
 from __future__ import annotations
 
+import argparse
 import hashlib
 import json
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -122,7 +123,7 @@ def encode_scenes(estimator: PoseEstimator, scenes: list[TrainScene], obj_ids: l
                 bar.update(len(group))
     if bar is not None:
         bar.close()
-    return LatentSet(*(torch.cat([getattr(p, name) for p in parts]) for name in ("z_s", "R", "t", "camera", "obj")))
+    return LatentSet(*(torch.cat([getattr(p, f.name) for p in parts]) for f in fields(LatentSet)))
 
 
 def with_new_head(model: ScoreModel, changes: dict) -> ScoreModel:
@@ -155,9 +156,9 @@ class HeadTrainer:
         return cosine_lr(step, self.config.lr, self.config.warmup_steps, self.config.steps)
 
     def residuals(self, data: LatentSet, rows: torch.Tensor, gen: torch.Generator
-                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Noisy poses of ``rows`` and the head's raw score there.
-        ``-> f (B, 6), z (B, 6), time (B,), loss``."""
+        ``-> f (B, 6), z (B, 6), time (B,)``."""
         diffusion = self.model.config.diffusion
         # posed_latents takes runs of one object each: sort the rows by object.
         rows = rows[torch.argsort(data.obj[rows], stable=True)]
@@ -167,7 +168,7 @@ class HeadTrainer:
         present = [(tab, n) for tab, n in zip(self.tables, counts) if n]
         z_o = posed_latents([tab for tab, _ in present], R, t, data.camera[rows], [n for _, n in present])
         f = self.model.raw_score(data.z_s[rows], z_o, R, t, time_)
-        return f, z, time_, dsm_loss(f, z, self.config.rotation_weight).total
+        return f, z, time_
 
     def train_step(self, data: LatentSet, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """One optimizer step on a random batch. ``-> sq (B, 6), z² (B, 6), time (B,)``."""
@@ -175,9 +176,9 @@ class HeadTrainer:
         for group in self.optimizer.param_groups:
             group["lr"] = self.lr_at(self.step)
         rows = torch.randint(len(data), (self.config.batch,), generator=gen)
-        f, z, time_, loss = self.residuals(data, rows, gen)
+        f, z, time_ = self.residuals(data, rows, gen)
         self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        dsm_loss(f, z, self.config.rotation_weight).total.backward()
         if self.config.grad_clip > 0:
             torch.nn.utils.clip_grad_norm_(self.model.score_net.parameters(), self.config.grad_clip)
         self.optimizer.step()
@@ -193,7 +194,7 @@ class HeadTrainer:
         rows = torch.randint(len(data), (self.config.val_poses,), generator=gen)
         sq, z2, times = [], [], []
         for part in rows.split(self.config.batch):
-            f, z, time_, _ = self.residuals(data, part, gen)
+            f, z, time_ = self.residuals(data, part, gen)
             sq.append((f + z) ** 2)
             z2.append(z ** 2)
             times.append(time_)
@@ -201,14 +202,14 @@ class HeadTrainer:
 
 
 def object_tables(estimator: PoseEstimator, models: dict) -> tuple[list[int], list[LatentTable]]:
-    """Latent tables of every object, built (or loaded from the disk cache) as inference does."""
+    """The sorted object ids and their latent tables, built (or loaded from the caches) from the
+    same object clouds as inference uses. The tables are inference-mode tensors, as
+    :meth:`PoseEstimator.prepare` makes them."""
     from model.data.objects import object_cloud
 
     ids = sorted(models)
-    tables = [estimator.prepare(ObjectCloud(*object_cloud(models[k], estimator.config.cloud.object_points)))
-              for k in ids]
-    # prepare() runs under inference mode; training needs ordinary tensors.
-    return ids, [LatentTable(tab.grid, tab.latents.clone(), tab.neighbours) for tab in tables]
+    return ids, [estimator.prepare(ObjectCloud(*object_cloud(models[k], estimator.config.cloud.object_points)))
+                 for k in ids]
 
 
 def fit_head(
@@ -224,12 +225,13 @@ def fit_head(
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
     estimator = PoseEstimator(model, bf16=bf16, compile=compile, encoder_batch=64, latent_cache=cache)
-    trainer = HeadTrainer(model, [], config)
+    ids, tables = object_tables(estimator, models)
+    # Training needs ordinary tensors, not inference-mode ones.
+    trainer = HeadTrainer(model, [LatentTable(t.grid, t.latents.clone(), t.neighbours) for t in tables], config)
     best = math.inf
     if resume and has_checkpoint(out_dir, "last"):
         best = float(load_training_state(trainer, out_dir, "last").get("best_val", math.inf))
     digest = encoder_digest(model)
-    ids, trainer.tables = object_tables(estimator, models)
     sets = {}
     latents_dir = Path(latents_dir or out_dir)
     latents_dir.mkdir(parents=True, exist_ok=True)
@@ -292,6 +294,21 @@ def fit_head(
 
 # ------------------------------------------------------------------------------------- command
 
+# HeadTrainConfig fields with a command-line flag of their own.
+_CONFIG_FLAGS = ("steps", "batch", "samples_per_target", "lr", "rotation_weight", "time_power", "seed", "val_every",
+                 "checkpoint_every_s")
+
+
+def head_settings(text: str) -> dict:
+    """``--new-head`` value: a JSON object of ScoreNetConfig fields."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise argparse.ArgumentTypeError(f"not JSON ({exc})") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"expected a JSON object of score_net settings, got {text!r}")
+    return value
+
 
 def add_arguments(p) -> None:
     from .evaluate import DEFAULT_CHECKPOINT, add_cache_arguments
@@ -306,13 +323,12 @@ def add_arguments(p) -> None:
     p.add_argument("--bf16", action="store_true", help="encode scenes and tables under bf16 autocast")
     p.add_argument("--compile", action="store_true", help="torch.compile the encoder for encoding")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
-    p.add_argument("--new-head", type=json.loads, default=None, metavar="JSON",
+    p.add_argument("--new-head", type=head_settings, default=None, metavar="JSON",
                    help='start from a fresh head with these score_net settings changed, e.g. \'{"feature_dim": 512}\'')
     p.add_argument("--latents-dir", type=Path, default=None,
                    help="where encoded scene sets are kept and shared between runs (default: OUT)")
     add_cache_arguments(p, switch=False)
-    for f in ("steps", "batch", "samples_per_target", "lr", "rotation_weight", "time_power", "seed",
-              "val_every", "checkpoint_every_s"):
+    for f in _CONFIG_FLAGS:
         default = getattr(HeadTrainConfig, f)
         p.add_argument("--" + f.replace("_", "-"), type=type(default), default=default)
 
@@ -323,9 +339,7 @@ def run(args) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    config = HeadTrainConfig(**{f: getattr(args, f) for f in (
-        "steps", "batch", "samples_per_target", "lr", "rotation_weight", "time_power", "seed", "val_every",
-        "checkpoint_every_s")})
+    config = HeadTrainConfig(**{f: getattr(args, f) for f in _CONFIG_FLAGS})
     source = BopScenes(args.data, "train")
     val = BopScenes(args.val_data, args.val_split)
     resuming = args.resume and has_checkpoint(args.out, "last")

@@ -51,7 +51,7 @@ class ServerConfig:
                                     "model and mesh: tables persist on disk) instead of rendering and encoding "
                                     "them; k = 1 fidelity at k ≫ 10 speed, and what the bundled head is trained on")
     latent_cache_directions: int = _opt(2562, "viewing directions per object table")
-    latent_cache_dir: str = _opt("", "where tables persist, keyed by checkpoint and mesh hashes "
+    latent_cache_dir: str = _opt("", "where tables persist, keyed by encoder and mesh hashes "
                                      "(empty: $PARTICLEPOSE_CACHE_DIR or ~/.cache/particlepose/latents)")
     torch_threads: int = _opt(0, "CPU threads of torch's operators (0: torch's default); 1 avoids "
                                  "oversubscription on a shared machine")

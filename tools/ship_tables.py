@@ -12,8 +12,9 @@ from pathlib import Path
 import torch
 
 from model.checkpoint import load_checkpoint
-from model.data.objects import load_models, object_cloud
-from model.engine import ObjectCloud, PoseEstimator
+from model.data.objects import load_models
+from model.engine import PoseEstimator
+from model.head_train import object_tables
 from model.latent_cache import LatentCacheConfig, tables_beside
 
 
@@ -31,10 +32,8 @@ def main() -> None:
     model, _ = load_checkpoint(a.checkpoint)
     estimator = PoseEstimator(model, bf16=a.bf16, compile=True, encoder_batch=64,
                               latent_cache=LatentCacheConfig(cache_dir=out))
-    models = load_models(a.objects)
-    for obj_id in sorted(models):
-        estimator.prepare(ObjectCloud(*object_cloud(models[obj_id], estimator.config.cloud.object_points)))
-        print(f"object {obj_id}: table in {out}", flush=True)
+    ids, _ = object_tables(estimator, load_models(a.objects))
+    print(f"tables of objects {ids} in {out}")
 
 
 if __name__ == "__main__":

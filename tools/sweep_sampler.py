@@ -45,11 +45,9 @@ def main() -> None:
     if a.threads:
         torch.set_num_threads(a.threads)
     cache = LatentCacheConfig(cache_dir=a.cache_dir) if a.latent_cache else None
-    base = PoseEstimator.from_checkpoint(a.checkpoint, bf16=True, compile=True, latent_cache=cache)
+    est = PoseEstimator.from_checkpoint(a.checkpoint, bf16=True, compile=True, latent_cache=cache)
     for text in a.variants:
-        changes = variant(text)
-        est = base.with_latent_cache(cache)
-        est.sampler = dataclasses.replace(SamplerConfig(), **changes)
+        est.sampler = dataclasses.replace(SamplerConfig(), **variant(text))  # tables and compiled encoder kept
         params = InferenceParams(steps=est.sampler.steps, render_interval=a.k)
         start = time.time()
         results = run_evaluation(est, a.data, "test", params, limit=a.limit, progress=False)

@@ -98,3 +98,12 @@ def test_a_new_head_keeps_the_encoder_and_changes_only_the_named_settings():
     assert encoder_digest(wider) == encoder_digest(model)
     with pytest.raises(ValueError, match="feature_dims"):
         with_new_head(model, {"feature_dims": 48})
+
+
+@pytest.mark.parametrize("value, reason", [("[512]", "expected a JSON object"), ("{feature_dim: 5", "not JSON")])
+def test_a_malformed_new_head_is_refused_naming_the_flag(value, reason, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        cli(["train-head", "--data", "d", "--val-data", "v", "--out", "o", "--new-head", value])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert "--new-head" in err and reason in err
