@@ -111,7 +111,7 @@ class EstimationRequest:
 class Hypothesis:
     R: np.ndarray  # (3, 3), object -> camera
     t: np.ndarray  # (3,), metres
-    score_norm: float  # ‖s‖ at the final pose, t = t_min
+    score_norm: float  # the ranking norm of the final score (SamplerConfig.rank_units, rank_time)
     latent_distance: float  # mean ‖z_s,i − z_o,i‖, metres
     rank: int  # 1 is best under the request's selection rule
     particle: int  # index of the particle in the request's draw (rank-independent)
@@ -312,7 +312,7 @@ class PoseEstimator:
             score_fn, latent_fn, torch.cat(R0).to(dev), torch.cat(t0).to(dev),
             torch.cat(noise, dim=1), groups_t, sampler, diffusion,
         )
-        score_norm = out.score.norm(dim=-1)
+        score_norm = out.rank_key
         latent_dist = latent_distance(z_s, out.z_o) * unit
         t_cam = (out.t + centroid_t[groups_t]) * unit
         results = []

@@ -21,6 +21,7 @@ import numpy as np
 from .engine import EstimationRequest, InferenceParams, ObjectCloud, PoseEstimator
 from .latent_cache import LatentCacheConfig, default_cache_dir
 from .metrics import ACC_THRESHOLD, AUC_THRESHOLDS, auc, pose_error, rank_correlation, recall, recall_curve
+from .sampler import SamplerConfig, parse_sampler_settings
 
 RULES = ("score", "latent", "single", "oracle")
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "assets" / "model" / "default"
@@ -223,12 +224,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--particles", type=int, default=20)
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--sampler", type=sampler_config, default=SamplerConfig(), metavar="FIELD=VALUE,...",
+                   help="sampler settings over the defaults, e.g. the paper's sampler and ranking: "
+                        "'noise_scale=0.01,rank_units=score'")
     p.add_argument("--limit", type=int, default=None, help="evaluate only the first N targets")
     p.add_argument("--bf16", action="store_true", help="encode under bf16 autocast")
     p.add_argument("--compile", action="store_true", help="torch.compile the encoder")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     p.add_argument("--device", default="cpu")
     add_cache_arguments(p)
+
+
+def sampler_config(text: str) -> SamplerConfig:
+    """The defaults with ``text``'s settings; a bad one is an argparse error naming it."""
+    try:
+        return SamplerConfig(**parse_sampler_settings(text))
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def add_cache_arguments(p: argparse.ArgumentParser, switch: bool = True) -> None:
@@ -251,8 +263,10 @@ def run(args: argparse.Namespace) -> int:
         import torch
 
         torch.set_num_threads(args.threads)
+    sampler = args.sampler
     estimator = PoseEstimator.from_checkpoint(args.checkpoint, device=args.device, bf16=args.bf16, compile=args.compile,
-                                              latent_cache=cache_config(args) if args.latent_cache else None)
+                                              latent_cache=cache_config(args) if args.latent_cache else None,
+                                              sampler=sampler)
     params = InferenceParams(particles=args.particles, steps=args.steps, render_interval=args.render_interval,
                              selection=args.selection, seed=args.seed)
     results = run_evaluation(estimator, args.data, args.split, params, limit=args.limit)
@@ -260,7 +274,8 @@ def run(args: argparse.Namespace) -> int:
     summary = summarise(results)
     summary["settings"] = {**asdict(params), "checkpoint": str(args.checkpoint), "data": str(args.data),
                            "split": args.split, "bf16": args.bf16, "compile": args.compile, "device": args.device,
-                           "latent_cache_directions": args.cache_directions if args.latent_cache else None}
+                           "latent_cache_directions": args.cache_directions if args.latent_cache else None,
+                           "sampler": asdict(sampler)}
     write_csv(args.out / "results.csv", results, args.selection)
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
     plot_recall(args.out / "recall.png", results)

@@ -11,9 +11,15 @@ particle: the SE(3)-equivariant latent satisfies ``z_o(H) = R L + t`` for the ob
 ``L = H_ref⁻¹ z_o(H_ref)`` of the last render, exact while the visible point set is unchanged
 (DESIGN §4). After the last update the score is evaluated once more at ``t_min``, which is
 schedule step ``L``, so the number of object encodes is ``⌊L / k⌋ + 1``.
+
+The particles are then ranked by score (``rank_units``): by the norm of that final score, as the
+paper does, or by the network's denoising error at the final pose, which tells a right mode from
+a wrong one where the final score, near zero at both, cannot. At k = 1 its ``T·K`` noisy draws are
+rendered too (``T·K`` more encodes); at k > 1 they are moved from the last render.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Callable, Literal
 
@@ -23,6 +29,7 @@ from .config import DiffusionConfig
 from .diffusion import noise_scales
 from .se3 import random_rotation, so3_exp, so3_log, transform_points
 from .score_net import to_hypothesis_frame
+from .selection import ranking_norm
 
 # (R (P,3,3), t (P,3)) -> object latent z_o (P, D, 3): render the object at each pose and encode it.
 LatentFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -35,17 +42,28 @@ class SamplerConfig:
     """``step_rule='sigma2'`` is annealed Langevin's ``α = γ·std(t)²`` per dimension (so a step
     moves a fraction γ of the way to the mode; γ = 1 is Tweedie's denoising step, straight to the
     posterior mean, and γ ≥ 2 diverges); ``'score_norm'`` is the paper's code,
-    ``α = γ / mean_p ‖s_p‖²`` per group (γ = 0.48 there). ``noise_scale`` is the paper's 0.01."""
+    ``α = γ / mean_p ‖s_p‖²`` per group (γ = 0.48 there). ``noise_scale`` η is 0.01 in the paper;
+    0.3 keeps the particles apart long enough to find more than one mode (on validation: best
+    particle 92.1 → 93.3%), which the denoising ranking then tells apart. Paper sampler and
+    ranking: ``noise_scale=0.01, rank_units='score'``."""
 
     steps: int = 100
     render_interval: int = 1
     step_rule: Literal["sigma2", "score_norm"] = "sigma2"
     step_scale: float = 1.0
-    noise_scale: float = 0.01
+    noise_scale: float = 0.3
     noise_free_steps: int = 5
     init_rotation: Literal["uniform", "wrapped_normal"] = "uniform"
     # Diffusion time of the final score that ranks the particles (0: the schedule's last, t_min).
     rank_time: float = 0.0
+    # What ranks by score: the norm of the final score (the paper), the norm of the score times
+    # the noise std per dimension (the predicted noise in standard units, which weighs rotation
+    # and translation alike whatever the diffusion's scales), or the denoising error: the DSM loss
+    # of the network at the final pose, averaged over ``rank_draws`` noise draws at each of
+    # ``rank_times``, a Monte-Carlo bound on the pose's negative log-likelihood under the model.
+    rank_units: Literal["score", "noise", "denoising"] = "denoising"
+    rank_times: tuple[float, ...] = (0.05, 0.1, 0.2, 0.3)
+    rank_draws: int = 4
 
     def __post_init__(self):
         if self.steps < 1:
@@ -54,6 +72,36 @@ class SamplerConfig:
             raise ValueError(f"render_interval must be ≥ 1, got {self.render_interval}")
         if not 0.0 <= self.rank_time <= 1.0:
             raise ValueError(f"rank_time must be in [0, 1], got {self.rank_time}")
+        if self.rank_units not in ("score", "noise", "denoising"):
+            raise ValueError(f"rank_units must be 'score', 'noise' or 'denoising', got '{self.rank_units}'")
+        if self.rank_draws < 1 or not self.rank_times or not all(0.0 < x <= 1.0 for x in self.rank_times):
+            raise ValueError(f"rank_times must be in (0, 1] and rank_draws ≥ 1, got {self.rank_times}, {self.rank_draws}")
+
+    @property
+    def rank_noise_rows(self) -> int:
+        """Noise draws the denoising ranking takes per particle (0 for the other units)."""
+        return len(self.rank_times) * self.rank_draws if self.rank_units == "denoising" else 0
+
+
+def parse_sampler_settings(text: str) -> dict:
+    """``'noise_scale=0.01,rank_units=score'`` -> ``{'noise_scale': 0.01, 'rank_units': 'score'}``,
+    typed by :class:`SamplerConfig` (a tuple's items are ``:``-separated: ``rank_times=0.1:0.2``).
+    Raises ``ValueError`` naming an unknown setting or a value of the wrong type."""
+    fields = {f.name: f for f in dataclasses.fields(SamplerConfig)}
+    out = {}
+    for item in filter(None, text.split(",")):
+        name, _, value = item.partition("=")
+        if name not in fields:
+            raise ValueError(f"unknown sampler setting '{name}'; known: {', '.join(sorted(fields))}")
+        default = getattr(SamplerConfig, name)
+        try:
+            if isinstance(default, tuple):
+                out[name] = tuple(float(x) for x in value.split(":"))
+            else:
+                out[name] = value if isinstance(default, str) else type(default)(value)
+        except ValueError:
+            raise ValueError(f"sampler setting {name}: '{value}' is not a {type(default).__name__}") from None
+    return out
 
 
 @dataclass
@@ -63,6 +111,8 @@ class SamplerResult:
     R: torch.Tensor  # (P, 3, 3)
     t: torch.Tensor  # (P, 3)
     score: torch.Tensor  # (P, 6) at the final pose, time rank_time (t_min by default)
+    score_std: torch.Tensor  # (P, 6) the noise std per dimension at that time
+    rank_key: torch.Tensor  # (P,) what ranks by score, smallest first (SamplerConfig.rank_units)
     z_o: torch.Tensor  # (P, D, 3) object latent at the final pose
     encodes: int  # number of object render+encode calls
 
@@ -86,9 +136,13 @@ def initial_particles(
 def step_noise(
     n: int, config: SamplerConfig, generator: torch.Generator | None = None
 ) -> torch.Tensor:
-    """Standard-normal Langevin noise for every step, drawn up front so a group's trajectory
-    depends only on its own generator. ``-> (steps, n, 6)``."""
-    return torch.randn(config.steps, n, 6, generator=generator)
+    """Standard-normal noise, drawn up front so a group's trajectory depends only on its own
+    generator: one row per Langevin step, then the denoising ranking's draws, which are the same
+    for every particle of the group (common random numbers: the particles' errors then differ by
+    their poses, not by their luck). ``-> (steps + config.rank_noise_rows, n, 6)``."""
+    steps = torch.randn(config.steps, n, 6, generator=generator)
+    ranking = torch.randn(config.rank_noise_rows, 1, 6, generator=generator).expand(-1, n, 6)
+    return torch.cat([steps, ranking])
 
 
 def langevin(
@@ -106,7 +160,7 @@ def langevin(
     Args:
         score_fn, latent_fn: the model, see :data:`ScoreFn` and :data:`LatentFn`.
         R, t: ``(P, 3, 3)``, ``(P, 3)`` initial particles.
-        noise: ``(steps, P, 6)`` standard-normal draws, see :func:`step_noise`.
+        noise: ``(steps + config.rank_noise_rows, P, 6)`` standard-normal draws, see :func:`step_noise`.
         groups: ``(P,)`` long, which problem each particle belongs to (0..G−1); the
             ``score_norm`` step size is shared within a group only.
     """
@@ -135,7 +189,42 @@ def langevin(
         R = R @ so3_exp(delta[:, 3:])
     final_time = torch.full((P,), config.rank_time or diffusion.t_min, dtype=dtype, device=device)
     s = score_fn(z_o, R, t, final_time)
-    return SamplerResult(R=R, t=t, score=s, z_o=z_o, encodes=encodes)
+    std = noise_scales(final_time, diffusion).to(s.dtype)
+    if config.rank_units == "denoising":
+        # The draws see latents as the steps do: rendered at k = 1, else moved from the last render.
+        if config.render_interval == 1:
+            draw_latent = latent_fn
+            encodes += config.rank_noise_rows
+        else:
+            def draw_latent(R_draw, t_draw):
+                return transform_points(R_draw, t_draw, L_ref)
+        rank_key = denoising_error(score_fn, draw_latent, R, t, noise[config.steps:].to(device, dtype), config, diffusion)
+    else:
+        rank_key = ranking_norm(s, std, config.rank_units)
+    return SamplerResult(R=R, t=t, score=s, score_std=std, rank_key=rank_key, z_o=z_o, encodes=encodes)
+
+
+def denoising_error(
+    score_fn: ScoreFn, latent_fn: LatentFn, R: torch.Tensor, t: torch.Tensor, noise: torch.Tensor,
+    config: SamplerConfig, diffusion: DiffusionConfig,
+) -> torch.Tensor:
+    """Mean DSM loss ``‖std ⊙ s(H̃, τ) + z‖²`` over ``H̃ = H ∘ noise(τ, z)``, for each draw ``z`` at
+    each ``τ`` of ``config.rank_times``. ``R (P,3,3)``, ``t (P,3)``, ``noise (T·K, P, 6)`` -> ``(P,)``.
+    Its expectation bounds the pose's negative log-likelihood up to a constant, so it compares
+    modes that the final score (zero at every mode) cannot tell apart."""
+    P = t.shape[0]
+    total = torch.zeros(P, dtype=t.dtype, device=t.device)
+    draws = iter(noise)
+    for tau in config.rank_times:
+        time = torch.full((P,), tau, dtype=t.dtype, device=t.device)
+        std = noise_scales(time, diffusion).to(t.dtype)
+        for _ in range(config.rank_draws):
+            z = next(draws)
+            eps = std * z
+            R_noisy, t_noisy = R @ so3_exp(eps[:, 3:]), t + eps[:, :3]
+            f = score_fn(latent_fn(R_noisy, t_noisy), R_noisy, t_noisy, time) * std
+            total += (f + z).pow(2).sum(-1)
+    return total / len(noise)
 
 
 def _step_size(

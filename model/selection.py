@@ -20,6 +20,17 @@ SelectionRule = Literal["score", "latent"]
 RULES: tuple[str, ...] = ("score", "latent")
 
 
+def ranking_norm(score: torch.Tensor, std: torch.Tensor, units: str = "score") -> torch.Tensor:
+    """The ranking norm of final scores. ``units='score'`` is ``‖s‖``; ``'noise'`` is ``‖s ⊙ std‖``,
+    the network's estimate of the standard-normal noise, in which a unit of rotation and a unit of
+    translation count the same. ``score, std (P, 6) -> (P,)``."""
+    if units == "score":
+        return score.norm(dim=-1)
+    if units == "noise":
+        return (score * std).norm(dim=-1)
+    raise ValueError(f"rank_units: unknown units '{units}', expected 'score' or 'noise'")
+
+
 def latent_distance(z_s: torch.Tensor, z_o: torch.Tensor) -> torch.Tensor:
     """Mean distance between index-aligned latent vectors. ``(P, D, 3), (P, D, 3) -> (P,)``."""
     return (z_s - z_o).norm(dim=-1).mean(dim=-1)

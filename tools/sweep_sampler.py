@@ -15,20 +15,7 @@ import torch
 from model.engine import InferenceParams, PoseEstimator
 from model.evaluate import run_evaluation, summarise
 from model.latent_cache import LatentCacheConfig
-from model.sampler import SamplerConfig
-
-
-def variant(text: str) -> dict:
-    """``'step_scale=0.6,steps=50'`` -> ``{'step_scale': 0.6, 'steps': 50}``, typed by SamplerConfig."""
-    fields = {f.name: f for f in dataclasses.fields(SamplerConfig)}
-    out = {}
-    for item in filter(None, text.split(",")):
-        name, _, value = item.partition("=")
-        if name not in fields:
-            raise SystemExit(f"unknown sampler setting '{name}'; known: {sorted(fields)}")
-        default = getattr(SamplerConfig, name)
-        out[name] = type(default)(value) if not isinstance(default, str) else value
-    return out
+from model.sampler import SamplerConfig, parse_sampler_settings
 
 
 def main() -> None:
@@ -47,7 +34,7 @@ def main() -> None:
     cache = LatentCacheConfig(cache_dir=a.cache_dir) if a.latent_cache else None
     est = PoseEstimator.from_checkpoint(a.checkpoint, bf16=True, compile=True, latent_cache=cache)
     for text in a.variants:
-        est.sampler = dataclasses.replace(SamplerConfig(), **variant(text))  # tables and compiled encoder kept
+        est.sampler = dataclasses.replace(SamplerConfig(), **parse_sampler_settings(text))  # tables and compiled encoder kept
         params = InferenceParams(steps=est.sampler.steps, render_interval=a.k)
         start = time.time()
         results = run_evaluation(est, a.data, "test", params, limit=a.limit, progress=False)

@@ -31,9 +31,10 @@ def test_batched_requests_equal_single_requests(estimator, box_object, box_scene
     for req, res in zip(requests, batched):
         alone = estimator.estimate(req)
         assert len(res.hypotheses) == len(alone.hypotheses)
+        # A batch's GEMM blocking differs from a lone request's: float32 rounding, not a change of pose.
         for h1, h2 in zip(res.hypotheses, alone.hypotheses):
-            np.testing.assert_allclose(h1.t, h2.t, atol=1e-5)
-            np.testing.assert_allclose(h1.R, h2.R, atol=1e-5)
+            np.testing.assert_allclose(h1.t, h2.t, atol=1e-4)
+            np.testing.assert_allclose(h1.R, h2.R, atol=1e-4)
     assert len(batched[1].hypotheses) == 2 and batched[1].selection == "latent"
     dists = [h.latent_distance for h in batched[1].hypotheses]
     assert dists == sorted(dists)

@@ -36,13 +36,14 @@ def test_latent_transform_equals_reencoding_while_visible_set_is_unchanged(tiny_
     assert (moved - z2).norm() / z2.norm() < 1e-5
 
 
-@pytest.mark.parametrize("k, expected", [(1, 101), (10, 11), (7, 15)])
+@pytest.mark.parametrize("k, expected", [(1, 101 + 16), (10, 11), (7, 15)])
 def test_render_interval_sets_the_number_of_encoder_calls(estimator, box_object, box_scene, k, expected):
     calls = []
     estimator.model.encoder.register_forward_hook(lambda module, args, out: calls.append(len(args[0])))
     params = InferenceParams(particles=3, steps=100, render_interval=k)
     result = estimator.estimate(EstimationRequest(box_scene, box_object, params))
-    # One scene encode plus ⌊100/k⌋ + 1 object renders of all 3 particles.
+    # One scene encode plus ⌊100/k⌋ + 1 object renders of all 3 particles; at k = 1 the denoising
+    # ranking renders its 4 × 4 draws as well, at k > 1 it moves the last render.
     assert calls == [1] + [3] * expected
     assert result.object_encodes == expected
 
@@ -60,10 +61,10 @@ def analytic_score(R_star, t_star, diffusion):
     return score_fn
 
 
-@pytest.mark.parametrize("step_rule, step_scale", [("sigma2", 0.3), ("sigma2", 1.0)])
-def test_sampler_brings_particles_to_the_mode_of_an_analytic_score(step_rule, step_scale):
+@pytest.mark.parametrize("step_scale, noise_scale", [(0.3, 0.01), (1.0, 0.01), (1.0, 0.3)])
+def test_sampler_brings_particles_to_the_mode_of_an_analytic_score(step_scale, noise_scale):
     diffusion = DiffusionConfig(rotation_scale=2.0, translation_scale=0.15)
-    config = SamplerConfig(steps=100, step_rule=step_rule, step_scale=step_scale)
+    config = SamplerConfig(steps=100, step_scale=step_scale, noise_scale=noise_scale)
     gen = torch.Generator().manual_seed(0)
     R_star = random_rotation(1, gen)
     t_star = torch.tensor([[0.05, -0.02, 0.03]])
@@ -88,7 +89,7 @@ def test_score_norm_step_rule_runs_per_group():
     """The paper's step α = γ / mean‖s‖² is shared only within a group: a group whose scores are
     large must not shrink the other group's steps."""
     diffusion = DiffusionConfig()
-    config = SamplerConfig(steps=3, step_rule="score_norm", step_scale=0.48, noise_free_steps=3)
+    config = SamplerConfig(steps=3, step_rule="score_norm", step_scale=0.48, noise_free_steps=3, rank_units="score")
     R = torch.eye(3).expand(4, 3, 3)
     t = torch.zeros(4, 3)
     seen = []
@@ -102,3 +103,44 @@ def test_score_norm_step_rule_runs_per_group():
                    torch.tensor([0, 0, 1, 1]), config, diffusion)
     # Group 0: α = 0.48 / 1² → step 0.48 per iteration; group 1: α = 0.48 / 100² → 0.0048.
     torch.testing.assert_close(out.t[:, 0], torch.tensor([1.44, 1.44, 0.0144, 0.0144]))
+
+
+def test_denoising_error_is_the_dsm_loss_of_the_pose_under_an_analytic_score():
+    """Under the exact score of a point mass at (R*, t*), a particle there has zero denoising
+    error, and one displaced by d in translation has error mean_τ ‖d / std_t(τ)‖²."""
+    from model.diffusion import noise_scales
+    from model.sampler import denoising_error
+
+    diffusion = DiffusionConfig(rotation_scale=2.0, translation_scale=0.25)
+    config = SamplerConfig(rank_units="denoising", rank_times=(0.05, 0.2), rank_draws=3)
+    gen = torch.Generator().manual_seed(0)
+    R_star = random_rotation(1, gen)
+    t_star = torch.tensor([[0.05, -0.02, 0.03]])
+    shift = torch.tensor([0.0, 0.03, 0.0])
+    R = torch.cat([R_star, R_star, R_star @ so3_exp(torch.tensor([[0.0, 0.6, 0.0]]))])
+    t = torch.cat([t_star, t_star + shift, t_star])
+    noise = step_noise(3, config, gen)[config.steps:]
+    err = denoising_error(analytic_score(R_star, t_star, diffusion), lambda R, t: t[:, None, :], R, t, noise,
+                          config, diffusion)
+    std_t = noise_scales(torch.tensor(config.rank_times), diffusion)[:, 0]
+    expected = (shift.norm() ** 2 / std_t**2).mean()
+    assert float(err[0]) < 1e-8
+    torch.testing.assert_close(err[1], expected, rtol=1e-4, atol=0)
+    assert float(err[2]) > 1.0  # 0.6 rad off, against rotation stds of 0.44 and 0.84 rad
+    assert torch.argsort(err).tolist()[0] == 0
+
+
+def test_ranking_draws_are_shared_by_the_particles_of_a_group():
+    config = SamplerConfig(steps=7, rank_units="denoising", rank_times=(0.1, 0.3), rank_draws=2)
+    noise = step_noise(5, config, torch.Generator().manual_seed(1))
+    assert noise.shape == (7 + 4, 5, 6)
+    assert not torch.equal(noise[0, 0], noise[0, 1])  # Langevin noise is per particle
+    torch.testing.assert_close(noise[7:], noise[7:, :1].expand(-1, 5, -1))
+    assert step_noise(5, SamplerConfig(steps=7, rank_units="score"), torch.Generator()).shape == (7, 5, 6)
+
+
+@pytest.mark.parametrize("bad", [dict(rank_units="radians"), dict(rank_times=()), dict(rank_times=(0.0,)),
+                                 dict(rank_draws=0)])
+def test_bad_ranking_settings_are_refused(bad):
+    with pytest.raises(ValueError, match="rank_"):
+        SamplerConfig(**bad)

@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from model.selection import latent_distance, rank_order
+from model.selection import latent_distance, rank_order, ranking_norm
 
 
 def test_rank_by_score_picks_smallest_final_score_norm():
@@ -30,3 +30,19 @@ def test_latent_distance_is_mean_not_sum_of_vector_distances():
 def test_unknown_rule_is_rejected():
     with pytest.raises(ValueError, match="selection"):
         rank_order("oracle", torch.zeros(2), torch.zeros(2))
+
+
+def test_noise_units_weigh_each_dimension_by_its_noise_std():
+    # Translation noise 8x smaller than rotation noise: in score units a small translation offset
+    # outranks a large rotation one; in noise units the rotation error counts as what it is.
+    std = torch.tensor([0.25, 0.25, 0.25, 2.0, 2.0, 2.0]).expand(2, 6)
+    score = torch.tensor([[2.0, 0, 0, 0, 0, 0], [0, 0, 0, 0.5, 0, 0]])
+    assert rank_order("score", ranking_norm(score, std, "score"), torch.zeros(2)).tolist() == [1, 0]
+    noise = ranking_norm(score, std, "noise")
+    torch.testing.assert_close(noise, torch.tensor([0.5, 1.0]))
+    assert rank_order("score", noise, torch.zeros(2)).tolist() == [0, 1]
+
+
+def test_unknown_ranking_units_are_rejected():
+    with pytest.raises(ValueError, match="rank_units"):
+        ranking_norm(torch.zeros(2, 6), torch.ones(2, 6), "radians")

@@ -88,9 +88,22 @@ def test_evaluate_renders_the_object_without_the_cache(dataset, tmp_path):
     save_checkpoint(ScoreModel(tiny()), tmp_path / "m")
     out = tmp_path / "eval"
     assert cli(["evaluate", "--data", str(dataset), "--checkpoint", str(tmp_path / "m"), "--out", str(out),
-                "--particles", "2", "--steps", "3", "--render-interval", "2", "--no-latent-cache", "--limit", "2"]) == 0
+                "--particles", "2", "--steps", "3", "--render-interval", "2", "--no-latent-cache", "--limit", "2",
+                "--sampler", "noise_scale=0.01,rank_units=score"]) == 0
     settings = json.loads((out / "summary.json").read_text())["settings"]
     assert settings["latent_cache_directions"] is None and settings["render_interval"] == 2
+    assert settings["sampler"]["noise_scale"] == 0.01 and settings["sampler"]["rank_units"] == "score"
+
+
+@pytest.mark.parametrize("text, named", [("noise_scal=0.1", "noise_scal"), ("rank_units=radians", "rank_units"),
+                                          ("rank_draws=two", "rank_draws")])
+def test_evaluate_refuses_a_bad_sampler_setting_naming_it(dataset, tmp_path, capsys, text, named):
+    with pytest.raises(SystemExit) as exit_info:
+        cli(["evaluate", "--data", str(dataset), "--out", str(tmp_path / "eval"), "--sampler", text])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "--sampler" in err and named in err
+    assert not (tmp_path / "eval").exists()
 
 
 def test_data_parallel_training_with_two_cpu_processes(dataset, tmp_path):
@@ -141,8 +154,8 @@ def test_bench_compares_modes_and_drives_the_server(dataset, tmp_path):
     report = json.loads((out / "bench.json").read_text())
     modes = {r["mode"]: r for r in report["modes"]}
     assert set(modes) == {"k1", "k10", "cache"}
-    # Object encodes per pose: ⌊L/k⌋ + 1 when rendering, none with the cache.
-    assert modes["k1"]["encodes_per_pose"] == 13 and modes["k10"]["encodes_per_pose"] == 2
+    # Object encodes per pose: ⌊L/k⌋ + 1 when rendering (and the ranking's 16 draws at k = 1), none with the cache.
+    assert modes["k1"]["encodes_per_pose"] == 13 + 16 and modes["k10"]["encodes_per_pose"] == 2
     assert modes["cache"]["encodes_per_pose"] == 0 and modes["cache"]["table_build_s_per_object"] > 0
     assert all(r["targets"] == 2 and 0 <= r["acc_score"] <= r["acc_oracle"] <= 1 for r in modes.values())
     assert report["cache_speedup_vs_k1"] == pytest.approx(

@@ -52,8 +52,8 @@ def test_warm_start_tracks_from_the_previous_pose(server, client):
     results = list(client.stream(sequence(server, 4), TrackingOptions()))
     assert [r.objects[0].tracking for r in results] == ["initialised", "tracked", "tracked", "tracked"]
     # Render interval 1: the full search encodes at each of its 6 steps and at the end (7); each
-    # warm start runs ceil(0.15 × 6) = 1 step, so 2 encodes.
-    assert server.estimator.object_encodes - encodes_before == 7 + 3 * 2
+    # warm start runs ceil(0.15 × 6) = 1 step, so 2 encodes; each run's ranking renders 16 draws.
+    assert server.estimator.object_encodes - encodes_before == (7 + 16) + 3 * (2 + 16)
     for prev, cur in zip(results, results[1:]):
         # One small step from particles drawn around the previous pose stays near it.
         assert np.linalg.norm(cur.objects[0].best.t - prev.objects[0].best.t) < 0.1
