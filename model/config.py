@@ -194,3 +194,24 @@ def load_config(name_or_path: str) -> ModelConfig:
     if not path.is_file():
         raise ValueError(f"unknown model config '{name_or_path}': not a preset {sorted(PRESETS)} nor a file")
     return ModelConfig.from_json(path)
+
+
+def parse_settings(config: type, text: str) -> dict:
+    """``'noise_scale=0.01,rank_units=score'`` -> ``{'noise_scale': 0.01, 'rank_units': 'score'}``,
+    typed by the defaults of the dataclass ``config`` (a tuple's items are ``:``-separated:
+    ``rank_times=0.1:0.2``). Raises ``ValueError`` naming an unknown setting or a mistyped value."""
+    fields = {f.name for f in dataclasses.fields(config)}
+    out: dict[str, Any] = {}
+    for item in filter(None, text.split(",")):
+        name, _, value = item.partition("=")
+        if name not in fields:
+            raise ValueError(f"unknown setting '{name}'; known: {', '.join(sorted(fields))}")
+        default = getattr(config, name)
+        try:
+            if isinstance(default, tuple):
+                out[name] = tuple(float(x) for x in value.split(":"))
+            else:
+                out[name] = value if isinstance(default, str) else type(default)(value)
+        except ValueError:
+            raise ValueError(f"setting {name}: '{value}' is not a {type(default).__name__}") from None
+    return out

@@ -31,6 +31,7 @@ from .latent_cache import (
 )
 from .network import ScoreModel
 from .render import partial_render
+from .refine import RefineConfig, icp
 from .sampler import SamplerConfig, initial_particles, langevin, step_noise
 from .selection import RULES, latent_distance, rank_order
 
@@ -142,6 +143,8 @@ class PoseEstimator:
         latent_cache: look object latents up in per-object tables (:mod:`model.latent_cache`)
             instead of rendering and encoding them: every step sees a fresh latent, as k = 1 does,
             and ``render_interval`` is ignored. ``None`` renders every k-th step.
+        refine: ICP every final particle onto the observed cloud (:mod:`model.refine`); the
+            ranking stays the sampler's. ``None`` (the default) returns the sampler's poses.
     """
 
     def __init__(
@@ -153,6 +156,7 @@ class PoseEstimator:
         encoder_batch: int = 8,
         compile: bool = False,
         latent_cache: LatentCacheConfig | None = None,
+        refine: RefineConfig | None = None,
     ):
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
@@ -163,6 +167,7 @@ class PoseEstimator:
         self._encode = torch.compile(self.model.encode, dynamic=False) if compile else self.model.encode
         self.object_encodes = 0  # running count, for tests and metrics
         self.latent_cache = latent_cache
+        self.refine = refine
         self._tables: dict[bytes, LatentTable] = {}  # object cloud bytes -> its table
         self._encoder_hash: str | None = None
 
@@ -314,13 +319,19 @@ class PoseEstimator:
         )
         score_norm = out.rank_key
         latent_dist = latent_distance(z_s, out.z_o) * unit
-        t_cam = (out.t + centroid_t[groups_t]) * unit
+        R_out, t_out = out.R, out.t
+        if self.refine is not None:
+            scene_t = torch.stack(scenes).to(dev)[groups_t]
+            refined = [icp(sc, pts, nrm, Rg, tg, cam, self.refine) for sc, (pts, nrm), Rg, tg, cam in zip(
+                scene_t.split(counts), objects, R_out.split(counts), t_out.split(counts), particle_cameras.split(counts))]
+            R_out, t_out = torch.cat([r for r, _ in refined]), torch.cat([t for _, t in refined])
+        t_cam = (t_out + centroid_t[groups_t]) * unit
         results = []
         for g, req in enumerate(requests):
             sl = slice(sum(counts[:g]), sum(counts[: g + 1]))
             order = rank_order(req.params.selection, score_norm[sl], latent_dist[sl])
             keep = order[: req.params.num_hypotheses or len(order)]
-            R_g, t_g = out.R[sl].cpu().numpy(), t_cam[sl].cpu().numpy()
+            R_g, t_g = R_out[sl].cpu().numpy(), t_cam[sl].cpu().numpy()
             hyps = [
                 Hypothesis(
                     R=R_g[i].astype(np.float64), t=t_g[i].astype(np.float64),

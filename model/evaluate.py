@@ -18,10 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
+from .config import parse_settings
 from .engine import EstimationRequest, InferenceParams, ObjectCloud, PoseEstimator
 from .latent_cache import LatentCacheConfig, default_cache_dir
 from .metrics import ACC_THRESHOLD, AUC_THRESHOLDS, auc, pose_error, rank_correlation, recall, recall_curve
-from .sampler import SamplerConfig, parse_sampler_settings
+from .refine import RefineConfig
+from .sampler import SamplerConfig
 
 RULES = ("score", "latent", "single", "oracle")
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "assets" / "model" / "default"
@@ -227,6 +229,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sampler", type=sampler_config, default=SamplerConfig(), metavar="FIELD=VALUE,...",
                    help="sampler settings over the defaults, e.g. the paper's sampler and ranking: "
                         "'noise_scale=0.01,rank_units=score'")
+    p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
+                   help="ICP every final particle onto the observed depth (the default; not the paper's method)")
     p.add_argument("--limit", type=int, default=None, help="evaluate only the first N targets")
     p.add_argument("--bf16", action="store_true", help="encode under bf16 autocast")
     p.add_argument("--compile", action="store_true", help="torch.compile the encoder")
@@ -238,7 +242,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def sampler_config(text: str) -> SamplerConfig:
     """The defaults with ``text``'s settings; a bad one is an argparse error naming it."""
     try:
-        return SamplerConfig(**parse_sampler_settings(text))
+        return SamplerConfig(**parse_settings(SamplerConfig, text))
     except ValueError as e:
         raise argparse.ArgumentTypeError(str(e)) from None
 
@@ -266,7 +270,7 @@ def run(args: argparse.Namespace) -> int:
     sampler = args.sampler
     estimator = PoseEstimator.from_checkpoint(args.checkpoint, device=args.device, bf16=args.bf16, compile=args.compile,
                                               latent_cache=cache_config(args) if args.latent_cache else None,
-                                              sampler=sampler)
+                                              sampler=sampler, refine=RefineConfig() if args.refine else None)
     params = InferenceParams(particles=args.particles, steps=args.steps, render_interval=args.render_interval,
                              selection=args.selection, seed=args.seed)
     results = run_evaluation(estimator, args.data, args.split, params, limit=args.limit)
@@ -275,7 +279,7 @@ def run(args: argparse.Namespace) -> int:
     summary["settings"] = {**asdict(params), "checkpoint": str(args.checkpoint), "data": str(args.data),
                            "split": args.split, "bf16": args.bf16, "compile": args.compile, "device": args.device,
                            "latent_cache_directions": args.cache_directions if args.latent_cache else None,
-                           "sampler": asdict(sampler)}
+                           "sampler": asdict(sampler), "refine": asdict(RefineConfig()) if args.refine else None}
     write_csv(args.out / "results.csv", results, args.selection)
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
     plot_recall(args.out / "recall.png", results)

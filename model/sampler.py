@@ -19,7 +19,6 @@ rendered too (``T·K`` more encodes); at k > 1 they are moved from the last rend
 """
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import Callable, Literal
 
@@ -81,27 +80,6 @@ class SamplerConfig:
     def rank_noise_rows(self) -> int:
         """Noise draws the denoising ranking takes per particle (0 for the other units)."""
         return len(self.rank_times) * self.rank_draws if self.rank_units == "denoising" else 0
-
-
-def parse_sampler_settings(text: str) -> dict:
-    """``'noise_scale=0.01,rank_units=score'`` -> ``{'noise_scale': 0.01, 'rank_units': 'score'}``,
-    typed by :class:`SamplerConfig` (a tuple's items are ``:``-separated: ``rank_times=0.1:0.2``).
-    Raises ``ValueError`` naming an unknown setting or a value of the wrong type."""
-    fields = {f.name: f for f in dataclasses.fields(SamplerConfig)}
-    out = {}
-    for item in filter(None, text.split(",")):
-        name, _, value = item.partition("=")
-        if name not in fields:
-            raise ValueError(f"unknown sampler setting '{name}'; known: {', '.join(sorted(fields))}")
-        default = getattr(SamplerConfig, name)
-        try:
-            if isinstance(default, tuple):
-                out[name] = tuple(float(x) for x in value.split(":"))
-            else:
-                out[name] = value if isinstance(default, str) else type(default)(value)
-        except ValueError:
-            raise ValueError(f"sampler setting {name}: '{value}' is not a {type(default).__name__}") from None
-    return out
 
 
 @dataclass

@@ -32,6 +32,7 @@ from client.types import Frame
 from model.data.objects import load_models, object_cloud
 from model.engine import InferenceParams, ObjectCloud, PoseEstimator
 from model.evaluate import DEFAULT_CHECKPOINT, add_cache_arguments, cache_config, run_evaluation, summarise
+from model.refine import RefineConfig
 
 from . import logs
 from .app import PoseServer
@@ -56,6 +57,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--compile", action="store_true", help="torch.compile the encoder")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     p.add_argument("--device", default="cpu")
+    p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
+                   help="ICP the final poses onto the depth (the default of evaluate and serve)")
     add_cache_arguments(p)
 
 
@@ -73,7 +76,7 @@ def accuracy_rows(args: argparse.Namespace) -> list[dict]:
     import torch
 
     rendering = PoseEstimator.from_checkpoint(args.checkpoint, device=args.device, bf16=args.bf16,
-                                              compile=args.compile)
+                                              compile=args.compile, refine=RefineConfig() if args.refine else None)
     rows = []
     for mode in args.modes:
         k = MODES[mode]
@@ -128,7 +131,7 @@ def server_rows(args: argparse.Namespace) -> list[dict]:
         latent_cache_dir=str(cache_config(args).cache_dir), workers=most + 2, max_queue_size=2 * most,
         max_batch_particles=most * args.particles, max_particles=args.particles,
         max_steps=max(args.steps, ServerConfig.max_steps),
-        default_particles=args.particles, default_steps=args.steps,
+        default_particles=args.particles, default_steps=args.steps, refine=args.refine,
     )
     server = PoseServer(config)
     frames = single_object_frames(args.data, args.split, most * args.requests,

@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
+from model.config import parse_settings
+from model.sampler import SamplerConfig
 from model.selection import RULES
 
 REPO = Path(__file__).resolve().parents[1]
@@ -51,6 +53,10 @@ class ServerConfig:
                                     "model and mesh: tables persist on disk) instead of rendering and encoding "
                                     "them; k = 1 fidelity at k ≫ 10 speed, and what the bundled head is trained on")
     latent_cache_directions: int = _opt(2562, "viewing directions per object table")
+    refine: bool = _opt(True, "ICP every final pose onto the observed depth (not the paper's method: "
+                              "--no-refine turns it off; about 2× the inference time with the latent cache)")
+    sampler: str = _opt("", "sampler settings over the defaults, FIELD=VALUE,... (the paper's sampler and ranking: "
+                            "noise_scale=0.01,rank_units=score)")
     latent_cache_dir: str = _opt("", "where tables persist, keyed by encoder and mesh hashes "
                                      "(empty: $PARTICLEPOSE_CACHE_DIR or ~/.cache/particlepose/latents)")
     torch_threads: int = _opt(0, "CPU threads of torch's operators (0: torch's default); 1 avoids "
@@ -105,6 +111,10 @@ class ServerConfig:
                 problems.append(f"{name} must be ≥ 0, got {getattr(self, name)}")
         if self.latent_cache_directions < 4:
             problems.append(f"latent_cache_directions must be ≥ 4, got {self.latent_cache_directions}")
+        try:
+            sampler_config(self.sampler)
+        except ValueError as e:
+            problems.append(f"sampler: {e}")
         if self.torch_threads < 0:
             problems.append(f"torch_threads must be ≥ 0, got {self.torch_threads}")
         if self.default_num_hypotheses < 0:
@@ -135,6 +145,11 @@ class ServerConfig:
     @property
     def tls(self) -> bool:
         return bool(self.tls_cert)
+
+
+def sampler_config(text: str) -> SamplerConfig:
+    """The sampler defaults with the ``sampler`` setting's ``FIELD=VALUE,...`` applied."""
+    return SamplerConfig(**parse_settings(SamplerConfig, text))
 
 
 def _fields() -> dict[str, tuple[type, dataclasses.Field]]:

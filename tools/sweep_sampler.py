@@ -15,7 +15,9 @@ import torch
 from model.engine import InferenceParams, PoseEstimator
 from model.evaluate import run_evaluation, summarise
 from model.latent_cache import LatentCacheConfig
-from model.sampler import SamplerConfig, parse_sampler_settings
+from model.refine import RefineConfig
+from model.config import parse_settings
+from model.sampler import SamplerConfig
 
 
 def main() -> None:
@@ -27,14 +29,17 @@ def main() -> None:
     p.add_argument("--latent-cache", action="store_true")
     p.add_argument("--cache-dir", type=Path, default=None)
     p.add_argument("--threads", type=int, default=0)
+    p.add_argument("--refine", default=None, metavar="FIELD=VALUE,...", nargs="?", const="",
+                   help="ICP the final particles onto the depth, with these RefineConfig settings")
     p.add_argument("variants", nargs="*", default=[""], help="field=value[,field=value]; none: the defaults")
     a = p.parse_args()
     if a.threads:
         torch.set_num_threads(a.threads)
     cache = LatentCacheConfig(cache_dir=a.cache_dir) if a.latent_cache else None
-    est = PoseEstimator.from_checkpoint(a.checkpoint, bf16=True, compile=True, latent_cache=cache)
+    est = PoseEstimator.from_checkpoint(a.checkpoint, bf16=True, compile=True, latent_cache=cache,
+                                        refine=None if a.refine is None else RefineConfig(**parse_settings(RefineConfig, a.refine)))
     for text in a.variants:
-        est.sampler = dataclasses.replace(SamplerConfig(), **parse_sampler_settings(text))  # tables and compiled encoder kept
+        est.sampler = dataclasses.replace(SamplerConfig(), **parse_settings(SamplerConfig, text))  # tables and compiled encoder kept
         params = InferenceParams(steps=est.sampler.steps, render_interval=a.k)
         start = time.time()
         results = run_evaluation(est, a.data, "test", params, limit=a.limit, progress=False)

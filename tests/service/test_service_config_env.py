@@ -34,3 +34,18 @@ def test_a_badly_typed_variable_names_itself(var, value):
 def test_environment_values_are_validated_like_any_other():
     with pytest.raises(ConfigError, match="max_queue_size"):
         config_from_args(parse([]), {"PARTICLEPOSE_MAX_QUEUE_SIZE": "0"})
+
+
+@pytest.mark.parametrize("text, named", [("noise_scal=0.1", "noise_scal"), ("rank_units=radians", "rank_units"),
+                                          ("steps=many", "steps")])
+def test_a_bad_sampler_setting_is_refused_naming_it(text, named):
+    with pytest.raises(ConfigError, match=f"sampler: .*{named}"):
+        config_from_args(parse(["--sampler", text]), {})
+
+
+def test_the_sampler_setting_reaches_the_estimator(make_server):
+    server = make_server(start=False, sampler="noise_scale=0.01,rank_units=score")
+    assert (server.estimator.sampler.noise_scale, server.estimator.sampler.rank_units) == (0.01, "score")
+    default = make_server(start=False).estimator
+    assert default.sampler.rank_units == "denoising" and default.refine is not None
+    assert make_server(start=False, refine=False).estimator.refine is None

@@ -1,0 +1,88 @@
+"""Depth refinement of pose hypotheses: trimmed point-to-plane ICP against the observed cloud.
+
+Not part of the paper's method: ``PoseEstimator(refine=RefineConfig())`` asks for it, and
+``evaluate`` and ``serve`` do by default (``--no-refine``). The diffusion's final poses are often
+in the right basin but a few millimetres or degrees off, which ADD at 0.1 diameters punishes, and
+the observed depth pins that down directly.
+
+Each iteration matches every observed point ``s`` to its nearest camera-facing model point ``q``
+(normal ``m``) at the current pose, drops the pairs farther than ``trim`` times their median
+distance (points of an occluder or the mask's edge), and takes one Gauss-Newton step on
+``Σ ((q − s)·m)²`` over a left-applied twist: point-to-plane error converges in a few steps on
+smooth surfaces, where point-to-point ICP crawls.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .render import facing_cosine
+from .se3 import so3_exp
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    iterations: int = 10
+    trim: float = 2.5  # pairs farther than trim × the median pair distance are dropped
+    scene_points: int = 256  # observed points matched (the first of the request's random sample)
+    model_points: int = 1024  # object cloud points matched against (the first of its shuffled cloud)
+    max_turn: float = 0.2  # radians per iteration
+    max_shift: float = 0.05  # network units (2.5 cm) per iteration
+
+    def __post_init__(self):
+        if self.iterations < 1:
+            raise ValueError(f"refine iterations must be ≥ 1, got {self.iterations}")
+        if self.scene_points < 3 or self.model_points < 3:
+            raise ValueError(f"refine scene_points and model_points must be ≥ 3, got {self.scene_points}, "
+                             f"{self.model_points}")
+        if not self.trim > 1.0:
+            raise ValueError(f"refine trim must be > 1, got {self.trim}")
+
+
+def clamp_norm(x: torch.Tensor, limit: float) -> torch.Tensor:
+    """Rows of ``x (B, 3)`` scaled down to norm ``limit`` where longer."""
+    norm = x.norm(dim=-1, keepdim=True)
+    return x * (limit / norm.clamp_min(limit))
+
+
+def icp(
+    scene: torch.Tensor, points: torch.Tensor, normals: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
+    camera: torch.Tensor, config: RefineConfig = RefineConfig(),
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Refine the poses ``R (P, 3, 3), t (P, 3)`` of one object onto its observed cloud.
+
+    ``scene (P, N, 3)`` observed points and ``camera (P, 3)`` the camera centre, in the poses'
+    frame; ``points, normals (M, 3)`` the object cloud, object frame. Returns refined ``R, t``.
+    """
+    scene = scene[:, : config.scene_points]
+    points, normals = points[: config.model_points], normals[: config.model_points]
+    centre = scene.mean(1, keepdim=True)
+    for _ in range(config.iterations):
+        posed, cos = facing_cosine(points, normals, R, t, camera)
+        # Squared distances as ‖q‖² − 2 s·q (+‖s‖², the same for a row), back-facing points pushed
+        # out of reach: one batched matmul, some 2× faster than cdist and a mask.
+        reach = (posed * posed).sum(-1) + (cos > 0).to(posed.dtype) * 1e6
+        partial = torch.baddbmm(reach[:, None, :], scene, posed.transpose(1, 2), alpha=-2.0)
+        nearest, index = partial.min(-1)  # (P, N)
+        nearest = (nearest + (scene * scene).sum(-1)).clamp_min(0.0)
+        weight = (nearest <= config.trim**2 * nearest.median(-1, keepdim=True).values).to(scene.dtype)
+        pick = index[..., None].expand(-1, -1, 3)
+        q = posed.gather(1, pick)
+        m = (normals @ R.transpose(1, 2)).gather(1, pick)
+        residual = ((q - scene) * m).sum(-1)  # (P, N)
+        # The twist turns about the observed centroid c, so that a turn needs no shift to go with
+        # it: d residual / d (ω, v), the normal turning too, is ((s − c)×m, m).
+        J = torch.cat([torch.cross(scene - centre, m, dim=-1), m], dim=-1)
+        A = (J * weight[..., None]).transpose(1, 2) @ J
+        b = (J * (weight * residual)[..., None]).sum(1)
+        # Damping holds still what the visible surface does not constrain (a plane's slide, a
+        # sphere's spin), and a trust region keeps a far-off start from one wild step.
+        diag = A.diagonal(dim1=1, dim2=2)
+        A = A + torch.diag_embed(1e-4 * diag + 1e-6 * diag.mean(-1, keepdim=True))
+        step = -torch.linalg.solve(A.double(), b.double()).to(b.dtype)
+        step = torch.cat([clamp_norm(step[:, :3], config.max_turn), clamp_norm(step[:, 3:], config.max_shift)], dim=-1)
+        turn = so3_exp(step[:, :3])
+        R = turn @ R
+        t = centre[:, 0] + (turn @ (t - centre[:, 0])[..., None]).squeeze(-1) + step[:, 3:]
+    return R, t

@@ -1,0 +1,62 @@
+import numpy as np
+import pytest
+import torch
+
+from model.engine import EstimationRequest, InferenceParams, PoseEstimator
+from model.refine import RefineConfig, icp
+from model.render import facing_cosine
+from model.se3 import random_rotation, rotation_angle, so3_exp
+
+
+def ellipsoid(n: int, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """Surface samples and outward normals of a 20 × 12 × 6 cm ellipsoid: no symmetry ICP could slide along."""
+    axes = torch.tensor([0.10, 0.06, 0.03])
+    u = torch.nn.functional.normalize(torch.randn(n, 3, generator=gen), dim=-1)
+    return u * axes, torch.nn.functional.normalize(u / axes, dim=-1)
+
+
+def test_icp_pulls_perturbed_poses_onto_the_observed_surface_despite_an_occluder():
+    gen = torch.Generator().manual_seed(1)
+    points, normals = ellipsoid(1500, gen)
+    R_true, t_true = random_rotation(1, gen), torch.tensor([[0.02, -0.01, 0.8]])
+    camera = torch.zeros(1, 3)
+    posed, cos = facing_cosine(points, normals, R_true, t_true, camera)
+    observed = posed[0][cos[0] < 0]
+    observed = observed[torch.randperm(len(observed), generator=gen)[:300]]
+    clutter = t_true + torch.tensor([0.0, 0.0, -0.15]) + 0.02 * torch.randn(40, 3, generator=gen)  # an occluder in front
+    scene = torch.cat([observed, clutter])[torch.randperm(340, generator=gen)][None].expand(8, -1, -1)
+    R = R_true @ so3_exp(0.12 * torch.randn(8, 3, generator=gen))
+    t = t_true + 0.01 * torch.randn(8, 3, generator=gen)
+    R_fit, t_fit = icp(scene, points, normals, R, t, camera.expand(8, 3), RefineConfig(scene_points=340))
+    before = rotation_angle(R, R_true.expand(8, 3, 3))
+    after = rotation_angle(R_fit, R_true.expand(8, 3, 3))
+    assert float(before.min()) > 0.05
+    assert float(after.max()) < 0.01
+    assert float((t_fit - t_true).norm(dim=1).max()) < 2e-3
+
+
+@pytest.mark.parametrize("bad", [dict(iterations=0), dict(trim=1.0), dict(scene_points=2)])
+def test_bad_refine_settings_are_refused(bad):
+    with pytest.raises(ValueError, match="refine"):
+        RefineConfig(**bad)
+
+
+def mean_fit(hypotheses, obj, scene) -> float:
+    """Mean distance from each observed point to the nearest model point at each hypothesis."""
+    out = []
+    for h in hypotheses:
+        posed = obj.points @ h.R.T + h.t
+        out.append(np.linalg.norm(scene[:, None] - posed[None], axis=-1).min(1).mean())
+    return float(np.mean(out))
+
+
+def test_refined_hypotheses_fit_the_depth_better(tiny_model, box_object, box_scene):
+    params = InferenceParams(particles=6, steps=8, seed=3)
+    plain = PoseEstimator(tiny_model).estimate(EstimationRequest(box_scene, box_object, params))
+    refined = PoseEstimator(tiny_model, refine=RefineConfig()).estimate(EstimationRequest(box_scene, box_object, params))
+    # The ranking is the sampler's: refinement moves poses, it does not reorder them.
+    assert [h.particle for h in refined.hypotheses] == [h.particle for h in plain.hypotheses]
+    assert [h.score_norm for h in refined.hypotheses] == [h.score_norm for h in plain.hypotheses]
+    assert mean_fit(refined.hypotheses, box_object, box_scene) < 0.5 * mean_fit(plain.hypotheses, box_object, box_scene)
+    for h in refined.hypotheses:
+        np.testing.assert_allclose(h.R @ h.R.T, np.eye(3), atol=1e-5)
