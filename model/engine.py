@@ -112,7 +112,7 @@ class EstimationRequest:
 class Hypothesis:
     R: np.ndarray  # (3, 3), object -> camera
     t: np.ndarray  # (3,), metres
-    score_norm: float  # the ranking norm of the final score (SamplerConfig.rank_units, rank_time)
+    score_norm: float  # what ranks by score, smaller first (SamplerConfig.rank_units): by default the denoising error
     latent_distance: float  # mean ‖z_s,i − z_o,i‖, metres
     rank: int  # 1 is best under the request's selection rule
     particle: int  # index of the particle in the request's draw (rank-independent)

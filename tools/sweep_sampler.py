@@ -4,6 +4,10 @@ Each variant is a comma-separated list of SamplerConfig fields, e.g.
 
     python tools/sweep_sampler.py --checkpoint runs/x/best --data /work/data/eval_hemi --limit 160 \
         --latent-cache --cache-dir runs/latent_cache  step_scale=0.3  step_scale=0.6,noise_free_steps=10
+
+``--refine SETTINGS`` ICPs the final particles (the default of evaluate and serve), with
+RefineConfig settings in the same form (``--refine ''`` for its defaults,
+``--refine model_points=512,iterations=6``).
 """
 import argparse
 import dataclasses
@@ -29,8 +33,8 @@ def main() -> None:
     p.add_argument("--latent-cache", action="store_true")
     p.add_argument("--cache-dir", type=Path, default=None)
     p.add_argument("--threads", type=int, default=0)
-    p.add_argument("--refine", default=None, metavar="FIELD=VALUE,...", nargs="?", const="",
-                   help="ICP the final particles onto the depth, with these RefineConfig settings")
+    p.add_argument("--refine", default=None, metavar="FIELD=VALUE,...",
+                   help="ICP the final particles onto the depth, with these RefineConfig settings ('' for its defaults)")
     p.add_argument("variants", nargs="*", default=[""], help="field=value[,field=value]; none: the defaults")
     a = p.parse_args()
     if a.threads:
