@@ -196,10 +196,11 @@ def load_config(name_or_path: str) -> ModelConfig:
     return ModelConfig.from_json(path)
 
 
-def parse_settings(config: type, text: str) -> dict:
-    """``'noise_scale=0.01,rank_units=score'`` -> ``{'noise_scale': 0.01, 'rank_units': 'score'}``,
-    typed by the defaults of the dataclass ``config`` (a tuple's items are ``:``-separated:
-    ``rank_times=0.1:0.2``). Raises ``ValueError`` naming an unknown setting or a mistyped value."""
+def from_settings(config: type, text: str):
+    """The dataclass ``config`` with its defaults overridden by ``text``:
+    ``from_settings(SamplerConfig, 'noise_scale=0.01,rank_units=score')``. Values are typed by the
+    defaults (a tuple's items are ``:``-separated: ``rank_times=0.1:0.2``). Raises ``ValueError``
+    naming an unknown setting, a mistyped value, or what the dataclass itself refuses."""
     fields = {f.name for f in dataclasses.fields(config)}
     out: dict[str, Any] = {}
     for item in filter(None, text.split(",")):
@@ -214,4 +215,4 @@ def parse_settings(config: type, text: str) -> dict:
                 out[name] = value if isinstance(default, str) else type(default)(value)
         except ValueError:
             raise ValueError(f"setting {name}: '{value}' is not a {type(default).__name__}") from None
-    return out
+    return config(**out)

@@ -321,9 +321,9 @@ class PoseEstimator:
         latent_dist = latent_distance(z_s, out.z_o) * unit
         R_out, t_out = out.R, out.t
         if self.refine is not None:
-            scene_t = torch.stack(scenes).to(dev)[groups_t]
-            refined = [icp(sc, pts, nrm, Rg, tg, cam, self.refine) for sc, (pts, nrm), Rg, tg, cam in zip(
-                scene_t.split(counts), objects, R_out.split(counts), t_out.split(counts), particle_cameras.split(counts))]
+            refined = [icp(sc.to(dev).expand(n, -1, -1), pts, nrm, Rg, tg, cam.expand(n, 3), self.refine)
+                       for sc, n, (pts, nrm), Rg, tg, cam in zip(
+                           scenes, counts, objects, R_out.split(counts), t_out.split(counts), cameras)]
             R_out, t_out = torch.cat([r for r, _ in refined]), torch.cat([t for _, t in refined])
         t_cam = (t_out + centroid_t[groups_t]) * unit
         results = []

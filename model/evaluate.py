@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import parse_settings
+from .config import from_settings
 from .engine import EstimationRequest, InferenceParams, ObjectCloud, PoseEstimator
 from .latent_cache import LatentCacheConfig, default_cache_dir
 from .metrics import ACC_THRESHOLD, AUC_THRESHOLDS, auc, pose_error, rank_correlation, recall, recall_curve
@@ -242,7 +242,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def sampler_config(text: str) -> SamplerConfig:
     """The defaults with ``text``'s settings; a bad one is an argparse error naming it."""
     try:
-        return SamplerConfig(**parse_settings(SamplerConfig, text))
+        return from_settings(SamplerConfig, text)
     except ValueError as e:
         raise argparse.ArgumentTypeError(str(e)) from None
 
@@ -267,10 +267,10 @@ def run(args: argparse.Namespace) -> int:
         import torch
 
         torch.set_num_threads(args.threads)
-    sampler = args.sampler
+    refine = RefineConfig() if args.refine else None
     estimator = PoseEstimator.from_checkpoint(args.checkpoint, device=args.device, bf16=args.bf16, compile=args.compile,
                                               latent_cache=cache_config(args) if args.latent_cache else None,
-                                              sampler=sampler, refine=RefineConfig() if args.refine else None)
+                                              sampler=args.sampler, refine=refine)
     params = InferenceParams(particles=args.particles, steps=args.steps, render_interval=args.render_interval,
                              selection=args.selection, seed=args.seed)
     results = run_evaluation(estimator, args.data, args.split, params, limit=args.limit)
@@ -279,7 +279,7 @@ def run(args: argparse.Namespace) -> int:
     summary["settings"] = {**asdict(params), "checkpoint": str(args.checkpoint), "data": str(args.data),
                            "split": args.split, "bf16": args.bf16, "compile": args.compile, "device": args.device,
                            "latent_cache_directions": args.cache_directions if args.latent_cache else None,
-                           "sampler": asdict(sampler), "refine": asdict(RefineConfig()) if args.refine else None}
+                           "sampler": asdict(args.sampler), "refine": asdict(refine) if refine else None}
     write_csv(args.out / "results.csv", results, args.selection)
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
     plot_recall(args.out / "recall.png", results)

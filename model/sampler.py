@@ -9,13 +9,14 @@ the last few steps.
 The object latent is re-rendered and re-encoded every k-th step. In between it is moved with the
 particle: the SE(3)-equivariant latent satisfies ``z_o(H) = R L + t`` for the object-frame latent
 ``L = H_ref⁻¹ z_o(H_ref)`` of the last render, exact while the visible point set is unchanged
-(DESIGN §4). After the last update the score is evaluated once more at ``t_min``, which is
-schedule step ``L``, so the number of object encodes is ``⌊L / k⌋ + 1``.
+(DESIGN §4). The object is rendered once more after the last update, which is schedule step
+``L``, so the number of object encodes is ``⌊L / k⌋ + 1``.
 
-The particles are then ranked by score (``rank_units``): by the norm of that final score, as the
-paper does, or by the network's denoising error at the final pose, which tells a right mode from
-a wrong one where the final score, near zero at both, cannot. At k = 1 its ``T·K`` noisy draws are
-rendered too (``T·K`` more encodes); at k > 1 they are moved from the last render.
+The particles are then ranked by score (``rank_units``): by the norm of a final score at
+``rank_time`` (``t_min`` by default), as the paper does, or by the network's denoising error at the
+final pose, which tells a right mode from a wrong one where the final score, near zero at both,
+cannot. At k = 1 its ``T·K`` noisy draws are rendered too (``T·K`` more encodes); at k > 1 they are
+moved from the last render.
 """
 from __future__ import annotations
 
@@ -88,8 +89,6 @@ class SamplerResult:
 
     R: torch.Tensor  # (P, 3, 3)
     t: torch.Tensor  # (P, 3)
-    score: torch.Tensor  # (P, 6) at the final pose, time rank_time (t_min by default)
-    score_std: torch.Tensor  # (P, 6) the noise std per dimension at that time
     rank_key: torch.Tensor  # (P,) what ranks by score, smallest first (SamplerConfig.rank_units)
     z_o: torch.Tensor  # (P, D, 3) object latent at the final pose
     encodes: int  # number of object render+encode calls
@@ -165,9 +164,6 @@ def langevin(
             delta = delta + torch.sqrt(2.0 * alpha) * config.noise_scale * noise[step].to(device, dtype)
         t = t + delta[:, :3]
         R = R @ so3_exp(delta[:, 3:])
-    final_time = torch.full((P,), config.rank_time or diffusion.t_min, dtype=dtype, device=device)
-    s = score_fn(z_o, R, t, final_time)
-    std = noise_scales(final_time, diffusion).to(s.dtype)
     if config.rank_units == "denoising":
         # The draws see latents as the steps do: rendered at k = 1, else moved from the last render.
         if config.render_interval == 1:
@@ -178,8 +174,10 @@ def langevin(
                 return transform_points(R_draw, t_draw, L_ref)
         rank_key = denoising_error(score_fn, draw_latent, R, t, noise[config.steps:].to(device, dtype), config, diffusion)
     else:
-        rank_key = ranking_norm(s, std, config.rank_units)
-    return SamplerResult(R=R, t=t, score=s, score_std=std, rank_key=rank_key, z_o=z_o, encodes=encodes)
+        final_time = torch.full((P,), config.rank_time or diffusion.t_min, dtype=dtype, device=device)
+        s = score_fn(z_o, R, t, final_time)
+        rank_key = ranking_norm(s, noise_scales(final_time, diffusion).to(s.dtype), config.rank_units)
+    return SamplerResult(R=R, t=t, rank_key=rank_key, z_o=z_o, encodes=encodes)
 
 
 def denoising_error(

@@ -29,12 +29,14 @@ from client.api import PoseClient
 from client.convert import SELECTIONS
 from client.stubs import pose_estimator_pb2 as pb
 from client.stubs import pose_estimator_pb2_grpc as pb_grpc
+from model.config import from_settings
 from model.engine import InferenceParams
 from model.refine import RefineConfig
+from model.sampler import SamplerConfig
 
 from . import auth, logs
 from .batcher import Batcher, BatcherConfig
-from .config import ConfigError, ServerConfig, add_arguments as add_config_arguments, config_from_args, sampler_config
+from .config import ConfigError, ServerConfig, add_arguments as add_config_arguments, config_from_args
 from .inference import Job, latent_cache_config, load_estimator, resolve_device, run_jobs, warmup_job
 from .limits import InFlightLimitInterceptor
 from .logs import event
@@ -88,7 +90,7 @@ class PoseServer:
             torch.set_num_threads(config.torch_threads)
         self.estimator, model_info = load_estimator(
             config.checkpoint, resolve_device(config.device), config.bf16, latent_cache_config(config), config.compile,
-            sampler_config(config.sampler), RefineConfig() if config.refine else None)
+            from_settings(SamplerConfig, config.sampler), RefineConfig() if config.refine else None)
         self.objects = load_objects(config.objects, self.estimator.config.cloud.object_points)
         self.metrics = Metrics()
         self.batcher = Batcher(

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
-from model.config import parse_settings
+from model.config import from_settings
 from model.sampler import SamplerConfig
 from model.selection import RULES
 
@@ -112,7 +112,7 @@ class ServerConfig:
         if self.latent_cache_directions < 4:
             problems.append(f"latent_cache_directions must be ≥ 4, got {self.latent_cache_directions}")
         try:
-            sampler_config(self.sampler)
+            from_settings(SamplerConfig, self.sampler)
         except ValueError as e:
             problems.append(f"sampler: {e}")
         if self.torch_threads < 0:
@@ -145,11 +145,6 @@ class ServerConfig:
     @property
     def tls(self) -> bool:
         return bool(self.tls_cert)
-
-
-def sampler_config(text: str) -> SamplerConfig:
-    """The sampler defaults with the ``sampler`` setting's ``FIELD=VALUE,...`` applied."""
-    return SamplerConfig(**parse_settings(SamplerConfig, text))
 
 
 def _fields() -> dict[str, tuple[type, dataclasses.Field]]:

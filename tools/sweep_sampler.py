@@ -10,17 +10,16 @@ RefineConfig settings in the same form (``--refine ''`` for its defaults,
 ``--refine model_points=512,iterations=6``).
 """
 import argparse
-import dataclasses
 import time
 from pathlib import Path
 
 import torch
 
+from model.config import from_settings
 from model.engine import InferenceParams, PoseEstimator
 from model.evaluate import run_evaluation, summarise
 from model.latent_cache import LatentCacheConfig
 from model.refine import RefineConfig
-from model.config import parse_settings
 from model.sampler import SamplerConfig
 
 
@@ -41,9 +40,9 @@ def main() -> None:
         torch.set_num_threads(a.threads)
     cache = LatentCacheConfig(cache_dir=a.cache_dir) if a.latent_cache else None
     est = PoseEstimator.from_checkpoint(a.checkpoint, bf16=True, compile=True, latent_cache=cache,
-                                        refine=None if a.refine is None else RefineConfig(**parse_settings(RefineConfig, a.refine)))
+                                        refine=None if a.refine is None else from_settings(RefineConfig, a.refine))
     for text in a.variants:
-        est.sampler = dataclasses.replace(SamplerConfig(), **parse_settings(SamplerConfig, text))  # tables and compiled encoder kept
+        est.sampler = from_settings(SamplerConfig, text)  # tables and compiled encoder kept
         params = InferenceParams(steps=est.sampler.steps, render_interval=a.k)
         start = time.time()
         results = run_evaluation(est, a.data, "test", params, limit=a.limit, progress=False)
