@@ -143,8 +143,10 @@ class PoseEstimator:
         latent_cache: look object latents up in per-object tables (:mod:`model.latent_cache`)
             instead of rendering and encoding them: every step sees a fresh latent, as k = 1 does,
             and ``render_interval`` is ignored. ``None`` renders every k-th step.
-        refine: ICP every final particle onto the observed cloud (:mod:`model.refine`); the
-            ranking stays the sampler's. ``None`` (the default) returns the sampler's poses.
+        refine: ICP every final particle onto the observed cloud (:mod:`model.refine`) before
+            the ranking, which then judges the refined poses. ``None`` returns the sampler's own
+            poses (the paper's output; then ``noise_scale=0.3, rank_times=(0.05, 0.1, 0.2, 0.3)``
+            rank best, see :class:`SamplerConfig`).
     """
 
     def __init__(
@@ -156,7 +158,7 @@ class PoseEstimator:
         encoder_batch: int = 8,
         compile: bool = False,
         latent_cache: LatentCacheConfig | None = None,
-        refine: RefineConfig | None = None,
+        refine: RefineConfig | None = RefineConfig(),
     ):
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
@@ -313,18 +315,20 @@ class PoseEstimator:
         def score_fn(z_o, R, t, time):
             return self.model.score(z_s, z_o, R, t, time)
 
+        def refine_fn(R: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            refined = [icp(sc.to(dev).expand(n, -1, -1), pts, nrm, Rg, tg, cam.expand(n, 3), self.refine)
+                       for sc, n, (pts, nrm), Rg, tg, cam in zip(
+                           scenes, counts, objects, R.split(counts), t.split(counts), cameras)]
+            return torch.cat([r for r, _ in refined]), torch.cat([t for _, t in refined])
+
         out = langevin(
             score_fn, latent_fn, torch.cat(R0).to(dev), torch.cat(t0).to(dev),
             torch.cat(noise, dim=1), groups_t, sampler, diffusion,
+            refine_fn=refine_fn if self.refine is not None else None,
         )
         score_norm = out.rank_key
         latent_dist = latent_distance(z_s, out.z_o) * unit
         R_out, t_out = out.R, out.t
-        if self.refine is not None:
-            refined = [icp(sc.to(dev).expand(n, -1, -1), pts, nrm, Rg, tg, cam.expand(n, 3), self.refine)
-                       for sc, n, (pts, nrm), Rg, tg, cam in zip(
-                           scenes, counts, objects, R_out.split(counts), t_out.split(counts), cameras)]
-            R_out, t_out = torch.cat([r for r, _ in refined]), torch.cat([t for _, t in refined])
         t_cam = (t_out + centroid_t[groups_t]) * unit
         results = []
         for g, req in enumerate(requests):

@@ -230,7 +230,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="sampler settings over the defaults, e.g. the paper's sampler and ranking: "
                         "'noise_scale=0.01,rank_units=score'")
     p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
-                   help="ICP every final particle onto the observed depth (the default; not the paper's method)")
+                   help="ICP every final particle onto the observed depth before ranking (the default; not the "
+                        "paper's method); without it, --sampler noise_scale=0.3,rank_times=0.05:0.1:0.2:0.3 ranks best")
     p.add_argument("--limit", type=int, default=None, help="evaluate only the first N targets")
     p.add_argument("--bf16", action="store_true", help="encode under bf16 autocast")
     p.add_argument("--compile", action="store_true", help="torch.compile the encoder")

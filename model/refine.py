@@ -1,9 +1,11 @@
 """Depth refinement of pose hypotheses: trimmed point-to-plane ICP against the observed cloud.
 
-Not part of the paper's method: ``PoseEstimator(refine=RefineConfig())`` asks for it, and
-``evaluate`` and ``serve`` do by default (``--no-refine``). The diffusion's final poses are often
-in the right basin but a few millimetres or degrees off, which ADD at 0.1 diameters punishes, and
-the observed depth pins that down directly.
+Not part of the paper's method, and on by default (``PoseEstimator(refine=None)`` and
+``--no-refine`` turn it off). The diffusion's final poses are often in the right basin but a few
+millimetres or degrees off, which ADD at 0.1 diameters punishes, and the observed depth pins that
+down directly. It runs before the ranking (``langevin(refine_fn=...)``), so the denoising error
+ranks the poses that are returned, and it lets the sampler spread its particles wider (more of
+them reach the right basin) since each needs only land near a mode.
 
 Each iteration matches every observed point ``s`` to its nearest camera-facing model point ``q``
 (normal ``m``) at the current pose, drops the pairs farther than ``trim`` times their median

@@ -12,11 +12,13 @@ particle: the SE(3)-equivariant latent satisfies ``z_o(H) = R L + t`` for the ob
 (DESIGN §4). The object is rendered once more after the last update, which is schedule step
 ``L``, so the number of object encodes is ``⌊L / k⌋ + 1``.
 
-The particles are then ranked by score (``rank_units``): by the norm of a final score at
-``rank_time`` (``t_min`` by default), as the paper does, or by the network's denoising error at the
-final pose, which tells a right mode from a wrong one where the final score, near zero at both,
-cannot. At k = 1 its ``T·K`` noisy draws are rendered too (``T·K`` more encodes); at k > 1 they are
-moved from the last render.
+An optional refinement (``refine_fn``: ICP onto the depth, :mod:`model.refine`) then moves the
+final particles, and their latent is taken again at the moved poses (one more encode at k = 1).
+The particles are ranked by score (``rank_units``) where they are returned: by the norm of a final
+score at ``rank_time`` (``t_min`` by default), as the paper does, or by the network's denoising
+error at the final pose, which tells a right mode from a wrong one where the final score, near
+zero at both, cannot. At k = 1 its ``T·K`` noisy draws are rendered too (``T·K`` more encodes); at
+k > 1 they are moved from the last render.
 """
 from __future__ import annotations
 
@@ -35,6 +37,8 @@ from .selection import ranking_norm
 LatentFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 # (z_o (P,D,3), R, t, time (P,)) -> score (P, 6)
 ScoreFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+# (R, t) -> (R, t): final particles moved before ranking.
+RefineFn = Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
 
 
 @dataclass(frozen=True)
@@ -42,16 +46,20 @@ class SamplerConfig:
     """``step_rule='sigma2'`` is annealed Langevin's ``α = γ·std(t)²`` per dimension (so a step
     moves a fraction γ of the way to the mode; γ = 1 is Tweedie's denoising step, straight to the
     posterior mean, and γ ≥ 2 diverges); ``'score_norm'`` is the paper's code,
-    ``α = γ / mean_p ‖s_p‖²`` per group (γ = 0.48 there). ``noise_scale`` η is 0.01 in the paper;
-    0.3 keeps the particles apart long enough to find more than one mode (on validation: best
-    particle 92.1 → 93.3%), which the denoising ranking then tells apart. Paper sampler and
-    ranking: ``noise_scale=0.01, rank_units='score'``."""
+    ``α = γ / mean_p ‖s_p‖²`` per group (γ = 0.48 there). ``noise_scale`` η is 0.01 in the paper.
+    The defaults are chosen on validation for ranking after ICP: η = 0.5 spreads the particles over
+    more modes (best of 20 after ICP: 96.7 → 97.4% and 96.5 → 97.9% on the two splits against
+    η = 0.3), ICP pulls each onto the depth, and the denoising error at small times (τ ≤ 0.1, the
+    refined poses being precise) tells the right one apart. η = 1 reaches further still (98.8%)
+    but ranks no better by score, and far worse by latent. Without ICP, η = 0.3 and
+    ``rank_times=(0.05, 0.1, 0.2, 0.3)`` rank best. Paper sampler and ranking:
+    ``noise_scale=0.01, rank_units='score'``."""
 
     steps: int = 100
     render_interval: int = 1
     step_rule: Literal["sigma2", "score_norm"] = "sigma2"
     step_scale: float = 1.0
-    noise_scale: float = 0.3
+    noise_scale: float = 0.5
     noise_free_steps: int = 5
     init_rotation: Literal["uniform", "wrapped_normal"] = "uniform"
     # Diffusion time of the final score that ranks the particles (0: the schedule's last, t_min).
@@ -62,7 +70,7 @@ class SamplerConfig:
     # of the network at the final pose, averaged over ``rank_draws`` noise draws at each of
     # ``rank_times``, a Monte-Carlo bound on the pose's negative log-likelihood under the model.
     rank_units: Literal["score", "noise", "denoising"] = "denoising"
-    rank_times: tuple[float, ...] = (0.05, 0.1, 0.2, 0.3)
+    rank_times: tuple[float, ...] = (0.02, 0.05, 0.1)
     rank_draws: int = 4
 
     def __post_init__(self):
@@ -131,6 +139,7 @@ def langevin(
     groups: torch.Tensor,
     config: SamplerConfig,
     diffusion: DiffusionConfig,
+    refine_fn: RefineFn | None = None,
 ) -> SamplerResult:
     """Run the sampler.
 
@@ -140,6 +149,8 @@ def langevin(
         noise: ``(steps + config.rank_noise_rows, P, 6)`` standard-normal draws, see :func:`step_noise`.
         groups: ``(P,)`` long, which problem each particle belongs to (0..G−1); the
             ``score_norm`` step size is shared within a group only.
+        refine_fn: moves the final particles before they are ranked (ICP onto the depth, see
+            :mod:`model.refine`), so the ranking judges the poses that are returned.
     """
     device, dtype = t.device, t.dtype
     P = t.shape[0]
@@ -164,6 +175,13 @@ def langevin(
             delta = delta + torch.sqrt(2.0 * alpha) * config.noise_scale * noise[step].to(device, dtype)
         t = t + delta[:, :3]
         R = R @ so3_exp(delta[:, 3:])
+    if refine_fn is not None:
+        R, t = refine_fn(R, t)
+        if config.render_interval == 1:
+            z_o = latent_fn(R, t)
+            encodes += 1
+        else:
+            z_o = transform_points(R, t, L_ref)
     if config.rank_units == "denoising":
         # The draws see latents as the steps do: rendered at k = 1, else moved from the last render.
         if config.render_interval == 1:

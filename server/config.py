@@ -53,8 +53,10 @@ class ServerConfig:
                                     "model and mesh: tables persist on disk) instead of rendering and encoding "
                                     "them; k = 1 fidelity at k ≫ 10 speed, and what the bundled head is trained on")
     latent_cache_directions: int = _opt(2562, "viewing directions per object table")
-    refine: bool = _opt(True, "ICP every final pose onto the observed depth (not the paper's method: "
-                              "--no-refine turns it off; about 2× the inference time with the latent cache)")
+    refine: bool = _opt(True, "ICP every final pose onto the observed depth before ranking (not the paper's "
+                              "method: --no-refine turns it off, and then sampler = "
+                              "noise_scale=0.3,rank_times=0.05:0.1:0.2:0.3 ranks best; about 2× the inference "
+                              "time with the latent cache)")
     sampler: str = _opt("", "sampler settings over the defaults, FIELD=VALUE,... (the paper's sampler and ranking: "
                             "noise_scale=0.01,rank_units=score)")
     latent_cache_dir: str = _opt("", "where tables persist, keyed by encoder and mesh hashes "

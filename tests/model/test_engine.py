@@ -22,7 +22,10 @@ def test_results_are_ranked_deterministic_and_complete(estimator, box_object, bo
     assert not np.allclose(a.best.t, c.best.t)
 
 
-def test_batched_requests_equal_single_requests(estimator, box_object, box_scene):
+def test_batched_requests_equal_single_requests(tiny_model, box_object, box_scene):
+    # Without ICP: from the untrained model's far-off poses its nearest-point matches can flip on
+    # the batch's rounding (docs/service.md), which this test would read as a change of pose.
+    estimator = PoseEstimator(tiny_model, refine=None)
     p1 = InferenceParams(particles=4, steps=6, seed=1)
     p2 = InferenceParams(particles=3, steps=6, seed=2, selection="latent", num_hypotheses=2)
     p3 = InferenceParams(particles=2, steps=4, render_interval=2, seed=3)

@@ -50,13 +50,17 @@ def mean_fit(hypotheses, obj, scene) -> float:
     return float(np.mean(out))
 
 
-def test_refined_hypotheses_fit_the_depth_better(tiny_model, box_object, box_scene):
+def test_refined_hypotheses_fit_the_depth_better_and_are_ranked_where_they_end(tiny_model, box_object, box_scene):
     params = InferenceParams(particles=6, steps=8, seed=3)
-    plain = PoseEstimator(tiny_model).estimate(EstimationRequest(box_scene, box_object, params))
-    refined = PoseEstimator(tiny_model, refine=RefineConfig()).estimate(EstimationRequest(box_scene, box_object, params))
-    # The ranking is the sampler's: refinement moves poses, it does not reorder them.
-    assert [h.particle for h in refined.hypotheses] == [h.particle for h in plain.hypotheses]
-    assert [h.score_norm for h in refined.hypotheses] == [h.score_norm for h in plain.hypotheses]
-    assert mean_fit(refined.hypotheses, box_object, box_scene) < 0.5 * mean_fit(plain.hypotheses, box_object, box_scene)
+    plain = PoseEstimator(tiny_model, refine=None).estimate(EstimationRequest(box_scene, box_object, params))
+    refined = PoseEstimator(tiny_model).estimate(EstimationRequest(box_scene, box_object, params))  # ICP: the default
+    # The same particles (one seed) before and after; the untrained model leaves some too far off
+    # for 10 iterations to close, so the gain is in the mean.
+    assert mean_fit(refined.hypotheses, box_object, box_scene) < 0.6 * mean_fit(plain.hypotheses, box_object, box_scene)
+    # The ranking judges the refined poses: their scores are not the unrefined ones, and they are in order.
+    by_particle = {h.particle: h.score_norm for h in plain.hypotheses}
+    assert all(h.score_norm != by_particle[h.particle] for h in refined.hypotheses)
+    scores = [h.score_norm for h in refined.hypotheses]
+    assert scores == sorted(scores)
     for h in refined.hypotheses:
         np.testing.assert_allclose(h.R @ h.R.T, np.eye(3), atol=1e-5)

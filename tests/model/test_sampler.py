@@ -36,14 +36,15 @@ def test_latent_transform_equals_reencoding_while_visible_set_is_unchanged(tiny_
     assert (moved - z2).norm() / z2.norm() < 1e-5
 
 
-@pytest.mark.parametrize("k, expected", [(1, 101 + 16), (10, 11), (7, 15)])
+@pytest.mark.parametrize("k, expected", [(1, 101 + 1 + 12), (10, 11), (7, 15)])
 def test_render_interval_sets_the_number_of_encoder_calls(estimator, box_object, box_scene, k, expected):
     calls = []
     estimator.model.encoder.register_forward_hook(lambda module, args, out: calls.append(len(args[0])))
     params = InferenceParams(particles=3, steps=100, render_interval=k)
     result = estimator.estimate(EstimationRequest(box_scene, box_object, params))
-    # One scene encode plus ⌊100/k⌋ + 1 object renders of all 3 particles; at k = 1 the denoising
-    # ranking renders its 4 × 4 draws as well, at k > 1 it moves the last render.
+    # One scene encode plus ⌊100/k⌋ + 1 object renders of all 3 particles; at k = 1 the refined
+    # poses are rendered once more and the denoising ranking renders its 3 × 4 draws too, at k > 1
+    # both move the last render.
     assert calls == [1] + [3] * expected
     assert result.object_encodes == expected
 
@@ -128,6 +129,33 @@ def test_denoising_error_is_the_dsm_loss_of_the_pose_under_an_analytic_score():
     torch.testing.assert_close(err[1], expected, rtol=1e-4, atol=0)
     assert float(err[2]) > 1.0  # 0.6 rad off, against rotation stds of 0.44 and 0.84 rad
     assert torch.argsort(err).tolist()[0] == 0
+
+
+def test_the_ranking_judges_the_refined_poses():
+    """A refinement hook moves the final particles before they are ranked: the sampler returns
+    the moved poses, ranked by their own denoising error, not by that of where the steps ended."""
+    from model.sampler import denoising_error
+
+    diffusion = DiffusionConfig(rotation_scale=2.0, translation_scale=0.25)
+    config = SamplerConfig(steps=5, rank_times=(0.05, 0.2), rank_draws=3)
+    gen = torch.Generator().manual_seed(2)
+    R_star = random_rotation(1, gen)
+    t_star = torch.tensor([[0.05, -0.02, 0.03]])
+    score = analytic_score(R_star, t_star, diffusion)
+    shifts = torch.tensor([[0.04, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.02, 0.0], [0.0, 0.0, 0.08]])
+
+    def refine_fn(R, t):  # wherever the steps ended, one fixed pose per particle
+        return R_star.expand(4, 3, 3), t_star + shifts
+
+    R, t = initial_particles(4, config, diffusion, gen)
+    noise = step_noise(4, config, gen)
+    out = langevin(score, lambda R, t: t[:, None, :], R, t, noise, torch.zeros(4, dtype=torch.long), config,
+                   diffusion, refine_fn=refine_fn)
+    torch.testing.assert_close(out.t, t_star + shifts)
+    torch.testing.assert_close(out.z_o, (t_star + shifts)[:, None, :])
+    assert torch.argsort(out.rank_key).tolist() == [1, 2, 0, 3]
+    torch.testing.assert_close(out.rank_key, denoising_error(score, lambda R, t: t[:, None, :], out.R, out.t,
+                                                             noise[config.steps:], config, diffusion))
 
 
 def test_ranking_draws_are_shared_by_the_particles_of_a_group():

@@ -154,8 +154,9 @@ def test_bench_compares_modes_and_drives_the_server(dataset, tmp_path):
     report = json.loads((out / "bench.json").read_text())
     modes = {r["mode"]: r for r in report["modes"]}
     assert set(modes) == {"k1", "k10", "cache"}
-    # Object encodes per pose: ⌊L/k⌋ + 1 when rendering (and the ranking's 16 draws at k = 1), none with the cache.
-    assert modes["k1"]["encodes_per_pose"] == 13 + 16 and modes["k10"]["encodes_per_pose"] == 2
+    # Object encodes per pose: ⌊L/k⌋ + 1 when rendering (and at k = 1 the refined poses once more and
+    # the ranking's 12 draws), none with the cache.
+    assert modes["k1"]["encodes_per_pose"] == 13 + 1 + 12 and modes["k10"]["encodes_per_pose"] == 2
     assert modes["cache"]["encodes_per_pose"] == 0 and modes["cache"]["table_build_s_per_object"] > 0
     assert all(r["targets"] == 2 and 0 <= r["acc_score"] <= r["acc_oracle"] <= 1 for r in modes.values())
     assert report["cache_speedup_vs_k1"] == pytest.approx(

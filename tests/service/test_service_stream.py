@@ -52,8 +52,9 @@ def test_warm_start_tracks_from_the_previous_pose(server, client):
     results = list(client.stream(sequence(server, 4), TrackingOptions()))
     assert [r.objects[0].tracking for r in results] == ["initialised", "tracked", "tracked", "tracked"]
     # Render interval 1: the full search encodes at each of its 6 steps and at the end (7); each
-    # warm start runs ceil(0.15 × 6) = 1 step, so 2 encodes; each run's ranking renders 16 draws.
-    assert server.estimator.object_encodes - encodes_before == (7 + 16) + 3 * (2 + 16)
+    # warm start runs ceil(0.15 × 6) = 1 step, so 2 encodes; each run renders its refined poses
+    # once more, and its ranking renders 3 × 4 draws.
+    assert server.estimator.object_encodes - encodes_before == (7 + 1 + 12) + 3 * (2 + 1 + 12)
     for prev, cur in zip(results, results[1:]):
         # One small step from particles drawn around the previous pose stays near it.
         assert np.linalg.norm(cur.objects[0].best.t - prev.objects[0].best.t) < 0.1
