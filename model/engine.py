@@ -328,14 +328,13 @@ class PoseEstimator:
         )
         score_norm = out.rank_key
         latent_dist = latent_distance(z_s, out.z_o) * unit
-        R_out, t_out = out.R, out.t
-        t_cam = (t_out + centroid_t[groups_t]) * unit
+        t_cam = (out.t + centroid_t[groups_t]) * unit
         results = []
         for g, req in enumerate(requests):
             sl = slice(sum(counts[:g]), sum(counts[: g + 1]))
             order = rank_order(req.params.selection, score_norm[sl], latent_dist[sl])
             keep = order[: req.params.num_hypotheses or len(order)]
-            R_g, t_g = R_out[sl].cpu().numpy(), t_cam[sl].cpu().numpy()
+            R_g, t_g = out.R[sl].cpu().numpy(), t_cam[sl].cpu().numpy()
             hyps = [
                 Hypothesis(
                     R=R_g[i].astype(np.float64), t=t_g[i].astype(np.float64),

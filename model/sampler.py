@@ -175,22 +175,20 @@ def langevin(
             delta = delta + torch.sqrt(2.0 * alpha) * config.noise_scale * noise[step].to(device, dtype)
         t = t + delta[:, :3]
         R = R @ so3_exp(delta[:, 3:])
+    # After the steps, latents are seen as the steps see them: rendered at k = 1, else moved from
+    # the last render. The refined poses and the ranking's draws both take them so.
+    def final_latent(R_final: torch.Tensor, t_final: torch.Tensor) -> torch.Tensor:
+        nonlocal encodes
+        if config.render_interval > 1:
+            return transform_points(R_final, t_final, L_ref)
+        encodes += 1
+        return latent_fn(R_final, t_final)
+
     if refine_fn is not None:
         R, t = refine_fn(R, t)
-        if config.render_interval == 1:
-            z_o = latent_fn(R, t)
-            encodes += 1
-        else:
-            z_o = transform_points(R, t, L_ref)
+        z_o = final_latent(R, t)
     if config.rank_units == "denoising":
-        # The draws see latents as the steps do: rendered at k = 1, else moved from the last render.
-        if config.render_interval == 1:
-            draw_latent = latent_fn
-            encodes += config.rank_noise_rows
-        else:
-            def draw_latent(R_draw, t_draw):
-                return transform_points(R_draw, t_draw, L_ref)
-        rank_key = denoising_error(score_fn, draw_latent, R, t, noise[config.steps:].to(device, dtype), config, diffusion)
+        rank_key = denoising_error(score_fn, final_latent, R, t, noise[config.steps:].to(device, dtype), config, diffusion)
     else:
         final_time = torch.full((P,), config.rank_time or diffusion.t_min, dtype=dtype, device=device)
         s = score_fn(z_o, R, t, final_time)
