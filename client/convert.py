@@ -149,7 +149,8 @@ def frame_to_proto(frame: Frame, mask_encoding: MaskEncoding = "png") -> pb.Esti
 # -- responses --------------------------------------------------------------------------------
 def _hypothesis(msg: pb.Hypothesis) -> Hypothesis:
     R, t = pose_from_proto(msg.pose)
-    return Hypothesis(R=R, t=t, score_norm=msg.score_norm, latent_distance=msg.latent_distance, rank=msg.rank)
+    return Hypothesis(R=R, t=t, score_norm=msg.score_norm, latent_distance=msg.latent_distance, rank=msg.rank,
+                      free_space_violation=msg.free_space_violation if msg.HasField("free_space_violation") else None)
 
 
 def object_result_from_proto(msg: pb.ObjectResult) -> ObjectResult:
@@ -212,7 +213,8 @@ def result_to_dict(result: FrameResult) -> dict:
     """A JSON-ready view of a frame's result (rotations row-major, metres)."""
     def hyp(h: Hypothesis) -> dict:
         return {"rank": h.rank, "R": h.R.reshape(9).tolist(), "t": h.t.tolist(),
-                "score_norm": h.score_norm, "latent_distance": h.latent_distance}
+                "score_norm": h.score_norm, "latent_distance": h.latent_distance,
+                "free_space_violation": h.free_space_violation}
 
     def obj(o: ObjectResult) -> dict:
         return {

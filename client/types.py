@@ -108,6 +108,7 @@ class Hypothesis:
     score_norm: float
     latent_distance: float  # metres
     rank: int  # 1 is best
+    free_space_violation: float | None = None  # fraction of the pose the depth contradicts; None: not checked
 
     @property
     def matrix(self) -> np.ndarray:

@@ -34,6 +34,7 @@ from .render import partial_render
 from .refine import RefineConfig, icp
 from .sampler import SamplerConfig, initial_particles, langevin, step_noise
 from .selection import RULES, latent_distance, rank_order
+from .verify import DepthView, VerifyConfig, free_space_violation
 
 
 @dataclass(frozen=True)
@@ -91,12 +92,15 @@ class WarmStart:
 
 @dataclass
 class EstimationRequest:
-    """``scene_points (P, 3)``: the object's observed surface in the camera frame, metres."""
+    """``scene_points (P, 3)``: the object's observed surface in the camera frame, metres.
+    ``view``: the depth image it was cut from, which lets the ranking check each pose against
+    what the camera saw around the object (:mod:`model.verify`); ``None`` ranks by the model alone."""
 
     scene_points: np.ndarray
     obj: ObjectCloud
     params: InferenceParams = field(default_factory=InferenceParams)
     warm_start: WarmStart | None = None
+    view: DepthView | None = None
 
     def __post_init__(self):
         p = np.asarray(self.scene_points)
@@ -116,6 +120,7 @@ class Hypothesis:
     latent_distance: float  # mean ‖z_s,i − z_o,i‖, metres
     rank: int  # 1 is best under the request's selection rule
     particle: int  # index of the particle in the request's draw (rank-independent)
+    free_space_violation: float | None = None  # fraction of the posed surface the depth contradicts (model.verify)
 
 
 @dataclass
@@ -147,6 +152,9 @@ class PoseEstimator:
             the ranking, which then judges the refined poses. ``None`` returns the sampler's own
             poses (the paper's output; then ``noise_scale=0.3, rank_times=(0.05, 0.1, 0.2, 0.3)``
             rank best, see :class:`SamplerConfig`).
+        verify: weigh either rule's ranking key by the free-space violation of each pose, for
+            requests that carry their depth image (:mod:`model.verify`). ``None`` ranks by the
+            model alone.
     """
 
     def __init__(
@@ -159,6 +167,7 @@ class PoseEstimator:
         compile: bool = False,
         latent_cache: LatentCacheConfig | None = None,
         refine: RefineConfig | None = RefineConfig(),
+        verify: VerifyConfig | None = VerifyConfig(),
     ):
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
@@ -170,6 +179,7 @@ class PoseEstimator:
         self.object_encodes = 0  # running count, for tests and metrics
         self.latent_cache = latent_cache
         self.refine = refine
+        self.verify = verify
         self._tables: dict[bytes, LatentTable] = {}  # object cloud bytes -> its table
         self._encoder_hash: str | None = None
 
@@ -332,20 +342,33 @@ class PoseEstimator:
         results = []
         for g, req in enumerate(requests):
             sl = slice(sum(counts[:g]), sum(counts[: g + 1]))
-            order = rank_order(req.params.selection, score_norm[sl], latent_dist[sl])
+            violation = self._violation(req, objects[g], out.R[sl], t_cam[sl])
+            weight = self.verify.weight if violation is not None else 0.0
+            order = rank_order(req.params.selection, score_norm[sl], latent_dist[sl], violation, weight)
             keep = order[: req.params.num_hypotheses or len(order)]
             R_g, t_g = out.R[sl].cpu().numpy(), t_cam[sl].cpu().numpy()
             hyps = [
                 Hypothesis(
                     R=R_g[i].astype(np.float64), t=t_g[i].astype(np.float64),
                     score_norm=float(score_norm[sl][i]), latent_distance=float(latent_dist[sl][i]), rank=r + 1,
-                    particle=i,
+                    particle=i, free_space_violation=None if violation is None else float(violation[i]),
                 )
                 for r, i in enumerate(keep.tolist())
             ]
             encodes = 0 if tables is not None else out.encodes
             results.append(EstimationResult(hyps, req.params.selection, encodes, 0.0))
         return results
+
+    def _violation(self, req: EstimationRequest, obj: tuple[torch.Tensor, torch.Tensor], R: torch.Tensor,
+                   t: torch.Tensor) -> torch.Tensor | None:
+        """Free-space violation ``(P,)`` of the poses ``R (P, 3, 3), t (P, 3)`` (camera frame, metres)
+        of a request's object, or ``None`` when not verifying or the request has no depth image."""
+        if self.verify is None or req.view is None:
+            return None
+        points, normals = obj
+        depth = torch.as_tensor(req.view.depth, dtype=torch.float32, device=self.device)
+        return free_space_violation(points * self.config.cloud.unit_m, normals, R, t, depth, req.view.intrinsics,
+                                    self.verify.margin_m)
 
     def _object_tensors(self, obj: ObjectCloud) -> tuple[torch.Tensor, torch.Tensor]:
         """Network-unit object cloud, subsampled to ``cloud.object_points`` in a fixed shuffled

@@ -24,6 +24,8 @@ from .latent_cache import LatentCacheConfig, default_cache_dir
 from .metrics import ACC_THRESHOLD, AUC_THRESHOLDS, auc, pose_error, rank_correlation, recall, recall_curve
 from .refine import RefineConfig
 from .sampler import SamplerConfig
+from .selection import verified
+from .verify import DepthView, VerifyConfig
 
 RULES = ("score", "latent", "single", "oracle")
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "assets" / "model" / "default"
@@ -45,13 +47,13 @@ class TargetResult:
     R: np.ndarray  # (P, 3, 3)
     t: np.ndarray  # (P, 3) metres
     seconds: float  # wall time of the image this target is in
+    violation: np.ndarray | None = None  # (P,) free-space violation, when the ranking was verified
+    verify_weight: float = 0.0
 
     def pick(self, rule: str) -> int:
-        """Particle chosen by ``rule``."""
-        if rule == "score":
-            return int(np.argmin(self.score_norm))
-        if rule == "latent":
-            return int(np.argmin(self.latent))
+        """Particle chosen by ``rule``, as the engine ranks it."""
+        if rule in ("score", "latent"):
+            return int(np.argmin(self.ranking_key(rule)))
         if rule == "single":
             return 0  # particles are i.i.d., so the first is a random one
         if rule == "oracle":
@@ -59,8 +61,10 @@ class TargetResult:
         raise ValueError(f"unknown rule {rule}")
 
     def ranking_key(self, rule: str) -> np.ndarray:
-        return {"score": self.score_norm, "latent": self.latent, "single": np.arange(len(self.errors)),
-                "oracle": self.errors}[rule]
+        if rule in ("score", "latent"):
+            key = self.score_norm if rule == "score" else self.latent
+            return verified(key, self.violation, self.verify_weight)
+        return {"single": np.arange(len(self.errors)), "oracle": self.errors}[rule]
 
 
 def metric_points(vertices: np.ndarray) -> np.ndarray:
@@ -98,7 +102,8 @@ def run_evaluation(
                 break
             continue
         group = [g for g, _ in observed]
-        requests = [EstimationRequest(cloud, clouds[g.obj_id], params) for g, cloud in observed]
+        requests = [EstimationRequest(cloud, clouds[g.obj_id], params, view=DepthView(g.depth, g.intrinsics))
+                    for g, cloud in observed]
         if estimator.latent_cache is not None:
             for r in requests:
                 estimator.prepare(r.obj)  # a one-off per object, not part of any image's time
@@ -114,9 +119,11 @@ def run_evaluation(
             model = models[g.obj_id]
             errors = np.array([pose_error(R[i], t[i], g.R, g.t, points[g.obj_id], model.symmetric)
                                for i in range(len(hyps))]) / model.diameter
+            violation = None if estimator.verify is None else np.array([h.free_space_violation for h in hyps])
             results.append(TargetResult(
                 scene_id, im_id, g.obj_id, model.symmetric, errors,
                 np.array([h.score_norm for h in hyps]), np.array([h.latent_distance for h in hyps]), R, t, seconds,
+                violation, estimator.verify.weight if violation is not None else 0.0,
             ))
         if bar is not None:
             bar.update(len(group))
@@ -165,7 +172,7 @@ def write_csv(path: Path, results: list[TargetResult], rule: str) -> None:
         w.writerow(["scene_id", "im_id", "obj_id", "score", "R", "t", "time"])
         for r in results:
             i = r.pick(rule)
-            key = {"score": r.score_norm[i], "latent": r.latent[i] * MM}.get(rule, 0.0)
+            key = r.ranking_key(rule)[i] * (MM if rule == "latent" else 1.0) if rule in ("score", "latent") else 0.0
             w.writerow([r.scene_id, r.im_id, r.obj_id, f"{1.0 / (1.0 + float(key)):.6g}",
                         " ".join(f"{v:.8f}" for v in r.R[i].reshape(-1)),
                         " ".join(f"{v:.4f}" for v in r.t[i] * MM), f"{r.seconds:.4f}"])
@@ -232,6 +239,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
                    help="ICP every final particle onto the observed depth before ranking (the default; not the "
                         "paper's method); without it, --sampler noise_scale=0.3,rank_times=0.05:0.1:0.2:0.3 ranks best")
+    p.add_argument("--verify", action=argparse.BooleanOptionalAction, default=True,
+                   help="weigh the ranking by how much of each pose the depth image contradicts (the default; "
+                        "not the paper's method, model.verify); without it, --sampler noise_scale=0.5 ranks best")
     p.add_argument("--limit", type=int, default=None, help="evaluate only the first N targets")
     p.add_argument("--bf16", action="store_true", help="encode under bf16 autocast")
     p.add_argument("--compile", action="store_true", help="torch.compile the encoder")
@@ -269,9 +279,11 @@ def run(args: argparse.Namespace) -> int:
 
         torch.set_num_threads(args.threads)
     refine = RefineConfig() if args.refine else None
+    verify = VerifyConfig() if args.verify else None
     estimator = PoseEstimator.from_checkpoint(args.checkpoint, device=args.device, bf16=args.bf16, compile=args.compile,
                                               latent_cache=cache_config(args) if args.latent_cache else None,
-                                              sampler=args.sampler, refine=refine)
+                                              sampler=args.sampler, refine=refine,
+                                              verify=verify)
     params = InferenceParams(particles=args.particles, steps=args.steps, render_interval=args.render_interval,
                              selection=args.selection, seed=args.seed)
     results = run_evaluation(estimator, args.data, args.split, params, limit=args.limit)
@@ -280,7 +292,8 @@ def run(args: argparse.Namespace) -> int:
     summary["settings"] = {**asdict(params), "checkpoint": str(args.checkpoint), "data": str(args.data),
                            "split": args.split, "bf16": args.bf16, "compile": args.compile, "device": args.device,
                            "latent_cache_directions": args.cache_directions if args.latent_cache else None,
-                           "sampler": asdict(args.sampler), "refine": asdict(refine) if refine else None}
+                           "sampler": asdict(args.sampler), "refine": asdict(refine) if refine else None,
+                           "verify": asdict(verify) if verify else None}
     write_csv(args.out / "results.csv", results, args.selection)
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
     plot_recall(args.out / "recall.png", results)

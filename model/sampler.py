@@ -47,19 +47,20 @@ class SamplerConfig:
     moves a fraction γ of the way to the mode; γ = 1 is Tweedie's denoising step, straight to the
     posterior mean, and γ ≥ 2 diverges); ``'score_norm'`` is the paper's code,
     ``α = γ / mean_p ‖s_p‖²`` per group (γ = 0.48 there). ``noise_scale`` η is 0.01 in the paper.
-    The defaults are chosen on validation for ranking after ICP: η = 0.5 spreads the particles over
-    more modes (best of 20 after ICP: 96.7 → 97.4% and 96.5 → 97.9% on the two splits against
-    η = 0.3), ICP pulls each onto the depth, and the denoising error at small times (τ ≤ 0.1, the
-    refined poses being precise) tells the right one apart. η = 1 reaches further still (98.8%)
-    but ranks no better by score, and far worse by latent. Without ICP, η = 0.3 and
-    ``rank_times=(0.05, 0.1, 0.2, 0.3)`` rank best. Paper sampler and ranking:
+    The defaults are chosen on validation for ranking after ICP and the depth check
+    (:mod:`model.verify`): η = 1 spreads the particles over more modes (best of 20 after ICP on
+    eval_hemi: 97.4% at η = 0.5, 98.8% at η = 1), ICP pulls each onto the depth, and the denoising
+    error at small times (τ ≤ 0.1, the refined poses being precise), weighed by the depth check,
+    tells the right one apart. Without the depth check η = 0.5 ranks best (η = 1 ranks no better
+    by score, and far worse by latent); without ICP, η = 0.3 and
+    ``rank_times=(0.05, 0.1, 0.2, 0.3)``. Paper sampler and ranking:
     ``noise_scale=0.01, rank_units='score'``."""
 
     steps: int = 100
     render_interval: int = 1
     step_rule: Literal["sigma2", "score_norm"] = "sigma2"
     step_scale: float = 1.0
-    noise_scale: float = 0.5
+    noise_scale: float = 1.0
     noise_free_steps: int = 5
     init_rotation: Literal["uniform", "wrapped_normal"] = "uniform"
     # Diffusion time of the final score that ranks the particles (0: the schedule's last, t_min).

@@ -2,6 +2,7 @@
 
 Both rules rank ascending: a small final score means a particle at a mode of the learned
 density; a small latent distance means its rendered object latent sits on the scene latent.
+Either key can be weighed by the depth check of :mod:`model.verify` (not the paper's method).
 
 Example:
     >>> score = torch.tensor([[3.0, 0, 0, 0, 0, 0], [1.0, 0, 0, 0, 0, 0]])
@@ -36,12 +37,21 @@ def latent_distance(z_s: torch.Tensor, z_o: torch.Tensor) -> torch.Tensor:
     return (z_s - z_o).norm(dim=-1).mean(dim=-1)
 
 
-def rank_order(rule: str, score_norm: torch.Tensor, latent_dist: torch.Tensor) -> torch.Tensor:
-    """Particle indices, best first, under ``rule``. ``(P,), (P,) -> (P,)``; ties keep particle order."""
+def verified(key: torch.Tensor, violation: torch.Tensor | None, weight: float) -> torch.Tensor:
+    """A ranking key weighed by the depth check (:mod:`model.verify`): ``key × (1 + weight × violation)``,
+    so that a pose the depth contradicts needs a proportionally better key to win. ``(P,), (P,) -> (P,)``;
+    ``violation=None`` leaves the key as it is. Tensors or numpy arrays alike."""
+    return key if violation is None else key * (1.0 + weight * violation)
+
+
+def rank_order(rule: str, score_norm: torch.Tensor, latent_dist: torch.Tensor,
+               violation: torch.Tensor | None = None, weight: float = 0.0) -> torch.Tensor:
+    """Particle indices, best first, under ``rule``, its key weighed by ``violation`` (see
+    :func:`verified`). ``(P,), (P,), (P,) -> (P,)``; ties keep particle order."""
     if rule == "score":
         key = score_norm
     elif rule == "latent":
         key = latent_dist
     else:
         raise ValueError(f"selection: unknown rule '{rule}', expected one of {RULES}")
-    return torch.sort(key, stable=True).indices
+    return torch.sort(verified(key, violation, weight), stable=True).indices

@@ -32,6 +32,7 @@ from client.stubs import pose_estimator_pb2_grpc as pb_grpc
 from model.config import from_settings
 from model.engine import InferenceParams
 from model.refine import RefineConfig
+from model.verify import VerifyConfig
 from model.sampler import SamplerConfig
 
 from . import auth, logs
@@ -90,7 +91,8 @@ class PoseServer:
             torch.set_num_threads(config.torch_threads)
         self.estimator, model_info = load_estimator(
             config.checkpoint, resolve_device(config.device), config.bf16, latent_cache_config(config), config.compile,
-            from_settings(SamplerConfig, config.sampler), RefineConfig() if config.refine else None)
+            from_settings(SamplerConfig, config.sampler), RefineConfig() if config.refine else None,
+            VerifyConfig() if config.verify else None)
         self.objects = load_objects(config.objects, self.estimator.config.cloud.object_points)
         self.metrics = Metrics()
         self.batcher = Batcher(

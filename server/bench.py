@@ -33,6 +33,7 @@ from model.data.objects import load_models, object_cloud
 from model.engine import InferenceParams, ObjectCloud, PoseEstimator
 from model.evaluate import DEFAULT_CHECKPOINT, add_cache_arguments, cache_config, run_evaluation, summarise
 from model.refine import RefineConfig
+from model.verify import VerifyConfig
 
 from . import logs
 from .app import PoseServer
@@ -59,6 +60,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="cpu")
     p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
                    help="ICP the final poses onto the depth (the default of evaluate and serve)")
+    p.add_argument("--verify", action=argparse.BooleanOptionalAction, default=True,
+                   help="weigh the ranking by the depth check (the default of evaluate and serve)")
     add_cache_arguments(p)
 
 
@@ -76,7 +79,8 @@ def accuracy_rows(args: argparse.Namespace) -> list[dict]:
     import torch
 
     rendering = PoseEstimator.from_checkpoint(args.checkpoint, device=args.device, bf16=args.bf16,
-                                              compile=args.compile, refine=RefineConfig() if args.refine else None)
+                                              compile=args.compile, refine=RefineConfig() if args.refine else None,
+                                              verify=VerifyConfig() if args.verify else None)
     rows = []
     for mode in args.modes:
         k = MODES[mode]
@@ -131,7 +135,7 @@ def server_rows(args: argparse.Namespace) -> list[dict]:
         latent_cache_dir=str(cache_config(args).cache_dir), workers=most + 2, max_queue_size=2 * most,
         max_batch_particles=most * args.particles, max_particles=args.particles,
         max_steps=max(args.steps, ServerConfig.max_steps),
-        default_particles=args.particles, default_steps=args.steps, refine=args.refine,
+        default_particles=args.particles, default_steps=args.steps, refine=args.refine, verify=args.verify,
     )
     server = PoseServer(config)
     frames = single_object_frames(args.data, args.split, most * args.requests,

@@ -57,6 +57,9 @@ class ServerConfig:
                               "method: --no-refine turns it off, and then sampler = "
                               "noise_scale=0.3,rank_times=0.05:0.1:0.2:0.3 ranks best; about 2× the inference "
                               "time with the latent cache)")
+    verify: bool = _opt(True, "weigh the ranking by how much of each pose the frame's depth image contradicts "
+                              "(surface that would hide depth seen behind it; not the paper's method: "
+                              "--no-verify ranks by the model alone, and then sampler = noise_scale=0.5 ranks best)")
     sampler: str = _opt("", "sampler settings over the defaults, FIELD=VALUE,... (the paper's sampler and ranking: "
                             "noise_scale=0.01,rank_units=score)")
     latent_cache_dir: str = _opt("", "where tables persist, keyed by encoder and mesh hashes "

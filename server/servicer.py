@@ -192,7 +192,7 @@ class PoseEstimatorServicer(pb_grpc.PoseEstimatorServicer):
         for o in ready:
             track = tracks.get(o.key) if warm else None
             start = WarmStart(track.R, track.t, tracking.start_time, tracking.steps) if track else None
-            jobs.append(Job(EstimationRequest(o.scene_points, o.served.cloud, frame.params), start))
+            jobs.append(Job(EstimationRequest(o.scene_points, o.served.cloud, frame.params, view=frame.view), start))
         results, stats = self._run(jobs, context, watch) if jobs else ([], [])
         lost: list[int] = []
         if warm:
@@ -277,6 +277,7 @@ class PoseEstimatorServicer(pb_grpc.PoseEstimatorServicer):
         assert result is not None
         for h in result.hypotheses:
             msg.hypotheses.append(pb.Hypothesis(pose=pose_to_proto(h.R, h.t), score_norm=h.score_norm,
-                                                latent_distance=h.latent_distance, rank=h.rank))
+                                                latent_distance=h.latent_distance, rank=h.rank,
+                                                free_space_violation=h.free_space_violation))
         msg.selected_pose.CopyFrom(msg.hypotheses[0].pose)
         return msg

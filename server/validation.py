@@ -23,6 +23,7 @@ from client.convert import SELECTIONS
 from client.stubs import pose_estimator_pb2 as pb
 from model.data.pointcloud import CameraIntrinsics, backproject
 from model.engine import InferenceParams
+from model.verify import DepthView
 
 from .objects import ServedObject
 
@@ -117,6 +118,7 @@ class PreparedObject:
 class PreparedFrame:
     request_id: str
     params: InferenceParams
+    view: DepthView | None = None  # the decoded depth image, for the ranking's depth check
     objects: list[PreparedObject] = field(default_factory=list)
 
 
@@ -281,7 +283,7 @@ def prepare_frame(request: pb.EstimatePoseRequest, objects: Mapping[int, ServedO
                                                          f"{total} exceed one batch ({limits.max_batch_particles})")])
     intrinsics = decode_intrinsics(request.intrinsics)
     depth = decode_depth(request.depth, intrinsics)
-    frame = PreparedFrame(request.request_id, params)
+    frame = PreparedFrame(request.request_id, params, DepthView(depth, intrinsics))
     for i, q in enumerate(queries):
         frame.objects.append(_prepare_object(i, q, objects, depth, intrinsics, limits))
     return frame

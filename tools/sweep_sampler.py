@@ -7,7 +7,9 @@ Each variant is a comma-separated list of SamplerConfig fields, e.g.
 
 ``--refine SETTINGS`` ICPs the final particles (the default of evaluate and serve), with
 RefineConfig settings in the same form (``--refine ''`` for its defaults,
-``--refine model_points=512,iterations=6``).
+``--refine model_points=512,iterations=6``). ``--verify SETTINGS`` weighs the ranking by the depth
+check, as evaluate and serve do (``--verify ''`` for VerifyConfig's defaults); without it the model
+ranks alone.
 """
 import argparse
 import time
@@ -21,6 +23,7 @@ from model.evaluate import run_evaluation, summarise
 from model.latent_cache import LatentCacheConfig
 from model.refine import RefineConfig
 from model.sampler import SamplerConfig
+from model.verify import VerifyConfig
 
 
 def main() -> None:
@@ -34,13 +37,16 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--refine", default=None, metavar="FIELD=VALUE,...",
                    help="ICP the final particles onto the depth, with these RefineConfig settings ('' for its defaults)")
+    p.add_argument("--verify", default=None, metavar="FIELD=VALUE,...",
+                   help="weigh the ranking by the depth check, with these VerifyConfig settings ('' for its defaults)")
     p.add_argument("variants", nargs="*", default=[""], help="field=value[,field=value]; none: the defaults")
     a = p.parse_args()
     if a.threads:
         torch.set_num_threads(a.threads)
     cache = LatentCacheConfig(cache_dir=a.cache_dir) if a.latent_cache else None
     est = PoseEstimator.from_checkpoint(a.checkpoint, bf16=True, compile=True, latent_cache=cache,
-                                        refine=None if a.refine is None else from_settings(RefineConfig, a.refine))
+                                        refine=None if a.refine is None else from_settings(RefineConfig, a.refine),
+                                        verify=None if a.verify is None else from_settings(VerifyConfig, a.verify))
     for text in a.variants:
         est.sampler = from_settings(SamplerConfig, text)  # tables and compiled encoder kept
         params = InferenceParams(steps=est.sampler.steps, render_interval=a.k)

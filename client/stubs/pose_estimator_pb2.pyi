@@ -151,16 +151,18 @@ class Pose(_message.Message):
     def __init__(self, rotation: _Optional[_Iterable[float]] = ..., translation: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class Hypothesis(_message.Message):
-    __slots__ = ("pose", "score_norm", "latent_distance", "rank")
+    __slots__ = ("pose", "score_norm", "latent_distance", "rank", "free_space_violation")
     POSE_FIELD_NUMBER: _ClassVar[int]
     SCORE_NORM_FIELD_NUMBER: _ClassVar[int]
     LATENT_DISTANCE_FIELD_NUMBER: _ClassVar[int]
     RANK_FIELD_NUMBER: _ClassVar[int]
+    FREE_SPACE_VIOLATION_FIELD_NUMBER: _ClassVar[int]
     pose: Pose
     score_norm: float
     latent_distance: float
     rank: int
-    def __init__(self, pose: _Optional[_Union[Pose, _Mapping]] = ..., score_norm: _Optional[float] = ..., latent_distance: _Optional[float] = ..., rank: _Optional[int] = ...) -> None: ...
+    free_space_violation: float
+    def __init__(self, pose: _Optional[_Union[Pose, _Mapping]] = ..., score_norm: _Optional[float] = ..., latent_distance: _Optional[float] = ..., rank: _Optional[int] = ..., free_space_violation: _Optional[float] = ...) -> None: ...
 
 class ObjectResult(_message.Message):
     __slots__ = ("object_id", "instance", "status", "hypotheses", "selected_pose", "tracking", "scene_points")

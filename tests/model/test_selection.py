@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from model.selection import latent_distance, rank_order, ranking_norm
+from model.selection import latent_distance, rank_order, ranking_norm, verified
 
 
 def test_rank_by_score_picks_smallest_final_score_norm():
@@ -46,3 +46,14 @@ def test_noise_units_weigh_each_dimension_by_its_noise_std():
 def test_unknown_ranking_units_are_rejected():
     with pytest.raises(ValueError, match="rank_units"):
         ranking_norm(torch.zeros(2, 6), torch.ones(2, 6), "radians")
+
+
+@pytest.mark.parametrize("rule", ["score", "latent"])
+def test_the_depth_check_outweighs_a_slightly_better_key_but_not_a_much_better_one(rule):
+    key = torch.tensor([1.0, 1.2, 3.0])
+    violation = torch.tensor([0.1, 0.0, 0.0])  # particle 0: a tenth of its surface contradicted
+    # weight 20: particle 0's key counts 3x, above 1.2 and level with 3.0 (ties keep particle order)
+    order = rank_order(rule, key, key, violation, 20.0)
+    assert order.tolist() == [1, 0, 2]
+    assert rank_order(rule, key, key, violation, 0.0).tolist() == [0, 1, 2]
+    assert verified(key, None, 20.0) is key

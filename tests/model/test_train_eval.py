@@ -4,6 +4,7 @@ import os
 import socket
 import subprocess
 import sys
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +21,7 @@ from model.metrics import ACC_THRESHOLD, pose_error, recall
 from model.network import ScoreModel
 from model.train import TrainConfig, Trainer, fit, make_batch
 from model.train_data import BopScenes
+from model.verify import VerifyConfig
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -82,6 +84,7 @@ def test_evaluate_writes_a_csv_whose_rows_recompute_the_summary(dataset, tmp_pat
         assert summary["rules"][rule]["mean"]["auc"] <= summary["rules"]["oracle"]["mean"]["auc"] + 1e-12
     assert summary["rules"]["oracle"]["spearman"] == pytest.approx(1.0)
     assert summary["settings"]["latent_cache_directions"] == 64  # the cache is the default
+    assert summary["settings"]["verify"] == asdict(VerifyConfig())  # and so is the depth check
 
 
 def test_evaluate_renders_the_object_without_the_cache(dataset, tmp_path):
@@ -89,9 +92,10 @@ def test_evaluate_renders_the_object_without_the_cache(dataset, tmp_path):
     out = tmp_path / "eval"
     assert cli(["evaluate", "--data", str(dataset), "--checkpoint", str(tmp_path / "m"), "--out", str(out),
                 "--particles", "2", "--steps", "3", "--render-interval", "2", "--no-latent-cache", "--limit", "2",
-                "--sampler", "noise_scale=0.01,rank_units=score"]) == 0
+                "--sampler", "noise_scale=0.01,rank_units=score", "--no-verify"]) == 0
     settings = json.loads((out / "summary.json").read_text())["settings"]
     assert settings["latent_cache_directions"] is None and settings["render_interval"] == 2
+    assert settings["verify"] is None
     assert settings["sampler"]["noise_scale"] == 0.01 and settings["sampler"]["rank_units"] == "score"
 
 

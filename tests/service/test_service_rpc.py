@@ -9,6 +9,8 @@ from grpc_status import rpc_status
 
 from client import Frame, InferenceParams, ObjectQuery, PoseClient, PoseServiceError
 from client.convert import frame_to_proto
+from model.selection import verified
+from model.verify import VerifyConfig
 from service_helpers import BOX, CYLINDER, INTRINSICS, frame_of, raw_stub, render, two_objects
 
 
@@ -20,8 +22,10 @@ def test_estimate_one_object(server, client):
     assert obj.ok and obj.object_id == BOX and obj.tracking == ""
     assert obj.scene_points == int(view.mask.sum())
     assert [h.rank for h in obj.hypotheses] == [1, 2, 3, 4, 5, 6]
-    scores = [h.score_norm for h in obj.hypotheses]
-    assert scores == sorted(scores)  # ranked by score norm, the default rule
+    # Ranked by score, the default rule, weighed by the depth check (on by default).
+    assert all(0.0 <= h.free_space_violation <= 1.0 for h in obj.hypotheses)
+    keys = [verified(h.score_norm, h.free_space_violation, VerifyConfig().weight) for h in obj.hypotheses]
+    assert keys == sorted(keys)
     for h in obj.hypotheses:
         np.testing.assert_allclose(h.R @ h.R.T, np.eye(3), atol=1e-4)
         assert 0.0 < h.t[2] < 2.0 and h.latent_distance > 0
@@ -43,7 +47,17 @@ def test_latent_selection_and_hypothesis_count(server, client):
     result = client.estimate(frame_of(render(server), params=InferenceParams(
         particles=5, selection="latent", num_hypotheses=2, seed=1)))
     hyps = result.objects[0].hypotheses
-    assert len(hyps) == 2 and hyps[0].latent_distance <= hyps[1].latent_distance
+    keys = [verified(h.latent_distance, h.free_space_violation, VerifyConfig().weight) for h in hyps]
+    assert len(hyps) == 2 and keys[0] <= keys[1]
+
+
+def test_without_the_depth_check_hypotheses_rank_by_the_model_alone(make_server):
+    server = make_server(verify=False)
+    with PoseClient(f"127.0.0.1:{server.port}", timeout=30) as client:
+        result = client.estimate(frame_of(render(server), params=InferenceParams(particles=5, steps=3, seed=2)))
+    hyps = result.objects[0].hypotheses
+    assert all(h.free_space_violation is None for h in hyps)
+    assert [h.score_norm for h in hyps] == sorted(h.score_norm for h in hyps)
 
 
 def test_several_objects_in_one_frame_share_a_batch(server, client):
