@@ -85,11 +85,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"the server could not estimate the object: {out.code.name}: {out.message}")
         return 1
     print()
-    print(f"{'rank':>4}  {'score norm':>10}  {'latent mm':>9}  {metric + ' mm':>9}  {'rot err °':>9}  "
+    print(f"{'rank':>4}  {'score norm':>10}  {'latent mm':>9}  {'depth f':>7}  {metric + ' mm':>9}  {'rot err °':>9}  "
           f"{'trans mm':>8}  {'t (mm)':^25}  <0.1d")
     for h in out.hypotheses:
         e = pose_errors(obj, h.R, h.t, view.R, view.t)
-        print(f"{h.rank:>4}  {h.score_norm:>10.4g}  {h.latent_distance * 1000:>9.2f}  {e.add_m * 1000:>9.1f}  "
+        f = "-" if h.free_space_violation is None else f"{h.free_space_violation:.3f}"
+        print(f"{h.rank:>4}  {h.score_norm:>10.4g}  {h.latent_distance * 1000:>9.2f}  {f:>7}  {e.add_m * 1000:>9.1f}  "
               f"{e.rotation_deg:>9.1f}  {e.translation_m * 1000:>8.1f}  {_mm(h.t):^25}  {'yes' if e.correct else 'no'}")
     best = pose_errors(obj, out.best.R, out.best.t, view.R, view.t)
     print()

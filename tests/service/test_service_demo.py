@@ -14,7 +14,7 @@ def test_demo_prints_ranked_hypotheses_beside_the_true_pose(checkpoint, objects_
     assert "true     t = [" in out and "box (id 1)" in out
     ranks = [int(line.split()[0]) for line in out.splitlines() if re.match(r"^\s+\d+\s+\S+\s+\S+\s+\S+", line)]
     assert ranks == [1, 2, 3, 4, 5]
-    assert "ADD mm" in out and "selected (rank 1): ADD" in out
+    assert "ADD mm" in out and "depth f" in out and "selected (rank 1): ADD" in out
 
 
 def test_demo_without_the_trained_model_says_what_it_needs(tmp_path, objects_dir, capsys, monkeypatch):
