@@ -343,8 +343,8 @@ class PoseEstimator:
         for g, req in enumerate(requests):
             sl = slice(sum(counts[:g]), sum(counts[: g + 1]))
             violation = self._violation(req, objects[g], out.R[sl], t_cam[sl])
-            weight = self.verify.weight if violation is not None else 0.0
-            order = rank_order(req.params.selection, score_norm[sl], latent_dist[sl], violation, weight)
+            order = rank_order(req.params.selection, score_norm[sl], latent_dist[sl], violation,
+                               self.verify.weight if self.verify else 0.0)
             keep = order[: req.params.num_hypotheses or len(order)]
             R_g, t_g = out.R[sl].cpu().numpy(), t_cam[sl].cpu().numpy()
             hyps = [

@@ -119,11 +119,12 @@ def run_evaluation(
             model = models[g.obj_id]
             errors = np.array([pose_error(R[i], t[i], g.R, g.t, points[g.obj_id], model.symmetric)
                                for i in range(len(hyps))]) / model.diameter
-            violation = None if estimator.verify is None else np.array([h.free_space_violation for h in hyps])
+            checked = hyps[0].free_space_violation is not None  # what the engine did, not what it was told
             results.append(TargetResult(
                 scene_id, im_id, g.obj_id, model.symmetric, errors,
                 np.array([h.score_norm for h in hyps]), np.array([h.latent_distance for h in hyps]), R, t, seconds,
-                violation, estimator.verify.weight if violation is not None else 0.0,
+                np.array([h.free_space_violation for h in hyps]) if checked else None,
+                estimator.verify.weight if checked else 0.0,
             ))
         if bar is not None:
             bar.update(len(group))
@@ -172,7 +173,9 @@ def write_csv(path: Path, results: list[TargetResult], rule: str) -> None:
         w.writerow(["scene_id", "im_id", "obj_id", "score", "R", "t", "time"])
         for r in results:
             i = r.pick(rule)
-            key = r.ranking_key(rule)[i] * (MM if rule == "latent" else 1.0) if rule in ("score", "latent") else 0.0
+            key = 0.0
+            if rule in ("score", "latent"):
+                key = r.ranking_key(rule)[i] * (MM if rule == "latent" else 1.0)
             w.writerow([r.scene_id, r.im_id, r.obj_id, f"{1.0 / (1.0 + float(key)):.6g}",
                         " ".join(f"{v:.8f}" for v in r.R[i].reshape(-1)),
                         " ".join(f"{v:.4f}" for v in r.t[i] * MM), f"{r.seconds:.4f}"])
