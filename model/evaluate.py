@@ -18,6 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
+from model.data.clean import CleanConfig, clean_mask
+from model.data.masks import MaskNoise, perturb_mask
+from model.data.pointcloud import backproject
+
 from .config import from_settings
 from .engine import EstimationRequest, InferenceParams, ObjectCloud, PoseEstimator
 from .latent_cache import LatentCacheConfig, default_cache_dir
@@ -72,15 +76,29 @@ def metric_points(vertices: np.ndarray) -> np.ndarray:
     return vertices[::step]
 
 
+def observed_cloud(depth: np.ndarray, mask: np.ndarray, intrinsics, diameter: float,
+                   clean: CleanConfig | None) -> np.ndarray:
+    """The masked points (P, 3) m that the model sees: after ``clean_mask`` unless ``clean`` is None;
+    empty when nothing is left."""
+    if clean is not None:
+        mask = clean_mask(depth, mask, intrinsics, diameter, clean).mask
+    return backproject(depth, mask, intrinsics)
+
+
 def run_evaluation(
     estimator: PoseEstimator, data: Path, split: str, params: InferenceParams, limit: int | None = None,
     progress: bool = True, min_visib_fract: float = 0.1, per_target: bool = False,
+    mask_noise: MaskNoise | None = None, clean: CleanConfig | None = CleanConfig(),
 ) -> list[TargetResult]:
     """Estimate every target and measure every particle. The targets of an image share one batch
-    and its wall time, unless ``per_target``: then each is its own request, timed alone."""
+    and its wall time, unless ``per_target``: then each is its own request, timed alone.
+
+    ``mask_noise`` corrupts each target's mask first, drawn from (params.seed, scene, image, gt
+    index), so every run of the same split corrupts it alike; ``clean`` cleans it
+    (:mod:`model.data.clean`; None passes the mask through). A target left with no point is
+    counted as failed, with every particle's error infinite."""
     from model.data.bop import iter_targets
     from model.data.objects import load_models, object_cloud
-    from model.data.pointcloud import backproject
 
     models = load_models(data / "models")
     clouds = {k: ObjectCloud(*object_cloud(m, estimator.config.cloud.object_points)) for k, m in models.items()}
@@ -93,8 +111,18 @@ def run_evaluation(
 
         bar = tqdm(desc="evaluate", unit="target", total=limit)
     for (scene_id, im_id), group in groupby(targets, key=lambda g: (g.scene_id, g.im_id)):
-        observed = [(g, backproject(g.depth, g.mask, g.intrinsics)) for g in group]
-        observed = [(g, cloud) for g, cloud in observed if len(cloud) > 0]
+        observed = []
+        for g in group:
+            mask = g.mask
+            if not (g.mask & (g.depth > 0)).any():
+                continue  # nothing visible to begin with: not a target
+            if mask_noise is not None:
+                mask = perturb_mask(mask, mask_noise, np.random.default_rng([params.seed, scene_id, im_id, g.gt_index]))
+            cloud = observed_cloud(g.depth, mask, g.intrinsics, models[g.obj_id].diameter, clean)
+            if len(cloud) == 0:
+                results.append(_failed(g, models[g.obj_id].symmetric, params.particles))
+                continue
+            observed.append((g, cloud))
         if limit is not None:
             observed = observed[: max(0, limit - len(results))]
         if not observed:
@@ -137,6 +165,13 @@ def run_evaluation(
     if not results:
         raise ValueError(f"evaluate: no target with visible depth in {data / split}")
     return results
+
+
+def _failed(g, symmetric: bool, particles: int) -> TargetResult:
+    """A target whose mask left no point to estimate from: every particle misses."""
+    inf = np.full(particles, np.inf)
+    return TargetResult(g.scene_id, g.im_id, g.obj_id, symmetric, inf, inf, inf,
+                        np.tile(np.eye(3), (particles, 1, 1)), np.zeros((particles, 3)), 0.0)
 
 
 def summarise(results: list[TargetResult]) -> dict:
@@ -230,6 +265,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", type=Path, required=True, help="BOP dataset root (with models/ and the split)")
     p.add_argument("--split", default="test")
     p.add_argument("--checkpoint", type=Path, default=DEFAULT_CHECKPOINT)
+    p.add_argument("--model", default=None, metavar="NAME|DIR",
+                   help="a model bundle (particlepose models lists the bundled ones); sets --checkpoint")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--selection", choices=("score", "latent"), default="score")
     p.add_argument("--render-interval", type=int, default=1)
@@ -245,12 +282,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--verify", action=argparse.BooleanOptionalAction, default=True,
                    help="weigh the ranking by how much of each pose the depth image contradicts (the default; "
                         "not the paper's method, model.verify); without it, --sampler noise_scale=0.5 ranks best")
+    p.add_argument("--mask-noise", type=mask_noise, default=None, metavar="KIND=PX",
+                   help="corrupt every target's mask first: dilate=PX, erode=PX or jitter=PX (a ragged boundary "
+                        "of up to PX), drawn per target from --seed")
+    p.add_argument("--clean", action=argparse.BooleanOptionalAction, default=True,
+                   help="clean each mask against the depth before estimating (the default; model.data.clean)")
     p.add_argument("--limit", type=int, default=None, help="evaluate only the first N targets")
     p.add_argument("--bf16", action="store_true", help="encode under bf16 autocast")
     p.add_argument("--compile", action="store_true", help="torch.compile the encoder")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     p.add_argument("--device", default="cpu")
     add_cache_arguments(p)
+
+
+def mask_noise(text: str) -> MaskNoise:
+    """``KIND=PX`` as a MaskNoise; a bad one is an argparse error naming the flag's rule."""
+    try:
+        return MaskNoise.parse(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def sampler_config(text: str) -> SamplerConfig:
@@ -277,6 +327,10 @@ def cache_config(args: argparse.Namespace) -> LatentCacheConfig:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.model is not None:
+        from .bundle import resolve_bundle
+
+        args.checkpoint = resolve_bundle(args.model).checkpoint
     if args.threads:
         import torch
 
@@ -289,14 +343,18 @@ def run(args: argparse.Namespace) -> int:
                                               verify=verify)
     params = InferenceParams(particles=args.particles, steps=args.steps, render_interval=args.render_interval,
                              selection=args.selection, seed=args.seed)
-    results = run_evaluation(estimator, args.data, args.split, params, limit=args.limit)
+    clean = CleanConfig() if args.clean else None
+    results = run_evaluation(estimator, args.data, args.split, params, limit=args.limit, mask_noise=args.mask_noise,
+                             clean=clean)
     args.out.mkdir(parents=True, exist_ok=True)
     summary = summarise(results)
     summary["settings"] = {**asdict(params), "checkpoint": str(args.checkpoint), "data": str(args.data),
                            "split": args.split, "bf16": args.bf16, "compile": args.compile, "device": args.device,
                            "latent_cache_directions": args.cache_directions if args.latent_cache else None,
                            "sampler": asdict(args.sampler), "refine": asdict(refine) if refine else None,
-                           "verify": asdict(verify) if verify else None}
+                           "verify": asdict(verify) if verify else None,
+                           "mask_noise": asdict(args.mask_noise) if args.mask_noise else None,
+                           "clean": asdict(clean) if clean else None}
     write_csv(args.out / "results.csv", results, args.selection)
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
     plot_recall(args.out / "recall.png", results)

@@ -327,6 +327,10 @@ def add_arguments(p) -> None:
                    help='start from a fresh head with these score_net settings changed, e.g. \'{"feature_dim": 512}\'')
     p.add_argument("--latents-dir", type=Path, default=None,
                    help="where encoded scene sets are kept and shared between runs (default: OUT)")
+    p.add_argument("--corrupt-masks", action="store_true",
+                   help="give every target's mask a random segmenter-like error first (model.data.masks)")
+    p.add_argument("--clean", action=argparse.BooleanOptionalAction, default=False,
+                   help="clean every mask as inference does (model.data.clean) before encoding")
     add_cache_arguments(p, switch=False)
     for f in _CONFIG_FLAGS:
         default = getattr(HeadTrainConfig, f)
@@ -335,13 +339,16 @@ def add_arguments(p) -> None:
 
 def run(args) -> int:
     from .evaluate import cache_config
+    from model.data.clean import CleanConfig
+
     from .train_data import BopScenes
 
     if args.threads:
         torch.set_num_threads(args.threads)
     config = HeadTrainConfig(**{f: getattr(args, f) for f in _CONFIG_FLAGS})
-    source = BopScenes(args.data, "train")
-    val = BopScenes(args.val_data, args.val_split)
+    clean = CleanConfig() if args.clean else None
+    source = BopScenes(args.data, "train", corrupt_masks=args.corrupt_masks, clean=clean, seed=config.seed)
+    val = BopScenes(args.val_data, args.val_split, corrupt_masks=args.corrupt_masks, clean=clean, seed=config.seed + 1)
     resuming = args.resume and has_checkpoint(args.out, "last")
     model, _ = load_checkpoint(args.out / "last" if resuming else args.checkpoint)
     if args.new_head is not None and not resuming:

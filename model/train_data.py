@@ -11,7 +11,9 @@ from typing import Protocol
 
 import numpy as np
 
+from model.data.clean import CleanConfig, clean_mask
 from model.data.generate import draw_visible_scene
+from model.data.masks import corrupt_mask
 from model.data.objects import ObjectModel
 from model.data.pointcloud import CameraIntrinsics, backproject
 from model.data.scene import SceneConfig
@@ -37,32 +39,51 @@ class BopScenes:
     dataset root or several (which must share their models).
 
     Clouds are back-projected once at start-up and kept (subsampled to ``keep_points``), so a
-    training step reads memory only.
+    training step reads memory only. ``corrupt_masks`` first gives each target's mask a random
+    segmenter-like error (:func:`model.data.masks.corrupt_mask`, its neighbours the image's other
+    annotated objects); ``clean`` then cleans it as inference does (:mod:`model.data.clean`), so the
+    network trains on the clouds it will see.
     """
 
     def __init__(self, root: str | Path | list[str | Path], split: str = "train", keep_points: int = 2048,
-                 min_points: int = 64, progress: bool = True):
+                 min_points: int = 64, progress: bool = True, corrupt_masks: bool = False,
+                 clean: CleanConfig | None = None, seed: int = 0):
+        from itertools import groupby
+
         from model.data.bop import iter_targets
         from model.data.objects import load_models
 
         roots = [Path(r) for r in (root if isinstance(root, list) else [root])]
         self.objects = load_models(roots[0] / "models")
         self.scenes: list[TrainScene] = []
-        rng = np.random.default_rng(0)
+        rng = np.random.default_rng(seed)
         targets = (t for r in roots for t in iter_targets(r / split))
         if progress:
             from tqdm import tqdm
 
             targets = tqdm(targets, desc=f"loading {split}", unit="target")
-        for target in targets:
-            points = backproject(target.depth, target.mask, target.intrinsics)
-            if len(points) < min_points:
-                continue
-            if len(points) > keep_points:
-                points = points[rng.choice(len(points), keep_points, replace=False)]
-            self.scenes.append(TrainScene(target.obj_id, points.astype(np.float32), target.R, target.t))
+        for _, image in groupby(targets, key=lambda g: (g.scene_id, g.im_id)):
+            image = list(image)
+            for target in image:
+                points = self._cloud(target, image, corrupt_masks, clean, rng)
+                if len(points) < min_points:
+                    continue
+                if len(points) > keep_points:
+                    points = points[rng.choice(len(points), keep_points, replace=False)]
+                self.scenes.append(TrainScene(target.obj_id, points.astype(np.float32), target.R, target.t))
         if not self.scenes:
             raise ValueError(f"training data: no target in {roots} ({split}) has ≥ {min_points} visible depth pixels")
+
+    def _cloud(self, target, image: list, corrupt: bool, clean: CleanConfig | None,
+               rng: np.random.Generator) -> np.ndarray:
+        mask = target.mask
+        if corrupt:
+            others = [g.mask for g in image if g is not target]
+            neighbours = np.logical_or.reduce(others) if others else None
+            mask = corrupt_mask(mask, rng, neighbours)
+        if clean is not None:
+            mask = clean_mask(target.depth, mask, target.intrinsics, self.objects[target.obj_id].diameter, clean).mask
+        return backproject(target.depth, mask, target.intrinsics)
 
     def __len__(self) -> int:
         return len(self.scenes)

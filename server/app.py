@@ -9,6 +9,7 @@ batcher works off what is queued.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import importlib.metadata
 import logging
@@ -30,6 +31,7 @@ from client.convert import SELECTIONS
 from client.stubs import pose_estimator_pb2 as pb
 from client.stubs import pose_estimator_pb2_grpc as pb_grpc
 from model.config import from_settings
+from model.data.clean import CleanConfig
 from model.engine import InferenceParams
 from model.refine import RefineConfig
 from model.verify import VerifyConfig
@@ -86,6 +88,14 @@ class PoseServer:
     """
 
     def __init__(self, config: ServerConfig):
+        if config.model:
+            from model.bundle import BundleError, resolve_bundle
+
+            try:
+                bundle = resolve_bundle(config.model)
+            except BundleError as e:
+                raise ConfigError(str(e)) from None
+            config = dataclasses.replace(config, checkpoint=str(bundle.checkpoint), objects=str(bundle.objects))
         self.config = config
         if config.torch_threads:
             torch.set_num_threads(config.torch_threads)
@@ -112,7 +122,8 @@ class PoseServer:
         self._defaults = Defaults(config.default_particles, config.default_steps, config.default_render_interval,
                                   config.default_selection, config.default_num_hypotheses)
         limits = Limits(config.max_particles, config.max_steps, config.max_objects_per_request,
-                        config.max_batch_particles, config.min_scene_points)
+                        config.max_batch_particles, config.min_scene_points,
+                        CleanConfig() if config.clean_masks else None)
         self.auth_token = auth.resolve_token(config)  # None: calls need no token
         # No maximum_concurrent_rpcs: gRPC would count health checks against it too. The limit
         # interceptor refuses PoseEstimator calls beyond `workers` instead, and the spare threads

@@ -46,6 +46,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", type=Path, required=True, help="BOP dataset root (models/ and the split)")
     p.add_argument("--split", default="test")
     p.add_argument("--checkpoint", type=Path, default=DEFAULT_CHECKPOINT)
+    p.add_argument("--model", default=None, metavar="NAME|DIR",
+                   help="a model bundle (particlepose models lists the bundled ones); sets --checkpoint")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--limit", type=int, default=40, help="test targets per mode")
     p.add_argument("--modes", nargs="*", choices=tuple(MODES), default=list(MODES), help="(none: skip part 1)")
@@ -218,6 +220,10 @@ def format_server(rows: list[dict], header: bool = True) -> str:
 
 def run(args: argparse.Namespace) -> int:
     logs.configure("WARNING")
+    if args.model is not None:
+        from model.bundle import resolve_bundle
+
+        args.checkpoint = resolve_bundle(args.model).checkpoint
     if args.threads:
         import torch
 

@@ -43,6 +43,8 @@ def _opt(default: Any, help: str) -> Any:
 class ServerConfig:
     host: str = _opt("127.0.0.1", "address to listen on")
     port: int = _opt(50051, "gRPC port (0: any free port)")
+    model: str = _opt("", "a model bundle, a bundled name (particlepose models: default, ycbv) or a bundle folder; "
+                          "sets checkpoint and objects to the bundle's")
     objects: str = _opt(str(DEFAULT_OBJECTS), "BOP models folder of the objects to serve")
     checkpoint: str = _opt(str(DEFAULT_CHECKPOINT), "model checkpoint (.safetensors with its .json)")
     device: str = _opt("auto", "auto, cpu, cuda or cuda:N")
@@ -60,6 +62,10 @@ class ServerConfig:
     verify: bool = _opt(True, "weigh the ranking by how much of each pose the frame's depth image contradicts "
                               "(surface that would hide depth seen behind it; not the paper's method: "
                               "--no-verify ranks by the model alone, and then sampler = noise_scale=0.5 ranks best)")
+    clean_masks: bool = _opt(True, "drop what cannot be the object from each mask before estimating: the support "
+                                   "plane around it, surfaces beyond a depth edge, specks, points beyond the "
+                                   "object's diameter (model.data.clean); a mask left empty fails that object "
+                                   "with FAILED_PRECONDITION")
     sampler: str = _opt("", "sampler settings over the defaults, FIELD=VALUE,... (the paper's sampler and ranking: "
                             "noise_scale=0.01,rank_units=score)")
     latent_cache_dir: str = _opt("", "where tables persist, keyed by encoder and mesh hashes "

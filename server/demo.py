@@ -24,6 +24,8 @@ from .synthetic import pose_errors, random_pose, render_view, view_frame
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT), help="model (default: the bundled one)")
+    parser.add_argument("--model", default="", metavar="NAME|DIR",
+                        help="a model bundle (particlepose models); sets --checkpoint and --objects")
     parser.add_argument("--objects", default=str(DEFAULT_OBJECTS), help="BOP models folder (default: bundled)")
     parser.add_argument("--object", type=int, help="object id to render (default: the first)")
     parser.add_argument("--seed", type=int, default=0, help="seeds the pose and the inference")
@@ -48,7 +50,7 @@ def _mm(t: np.ndarray) -> str:
 
 def run(args: argparse.Namespace) -> int:
     logs.configure("WARNING")
-    config = ServerConfig(port=0, metrics_port=-1, checkpoint=args.checkpoint, objects=args.objects,
+    config = ServerConfig(port=0, metrics_port=-1, model=args.model, checkpoint=args.checkpoint, objects=args.objects,
                           device=args.device, torch_threads=args.torch_threads, grace_s=5.0)
     try:
         server = PoseServer(config)

@@ -21,6 +21,7 @@ from PIL import Image, UnidentifiedImageError
 
 from client.convert import SELECTIONS
 from client.stubs import pose_estimator_pb2 as pb
+from model.data.clean import CleanConfig, clean_mask
 from model.data.pointcloud import CameraIntrinsics, backproject
 from model.engine import InferenceParams
 from model.verify import DepthView
@@ -81,6 +82,7 @@ class Limits:
     max_objects_per_request: int
     max_batch_particles: int
     min_scene_points: int
+    clean: CleanConfig | None = None  # the mask cleaning (model.data.clean); None passes masks through
 
 
 @dataclass(frozen=True)
@@ -308,6 +310,18 @@ def _prepare_object(i: int, q: pb.ObjectQuery, objects: Mapping[int, ServedObjec
     if masked == 0:
         obj.error = RequestError.invalid([(f"{where}.mask", "no pixel is set")])
         return obj
+    if limits.clean is not None:
+        cleaned = clean_mask(depth, mask, intrinsics, obj.served.model.diameter, limits.clean)
+        if cleaned.emptied_by is not None:
+            obj.error = RequestError(
+                grpc.StatusCode.FAILED_PRECONDITION,
+                f"{where}.mask: the mask cleaning left no point: its '{cleaned.emptied_by}' rule dropped the last "
+                f"{cleaned.dropped[cleaned.emptied_by]} of {cleaned.valid} masked pixels with depth (dropped per "
+                f"rule: {cleaned.dropped}); send a mask on the object's own surface, or serve with --no-clean-masks",
+                [(f"{where}.mask", f"emptied by the cleaning rule '{cleaned.emptied_by}'")],
+            )
+            return obj
+        mask = cleaned.mask
     points = backproject(depth, mask, intrinsics)
     obj.valid_pixels = len(points)
     if len(points) < limits.min_scene_points:

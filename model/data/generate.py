@@ -7,11 +7,18 @@ dataset is self-contained, and DATASET/camera.json is written.
 
 Every image has its own random generator seeded by (seed, split, obj_id, im_id), so an image
 does not change when other objects or more images are added.
+
+``--randomize`` draws per image what a deployment varies (:class:`Randomization`): the sensor
+family and its noise level, the intrinsics and resolution, the distance, the backdrop, the
+clutter and the occluders. Its ``--sensors`` and ``--backdrops`` choose the families drawn from,
+so a split can hold one out of training (the held-out split uses ``--sensors tof --backdrops bin``,
+which training never sees).
 """
 from __future__ import annotations
 
 import argparse
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -21,8 +28,8 @@ from model.data import bop
 from model.data.depth_render import Rendering, render
 from model.data.objects import ObjectModel, load_models
 from model.data.pointcloud import CameraIntrinsics
-from model.data.scene import VIEWS, Scene, SceneConfig, sample_scene
-from model.data.sensor import SensorNoise, apply_sensor_noise
+from model.data.scene import BACKDROPS, VIEWS, Scene, SceneConfig, sample_scene
+from model.data.sensor import SENSOR_KINDS, Sensor, SensorNoise, apply_sensor, random_sensor
 
 DEFAULT_OBJECTS = Path(__file__).resolve().parents[2] / "assets" / "objects"
 SPLITS = ("train", "test")
@@ -30,6 +37,37 @@ SPLITS = ("train", "test")
 # target is rendered alone, so every image keeps an annotated target.
 _SCENE_TRIES = 10
 _NEAR_M = 0.1
+# Common depth-camera resolutions (width, height), 640 × 480 to 1280 × 720.
+RESOLUTIONS = ((640, 480), (848, 480), (960, 540), (1280, 720))
+
+
+@dataclass(frozen=True)
+class Randomization:
+    """What ``--randomize`` draws per image, uniformly within each range."""
+
+    sensors: tuple[str, ...] = ("structured_light", "stereo")
+    backdrops: tuple[str, ...] = ("table", "wall", "none")
+    fx_px: tuple[float, float] = (450.0, 1400.0)
+    distance_m: tuple[float, float] = (0.3, 1.5)
+    clutter: tuple[int, int] = (0, 5)
+    occluders: tuple[int, int] = (0, 3)
+    sphere_fraction: float = 0.2
+
+    def draw(self, rng: np.random.Generator) -> tuple[SceneConfig, Sensor, CameraIntrinsics]:
+        width, height = RESOLUTIONS[int(rng.integers(len(RESOLUTIONS)))]
+        fx = float(rng.uniform(*self.fx_px))
+        fy = fx * float(rng.uniform(0.99, 1.01))
+        cx = width / 2.0 - 0.5 + float(rng.normal(0.0, 0.02 * width))
+        cy = height / 2.0 - 0.5 + float(rng.normal(0.0, 0.02 * height))
+        camera = CameraIntrinsics(fx, fy, cx, cy, width, height)
+        scene = SceneConfig(
+            views="sphere" if rng.random() < self.sphere_fraction else "hemisphere",
+            distance_m=self.distance_m, elevation_deg=(5.0, 85.0), roll_deg=30.0,
+            clutter=int(rng.integers(self.clutter[0], self.clutter[1] + 1)),
+            occluders=int(rng.integers(self.occluders[0], self.occluders[1] + 1)),
+            backdrop=self.backdrops[int(rng.integers(len(self.backdrops)))],
+        )
+        return scene, random_sensor(self.sensors, rng), camera
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -58,6 +96,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     views.add_argument("--table-radius", type=float, default=default_scene.table_radius_m, help="m (hemisphere)")
     views.add_argument("--min-target-visib", type=float, default=0.3,
                        help="redraw a scene until the target's visible fraction reaches this")
+
+    rand = parser.add_argument_group("randomisation (per image; overrides the scene, sensor and camera flags)")
+    rand.add_argument("--randomize", action="store_true",
+                      help="draw sensor, noise level, intrinsics, resolution, distance, backdrop, clutter, occluders")
+    rand.add_argument("--sensors", nargs="+", choices=SENSOR_KINDS, default=list(Randomization.sensors),
+                      help="sensor families drawn from (default: %(default)s; tof is held out of training)")
+    rand.add_argument("--backdrops", nargs="+", choices=BACKDROPS, default=list(Randomization.backdrops),
+                      help="backdrops drawn from (default: %(default)s; bin is held out of training)")
 
     noise = parser.add_argument_group("depth sensor")
     noise.add_argument("--noise", choices=("kinect", "none"), default="kinect",
@@ -97,6 +143,8 @@ def run(args: argparse.Namespace) -> int:
         disparity_steps_per_px=args.disparity_steps, baseline_m=args.baseline, edge_dropout=args.edge_dropout,
         grazing_cos=args.grazing_cos, random_dropout=args.random_dropout,
     )
+    randomization = Randomization(sensors=tuple(args.sensors), backdrops=tuple(args.backdrops)) \
+        if args.randomize else None
     models = load_models(args.objects)
     target_ids = sorted(models) if args.obj_ids is None else sorted(set(args.obj_ids))
     missing = [i for i in target_ids if i not in models]
@@ -120,7 +168,9 @@ def run(args: argparse.Namespace) -> int:
             others = [m for i, m in models.items() if i != obj_id]
             for im_id in range(args.images_per_object):
                 rng = np.random.default_rng([args.seed, split_code, obj_id, im_id])
-                write_image(writer, im_id, models[obj_id], others, config, noise, intrinsics,
+                scene_config, sensor, camera = (config, noise, intrinsics) if randomization is None \
+                    else randomization.draw(rng)
+                write_image(writer, im_id, models[obj_id], others, scene_config, sensor, camera,
                             args.depth_scale, args.min_target_visib, rng)
                 progress.update()
             writer.close()
@@ -134,7 +184,7 @@ def write_image(
     target: ObjectModel,
     others: list[ObjectModel],
     config: SceneConfig,
-    noise: SensorNoise | None,
+    noise: Sensor | SensorNoise | None,
     intrinsics: CameraIntrinsics,
     depth_scale: float,
     min_target_visib: float,
@@ -142,7 +192,7 @@ def write_image(
 ) -> None:
     """Draw, render, add sensor noise to and annotate one image, and hand it to the writer."""
     scene, view = draw_visible_scene(target, others, config, intrinsics, min_target_visib, rng)
-    depth = view.depth if noise is None else apply_sensor_noise(view.depth, view.normal, intrinsics, noise, rng)
+    depth = view.depth if noise is None else apply_sensor(view.depth, view.normal, intrinsics, noise, rng)
     gts, infos, masks, masks_visib = [], [], [], []
     for index, placement in enumerate(scene.placements):
         if placement.obj_id is None:

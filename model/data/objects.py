@@ -57,10 +57,15 @@ class ObjectModel:
     bbox_size: np.ndarray
     symmetries_discrete: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
     symmetries_continuous: tuple[ContinuousSymmetry, ...] = ()
+    symmetric_declared: bool | None = None
 
     @property
     def symmetric(self) -> bool:
-        """True when models_info lists any symmetry (ADD-S applies)."""
+        """Whether ADD-S applies: models_info's ``symmetric_bop_toolkit`` where it is given (bop_toolkit's
+        per-dataset list, which names objects whose symmetry transforms are not listed), else True
+        when models_info lists any symmetry."""
+        if self.symmetric_declared is not None:
+            return self.symmetric_declared
         return len(self.symmetries_discrete) > 0 or len(self.symmetries_continuous) > 0
 
     @cached_property
@@ -214,6 +219,7 @@ def _load_model(folder: Path, obj_id: int, info: dict, name: str) -> ObjectModel
         bbox_size=bbox_size,
         symmetries_discrete=np.stack(discrete) if discrete else np.zeros((0, 4, 4)),
         symmetries_continuous=tuple(continuous),
+        symmetric_declared=bool(info["symmetric_bop_toolkit"]) if "symmetric_bop_toolkit" in info else None,
     )
 
 

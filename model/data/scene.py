@@ -23,6 +23,11 @@ from model.data.depth_render import Plane, PosedMesh
 from model.data.objects import ObjectModel
 
 VIEWS = ("hemisphere", "sphere")
+# What the hemisphere scene stands in: a table disc alone, a table with the four walls of a bin
+# around the target, a table before a wall, or nothing (the objects float, as on a cluttered shelf
+# seen from afar).
+BACKDROPS = ("table", "bin", "wall", "none")
+_WALL_THICKNESS_M = 0.015
 # Ranges of occluder sizes (m): boxes get width/depth, cylinders a radius, both a height.
 _BOX_SIDE_M = (0.03, 0.08)
 _CYLINDER_RADIUS_M = (0.015, 0.04)
@@ -43,10 +48,13 @@ class SceneConfig:
     clutter: int = 3
     occluders: int = 1
     table_radius_m: float = 0.6
+    backdrop: str = "table"
 
     def __post_init__(self) -> None:
         if self.views not in VIEWS:
             raise ValueError(f"views must be one of {VIEWS}, got {self.views!r}")
+        if self.backdrop not in BACKDROPS:
+            raise ValueError(f"backdrop must be one of {BACKDROPS}, got {self.backdrop!r}")
         lo, hi = self.distance_m
         if not 0 < lo <= hi:
             raise ValueError(f"distance_m must satisfy 0 < min <= max, got {self.distance_m}")
@@ -210,8 +218,39 @@ def _table_scene(target: ObjectModel, others: Sequence[ObjectModel], config: Sce
                     footprints.append((xy, radius))
                 break
 
-    plane = Plane(normal=R_w2c[:, 2].copy(), centre=t_w2c.copy(), radius=config.table_radius_m)
+    for vertices, faces, R_world, t_world in _backdrop_walls(config.backdrop, ahead, footprints[0][1], rng):
+        placement = to_camera(None, vertices, faces, R_world, t_world)
+        if _clear_of_camera(vertices, placement.R, placement.t, near):
+            placements.append(placement)
+    plane = None if config.backdrop == "none" else Plane(normal=R_w2c[:, 2].copy(), centre=t_w2c.copy(),
+                                                         radius=config.table_radius_m)
     return Scene(placements=placements, plane=plane, R_w2c=R_w2c, t_w2c=t_w2c)
+
+
+def _backdrop_walls(backdrop: str, ahead: np.ndarray, footprint: float, rng: np.random.Generator
+                    ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """Wall meshes on the table frame: (vertices, faces, R, t) each, never annotated.
+
+    ahead: (2,) unit, from the target towards the camera; footprint: the target's radius (m)."""
+    walls = []
+    if backdrop == "wall":
+        width, height = rng.uniform(0.8, 1.6), rng.uniform(0.5, 1.0)
+        box = trimesh.creation.box((_WALL_THICKNESS_M, width, height))
+        back = footprint + rng.uniform(0.03, 0.4)
+        yaw = math.atan2(ahead[1], ahead[0]) + rng.uniform(-0.4, 0.4)
+        direction = np.array([math.cos(yaw), math.sin(yaw)])
+        walls.append((box, _yaw(yaw), np.array([*(-back * direction), height / 2.0])))
+    elif backdrop == "bin":
+        half = footprint + rng.uniform(0.03, 0.2)
+        height = rng.uniform(0.06, 0.25)
+        yaw = rng.uniform(0.0, 2.0 * math.pi)
+        for k in range(4):
+            angle = yaw + k * math.pi / 2.0
+            box = trimesh.creation.box((_WALL_THICKNESS_M, 2.0 * half, height))
+            centre = half * np.array([math.cos(angle), math.sin(angle)])
+            walls.append((box, _yaw(angle), np.array([*centre, height / 2.0])))
+    return [(np.asarray(b.vertices, dtype=np.float64), np.asarray(b.faces, dtype=np.int64), R, t)
+            for b, R, t in walls]
 
 
 def _floating_scene(target: ObjectModel, others: Sequence[ObjectModel], config: SceneConfig,

@@ -142,3 +142,19 @@ def test_refuses_to_overwrite_and_checks_arguments(noisy_dataset, monkeypatch):
     with pytest.raises(ValueError, match="obj-ids"):
         make_dataset(monkeypatch, "--out", str(Path(noisy_dataset) / "x"), "--split", "test",
                      "--images-per-object", "1", "--obj-ids", "99")
+
+
+def test_randomize_draws_camera_sensor_and_backdrop_per_image(monkeypatch, tmp_path):
+    make_dataset(monkeypatch, "--out", str(tmp_path), "--split", "train", "--images-per-object", "3",
+                 "--obj-ids", "1", "--seed", "5", "--randomize", "--sensors", "tof", "--backdrops", "bin")
+    cameras = bop.read_scene_camera(tmp_path / "train" / "000001" / "scene_camera.json")
+    fxs = {round(float(c.K[0, 0])) for c in cameras.values()}
+    assert len(fxs) == 3 and all(450 <= fx <= 1400 for fx in fxs)
+    targets = list(bop.iter_targets(tmp_path / "train"))
+    sizes = {t.depth.shape for t in targets}
+    assert all(t.intrinsics.width == t.depth.shape[1] for t in targets)
+    assert sizes <= {(480, 640), (480, 848), (540, 960), (720, 1280)}
+    for t in targets:  # the per-image camera back-projects the target near its true position
+        if t.obj_id == 1 and t.visib_fract > 0.5:
+            cloud = backproject(t.depth, t.mask, t.intrinsics)
+            assert np.linalg.norm(np.median(cloud, axis=0) - t.t) < 0.1

@@ -64,3 +64,20 @@ def test_scene_config_names_the_bad_field():
         SceneConfig(distance_m=(1.0, 0.5))
     with pytest.raises(ValueError, match="clutter"):
         SceneConfig(clutter=-1)
+
+
+def test_backdrops_add_walls_that_are_never_annotated(models):
+    target, others = models[1], [m for i, m in models.items() if i != 1]
+    counts = {}
+    for backdrop in ("table", "bin", "wall", "none"):
+        config = SceneConfig(clutter=0, occluders=0, backdrop=backdrop, distance_m=(0.8, 0.9))
+        scene = sample_scene(target, others, config, np.random.default_rng(4))
+        walls = [p for p in scene.placements if p.obj_id is None]
+        counts[backdrop] = len(walls)
+        assert (scene.plane is None) == (backdrop == "none")
+        for wall in walls:  # standing on the table (z >= 0 in the table frame)
+            world = (wall.vertices @ wall.R.T + wall.t - scene.t_w2c) @ scene.R_w2c
+            assert world[:, 2].min() > -1e-9
+    assert counts == {"table": 0, "bin": 4, "wall": 1, "none": 0}
+    with pytest.raises(ValueError, match="backdrop"):
+        SceneConfig(backdrop="shelf")

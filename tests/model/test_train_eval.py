@@ -170,3 +170,55 @@ def test_bench_compares_modes_and_drives_the_server(dataset, tmp_path):
         assert 0 < r["p50_ms"] <= r["p99_ms"] and r["poses_per_s"] > 0 and 1 <= r["mean_batch_requests"] <= r["clients"]
     # One table per object, built in part 1 and loaded by the server in part 2.
     assert len(list((tmp_path / "cache").glob("*.safetensors"))) == len(load_models(dataset / "models"))
+
+
+@pytest.mark.parametrize("text, named", [("blur=3", "kind"), ("dilate=-2", "≥ 0"), ("dilate", "KIND=PX")])
+def test_evaluate_refuses_bad_mask_noise_naming_the_flag(dataset, tmp_path, capsys, text, named):
+    with pytest.raises(SystemExit) as exit_info:
+        cli(["evaluate", "--data", str(dataset), "--out", str(tmp_path / "eval"), "--mask-noise", text])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "--mask-noise" in err and named in err
+
+
+def test_evaluate_with_mask_noise_corrupts_each_target_alike_on_every_run(dataset, tmp_path, monkeypatch):
+    import model.evaluate as evaluate
+
+    seen = []
+    real = evaluate.observed_cloud
+
+    def spy(depth, mask, intrinsics, diameter, clean):
+        seen.append(mask.copy())
+        return real(depth, mask, intrinsics, diameter, clean)
+
+    monkeypatch.setattr(evaluate, "observed_cloud", spy)
+    save_checkpoint(ScoreModel(tiny()), tmp_path / "m")
+    args = ["evaluate", "--data", str(dataset), "--checkpoint", str(tmp_path / "m"), "--particles", "2", "--steps",
+            "2", "--cache-directions", "64", "--limit", "3", "--no-verify", "--no-refine"]
+    for run, noise in (("a", "dilate=3"), ("b", "dilate=3"), ("clean", None)):
+        assert cli([*args, "--out", str(tmp_path / run), *(["--mask-noise", noise] if noise else [])]) == 0
+    a, b, truth = seen[:3], seen[3:6], seen[6:9]
+    assert all((x == y).all() for x, y in zip(a, b))
+    assert all(x.sum() > y.sum() and (y & ~x).sum() == 0 for x, y in zip(a, truth))
+    settings = json.loads((tmp_path / "a" / "summary.json").read_text())["settings"]
+    assert settings["mask_noise"] == {"kind": "dilate", "px": 3} and settings["clean"] is not None
+
+
+def test_a_target_whose_mask_the_cleaning_empties_counts_as_failed(dataset, tmp_path, monkeypatch):
+    import model.evaluate as evaluate
+    from model.engine import InferenceParams, PoseEstimator
+
+    calls = []
+    real = evaluate.observed_cloud
+
+    def empty_first(depth, mask, intrinsics, diameter, clean):
+        calls.append(1)
+        return np.zeros((0, 3)) if len(calls) == 1 else real(depth, mask, intrinsics, diameter, clean)
+
+    monkeypatch.setattr(evaluate, "observed_cloud", empty_first)
+    estimator = PoseEstimator(ScoreModel(tiny()), refine=None, verify=None)
+    results = evaluate.run_evaluation(estimator, dataset, "test", InferenceParams(particles=2, steps=2), limit=3,
+                                      progress=False)
+    assert len(results) == 3 and np.isinf(results[0].errors).all()
+    summary = summarise(results)
+    assert summary["targets"] == 3

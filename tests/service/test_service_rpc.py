@@ -141,3 +141,32 @@ def test_list_objects_and_server_info(server, client):
     assert info.limits.max_batch_particles == 256 and info.limits.max_queue_size == 64
     assert info.tracking_defaults.start_time == pytest.approx(0.15)
     assert [o.object_id for o in info.objects] == [BOX, CYLINDER]
+
+
+def test_a_mask_the_cleaning_empties_fails_alone_naming_the_rule(server, client):
+    view = render(server)
+    specks = np.zeros_like(view.mask)
+    specks[::3, ::3] = True  # isolated pixels on the box: no surface among them
+    specks &= view.mask
+    assert specks.sum() >= 16
+    frame = Frame(view.depth_mm, "mm", INTRINSICS, [ObjectQuery(BOX, view.mask), ObjectQuery(BOX, specks, instance=1)],
+                  InferenceParams(particles=4, steps=3, seed=1))
+    ok, emptied = client.estimate(frame).objects
+    assert ok.ok and ok.best is not None
+    assert emptied.code == grpc.StatusCode.FAILED_PRECONDITION and emptied.hypotheses == []
+    assert "'small' rule" in emptied.message and "--no-clean-masks" in emptied.message
+    assert [v.field for v in emptied.violations] == ["objects[1].mask"]
+
+
+def test_without_mask_cleaning_the_server_takes_the_mask_as_it_is(make_server):
+    server = make_server(clean_masks=False)
+    view = render(server)
+    specks = np.zeros_like(view.mask)
+    specks[::3, ::3] = True
+    specks &= view.mask
+    with PoseClient(f"127.0.0.1:{server.port}", timeout=30) as c:
+        (obj,) = c.estimate(frame_of(view, params=InferenceParams(particles=2, steps=2, seed=1))).objects
+        assert obj.ok and obj.scene_points == int(view.mask.sum())
+        (obj,) = c.estimate(Frame(view.depth_mm, "mm", INTRINSICS, [ObjectQuery(BOX, specks)],
+                                  InferenceParams(particles=2, steps=2, seed=1))).objects
+        assert obj.ok and obj.scene_points == int(specks.sum())

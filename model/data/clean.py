@@ -1,0 +1,238 @@
+"""Clean a segmentation mask against its depth before the model sees the masked points.
+
+A segmenter's mask is a hint, not the truth: a grown mask brings in the table, a wall or a
+neighbour, and any mask brings in flying pixels and specks. ``clean_mask`` drops, in order:
+
+1. ``plane``: points on the dominant plane of a ring of pixels just outside the mask (the support
+   surface or wall the object stands against), found by RANSAC. Skipped when the ring has no
+   dominant plane (at least ``plane_min_inliers`` of it).
+2. ``discontinuity``: the mask's pixels are split into surfaces, 4-neighbours joined where their
+   depths differ by at most ``jump_m + jump_per_m2 z²``. The largest surface is the main one. A
+   surface that borders it only across a depth edge is something else seen beside it
+   (background behind the object, a neighbour in front of it) and is dropped. So is a surface
+   apart from it with background between the two: most pixels on the image line between them
+   lie behind both, where an object split by an occluder would show the occluder in front.
+3. ``small``: surfaces with fewer than ``min_component_fraction`` of the valid pixels (or fewer
+   than ``min_component_points``): specks, flying pixels.
+4. ``diameter``: points farther than ``diameter_margin`` × the object's diameter from the main
+   surface's median point; no two points of the object are farther apart than its diameter.
+
+What it cannot remove: background that continues the object's surface without a depth edge, off
+the dominant plane. The model is trained on corrupted masks for that (``model.data.masks``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from model.data.masks import grow
+from model.data.pointcloud import CameraIntrinsics
+
+RULES = ("plane", "discontinuity", "small", "diameter")
+
+
+@dataclass(frozen=True)
+class CleanConfig:
+    jump_m: float = 0.01
+    jump_per_m2: float = 0.01
+    plane_ring_px: tuple[int, int] = (3, 15)
+    plane_tolerance_m: float = 0.005
+    plane_min_inliers: float = 0.6
+    plane_iterations: int = 64
+    min_component_fraction: float = 0.05
+    min_component_points: int = 10
+    diameter_margin: float = 1.1
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("jump_m", "jump_per_m2", "plane_tolerance_m", "min_component_fraction", "diameter_margin"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"clean {name} must be ≥ 0, got {getattr(self, name)}")
+        lo, hi = self.plane_ring_px
+        if not 0 <= lo < hi:
+            raise ValueError(f"clean plane_ring_px must satisfy 0 ≤ inner < outer, got {self.plane_ring_px}")
+
+
+@dataclass
+class CleanResult:
+    """``mask (H, W)`` bool: the kept pixels (all with depth); ``valid``: masked pixels with depth;
+    ``dropped``: pixels removed by each rule, in RULES order."""
+
+    mask: np.ndarray
+    valid: int
+    dropped: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def emptied_by(self) -> str | None:
+        """The rule that removed the last pixels, when nothing is left (and something was there)."""
+        if self.mask.any() or self.valid == 0:
+            return None
+        return next(r for r in reversed(RULES) if self.dropped.get(r, 0) > 0)
+
+
+class EmptyAfterCleaning(ValueError):
+    """Every valid masked pixel was dropped; ``rule`` is the one that dropped the last of them."""
+
+    def __init__(self, result: CleanResult):
+        self.rule = result.emptied_by
+        super().__init__(f"all {result.valid} masked pixels with depth were dropped by the mask cleaning "
+                         f"(the '{self.rule}' rule removed the last {result.dropped[self.rule]}); "
+                         f"dropped per rule: {result.dropped}")
+
+
+def clean_mask(depth_m: np.ndarray, mask: np.ndarray, intrinsics: CameraIntrinsics, diameter_m: float,
+               config: CleanConfig = CleanConfig()) -> CleanResult:
+    """Apply the rules of this module to ``mask (H, W)`` bool over ``depth_m (H, W)`` metres (0: none)."""
+    rows, cols = np.nonzero(mask)
+    if len(rows) == 0:
+        return CleanResult(mask=np.zeros(mask.shape, dtype=bool), valid=0, dropped=dict.fromkeys(RULES, 0))
+    # Every rule looks at most plane_ring_px[1] pixels beyond the mask: work on that window.
+    pad = config.plane_ring_px[1] + 1
+    r0, r1 = max(rows.min() - pad, 0), min(rows.max() + pad + 1, mask.shape[0])
+    c0, c1 = max(cols.min() - pad, 0), min(cols.max() + pad + 1, mask.shape[1])
+    window = CameraIntrinsics(intrinsics.fx, intrinsics.fy, intrinsics.cx - c0, intrinsics.cy - r0,
+                              int(c1 - c0), int(r1 - r0))
+    result = _clean_window(np.asarray(depth_m, dtype=np.float64)[r0:r1, c0:c1], mask[r0:r1, c0:c1], window,
+                           diameter_m, config)
+    full = np.zeros(mask.shape, dtype=bool)
+    full[r0:r1, c0:c1] = result.mask
+    result.mask = full
+    return result
+
+
+def _clean_window(depth_m: np.ndarray, mask: np.ndarray, intrinsics: CameraIntrinsics, diameter_m: float,
+                  config: CleanConfig) -> CleanResult:
+    valid = mask & (depth_m > 0)
+    result = CleanResult(mask=valid.copy(), valid=int(valid.sum()))
+    points = _points(depth_m, intrinsics)
+
+    plane = _support_plane(depth_m, mask, points, config)
+    on_plane = plane & result.mask
+    result.dropped["plane"] = int(on_plane.sum())
+    result.mask &= ~on_plane
+
+    labels, main = _surfaces(depth_m, result.mask, config)
+    kept = result.mask.copy()
+    if main >= 0:
+        apart = _across_edges_of(labels, main) | _beyond_background(depth_m, labels, main, plane, config)
+        drop = np.isin(labels, list(apart)) & kept
+        result.dropped["discontinuity"] = int(drop.sum())
+        kept &= ~drop
+        sizes = np.bincount(labels[kept], minlength=labels.max() + 1)
+        small = max(config.min_component_points, config.min_component_fraction * result.valid)
+        tiny = kept & (sizes[np.maximum(labels, 0)] < small)
+        result.dropped["small"] = int(tiny.sum())
+        kept &= ~tiny
+        centre = np.median(points[labels == main], axis=0) if kept[labels == main].any() else None
+        if centre is not None:
+            far = kept & (np.linalg.norm(points - centre, axis=-1) > config.diameter_margin * diameter_m)
+            result.dropped["diameter"] = int(far.sum())
+            kept &= ~far
+    for rule in RULES:
+        result.dropped.setdefault(rule, 0)
+    result.mask = kept
+    return result
+
+
+def _points(depth_m: np.ndarray, K: CameraIntrinsics) -> np.ndarray:
+    rays = K.pixel_rays()
+    return rays * depth_m[..., None]
+
+
+def _jump(z: np.ndarray, config: CleanConfig) -> np.ndarray:
+    return config.jump_m + config.jump_per_m2 * z ** 2
+
+
+def _surfaces(depth_m: np.ndarray, keep: np.ndarray, config: CleanConfig) -> tuple[np.ndarray, int]:
+    """(H, W) int surface labels (-1 off ``keep``) and the largest surface's label (-1 if none)."""
+    h, w = keep.shape
+    index = np.full(keep.shape, -1, dtype=np.int64)
+    count = int(keep.sum())
+    if count == 0:
+        return index, -1
+    index[keep] = np.arange(count)
+    rows, cols = [], []
+    for a, b, za, zb in ((index[:, :-1], index[:, 1:], depth_m[:, :-1], depth_m[:, 1:]),
+                         (index[:-1, :], index[1:, :], depth_m[:-1, :], depth_m[1:, :])):
+        joined = (a >= 0) & (b >= 0) & (np.abs(za - zb) <= _jump(np.minimum(za, zb), config))
+        rows.append(a[joined])
+        cols.append(b[joined])
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    graph = coo_matrix((np.ones(len(r), dtype=np.int8), (r, c)), shape=(count, count))
+    _, component = connected_components(graph, directed=False)
+    labels = np.full(keep.shape, -1, dtype=np.int64)
+    labels[keep] = component
+    main = int(np.argmax(np.bincount(component)))
+    return labels, main
+
+
+def _across_edges_of(labels: np.ndarray, main: int) -> set[int]:
+    """Labels of the surfaces that are 4-neighbours of surface ``main`` (so only across a depth edge)."""
+    touching: set[int] = set()
+    for a, b in ((labels[:, :-1], labels[:, 1:]), (labels[:-1, :], labels[1:, :])):
+        for x, y in ((a, b), (b, a)):
+            pair = (x == main) & (y >= 0) & (y != main)
+            touching.update(np.unique(y[pair]).tolist())
+    return touching
+
+
+def _beyond_background(depth_m: np.ndarray, labels: np.ndarray, main: int, plane: np.ndarray,
+                       config: CleanConfig, samples: int = 24) -> set[int]:
+    """Labels of surfaces with background between them and the main surface: on the image line from
+    the surface's centre to the main surface's nearest pixel, most pixels off the mask with depth
+    lie on the support ``plane`` (H, W) bool or behind both ends by more than the jump."""
+    main_px = np.argwhere(labels == main)
+    found: set[int] = set()
+    for label in np.unique(labels[(labels >= 0) & (labels != main)]):
+        own = np.argwhere(labels == label)
+        centre = own[np.argmin(np.linalg.norm(own - own.mean(axis=0), axis=1))]
+        anchor = main_px[np.argmin(np.linalg.norm(main_px - centre, axis=1))]
+        line = np.rint(centre + np.linspace(0.0, 1.0, samples)[:, None] * (anchor - centre)).astype(int)
+        between = line[labels[line[:, 0], line[:, 1]] < 0]
+        z = depth_m[between[:, 0], between[:, 1]]
+        seen = z > 0
+        if not seen.any():
+            continue
+        ends = max(depth_m[tuple(centre)], depth_m[tuple(anchor)])
+        background = (z > ends + _jump(ends, config)) | plane[between[:, 0], between[:, 1]]
+        if np.mean(background[seen]) > 0.5:
+            found.add(int(label))
+    return found
+
+
+def _support_plane(depth_m: np.ndarray, mask: np.ndarray, points: np.ndarray, config: CleanConfig) -> np.ndarray:
+    """(H, W) bool: pixels with depth within tolerance of the dominant plane of the ring around the mask."""
+    inner, outer = config.plane_ring_px
+    ring = grow(mask, outer) & ~grow(mask, inner) & (depth_m > 0)
+    ring_points = points[ring]
+    none = np.zeros(mask.shape, dtype=bool)
+    if len(ring_points) < 30:
+        return none
+    rng = np.random.default_rng(config.seed)
+    if len(ring_points) > 2000:
+        ring_points = ring_points[rng.choice(len(ring_points), 2000, replace=False)]
+    z = ring_points[:, 2]
+    tolerance = config.plane_tolerance_m * (1.0 + z ** 2)
+    best, best_count = None, 0
+    for _ in range(config.plane_iterations):
+        p = ring_points[rng.choice(len(ring_points), 3, replace=False)]
+        n = np.cross(p[1] - p[0], p[2] - p[0])
+        norm = np.linalg.norm(n)
+        if norm < 1e-12:
+            continue
+        n /= norm
+        inliers = int((np.abs((ring_points - p[0]) @ n) < tolerance).sum())
+        if inliers > best_count:
+            best, best_count = (n, p[0]), inliers
+    if best is None or best_count < config.plane_min_inliers * len(ring_points):
+        return none
+    n, p0 = best
+    # Refit to the inliers so the tolerance is measured from the least-squares plane.
+    inl = ring_points[np.abs((ring_points - p0) @ n) < tolerance]
+    centroid = inl.mean(axis=0)
+    n = np.linalg.svd(inl - centroid, full_matrices=False)[2][-1]
+    distance = np.abs((points - centroid) @ n)
+    return (depth_m > 0) & (distance < config.plane_tolerance_m * (1.0 + depth_m ** 2))

@@ -1,0 +1,125 @@
+"""Mask cleaning on crafted masks over a rendered scene: a box standing on a table, a neighbour
+in front of it, the camera looking down at 50°."""
+import math
+
+import numpy as np
+import pytest
+import trimesh
+
+from model.data.clean import RULES, CleanConfig, EmptyAfterCleaning, clean_mask
+from model.data.depth_render import Plane, PosedMesh, render
+from model.data.masks import grow
+from model.data.pointcloud import CameraIntrinsics, backproject
+from model.data.scene import look_at
+
+CAM = CameraIntrinsics(300.0, 300.0, 79.5, 59.5, 160, 120)
+BOX = (0.08, 0.06, 0.10)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return render_scene()
+
+
+def render_scene():
+    """Rendering of [box, neighbour] on a table; the neighbour stands nearer the camera, half in front."""
+    elevation = math.radians(50.0)
+    eye = 0.7 * np.array([math.cos(elevation), 0.0, math.sin(elevation)]) + np.array([0, 0, 0.05])
+    R, t = look_at(eye, np.array([0.0, 0.0, 0.05]))
+    box = trimesh.creation.box(BOX)
+    neighbour = trimesh.creation.box((0.04, 0.04, 0.05))
+    meshes = [PosedMesh.from_pose(box.vertices, box.faces, R, R @ np.array([0, 0, BOX[2] / 2]) + t),
+              PosedMesh.from_pose(neighbour.vertices, neighbour.faces, R, R @ np.array([0.1, 0.05, 0.025]) + t)]
+    plane = Plane(normal=R[:, 2].copy(), centre=t.copy(), radius=1.0)
+    return render(meshes, CAM, plane=plane)
+
+
+def diameter():
+    return float(np.linalg.norm(BOX))
+
+
+def test_a_true_mask_keeps_almost_all_of_the_object(scene):
+    mask = scene.visible_mask(0)
+    result = clean_mask(scene.depth, mask, CAM, diameter())
+    assert result.valid == int((mask & (scene.depth > 0)).sum())
+    assert result.mask.sum() >= 0.95 * result.valid
+    assert not (result.mask & ~mask).any()
+    assert set(result.dropped) == set(RULES)
+
+
+def test_a_grown_mask_loses_most_of_the_table_it_brought_in(scene):
+    truth = scene.visible_mask(0)
+    grown = grow(truth, 6) & ~scene.visible_mask(1)
+    extra = grown & ~truth & (scene.depth > 0)
+    assert extra.sum() > 0.3 * truth.sum()  # the error is large
+    result = clean_mask(scene.depth, grown, CAM, diameter())
+    assert (result.mask & extra).sum() <= 0.1 * extra.sum()
+    assert (result.mask & truth).sum() >= 0.9 * truth.sum()
+    assert result.dropped["plane"] > 0
+
+
+def test_a_neighbour_beyond_a_depth_edge_is_dropped(scene):
+    truth, neighbour = scene.visible_mask(0), scene.visible_mask(1)
+    assert neighbour.sum() > 50
+    result = clean_mask(scene.depth, truth | neighbour, CAM, diameter())
+    assert not (result.mask & neighbour).any()
+    assert result.dropped["discontinuity"] >= 0.9 * neighbour.sum()
+    assert (result.mask & truth).sum() >= 0.9 * truth.sum()
+
+
+def test_an_object_split_by_an_occluder_keeps_both_parts():
+    depth = np.full((CAM.height, CAM.width), 1.0)  # a wall
+    depth[30:90, 30:130] = 0.8  # the object
+    depth[:, 70:80] = 0.6  # a pole in front of it, not in the mask
+    mask = np.zeros_like(depth, dtype=bool)
+    mask[30:90, 30:130] = True
+    mask[:, 70:80] = False
+    result = clean_mask(depth, mask, CAM, diameter_m=0.3, config=CleanConfig(plane_min_inliers=1.1))
+    assert (result.mask == mask).all()
+
+
+def test_points_beyond_the_diameter_and_specks_are_dropped():
+    depth = np.zeros((CAM.height, CAM.width))
+    depth[40:80, 40:80] = 0.8  # the object: a 4.3 cm square at 0.8 m
+    depth[10:14, 140:150] = 0.8  # same depth, 27 cm away: not the object
+    depth[60, 100] = 0.8  # a speck
+    mask = depth > 0
+    result = clean_mask(depth, mask, CAM, diameter_m=0.1, config=CleanConfig(plane_min_inliers=1.1,
+                                                                          min_component_fraction=0.0))
+    assert result.mask[40:80, 40:80].all()
+    assert not result.mask[10:14, 140:150].any() and result.dropped["diameter"] == 40
+    result = clean_mask(depth, mask, CAM, diameter_m=1.0, config=CleanConfig(plane_min_inliers=1.1))
+    assert not result.mask[60, 100] and result.dropped["small"] >= 1
+
+
+def test_a_mask_of_specks_only_is_emptied_and_names_the_rule():
+    depth = np.zeros((CAM.height, CAM.width))
+    depth[::4, ::4] = 0.8  # isolated pixels, none a surface
+    result = clean_mask(depth, depth > 0, CAM, diameter_m=1.0)
+    assert not result.mask.any() and result.emptied_by == "small"
+    with pytest.raises(EmptyAfterCleaning, match="'small' rule"):
+        raise EmptyAfterCleaning(result)
+
+
+def test_nothing_to_clean_is_not_an_error():
+    depth = np.zeros((CAM.height, CAM.width))
+    result = clean_mask(depth, np.zeros_like(depth, dtype=bool), CAM, 0.1)
+    assert result.valid == 0 and result.emptied_by is None
+    mask = np.zeros_like(depth, dtype=bool)
+    mask[5:9, 5:9] = True  # pixels without depth
+    assert clean_mask(depth, mask, CAM, 0.1).emptied_by is None
+
+
+def test_cleaning_works_on_a_window_but_answers_for_the_image(scene):
+    mask = grow(scene.visible_mask(0), 3)
+    result = clean_mask(scene.depth, mask, CAM, diameter())
+    assert result.mask.shape == mask.shape
+    cloud = backproject(scene.depth, result.mask, CAM)
+    assert len(cloud) == result.mask.sum()
+
+
+def test_bad_settings_are_refused():
+    with pytest.raises(ValueError, match="jump_m"):
+        CleanConfig(jump_m=-1)
+    with pytest.raises(ValueError, match="plane_ring_px"):
+        CleanConfig(plane_ring_px=(5, 2))
