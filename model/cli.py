@@ -14,6 +14,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("model.train", "train the score model by denoising score matching"),
     "train-head": ("model.head_train", "train the score head alone on frozen encoder latents (stage 3)"),
     "evaluate": ("model.evaluate", "run the estimator on a BOP split and score it"),
+    "fit": ("model.fit", "fit a servable model bundle to a BOP models folder (render, train, tables, evaluate)"),
     "models": ("model.bundle", "list the bundled models with their objects, training data and figures"),
     "serve": ("server.app", "serve the gRPC pose-estimation API"),
     "bench": ("server.bench", "latent cache against k = 1 and k = 10, and server throughput under load"),

@@ -4,14 +4,17 @@ A segmenter's mask is a hint, not the truth: a grown mask brings in the table, a
 neighbour, and any mask brings in flying pixels and specks. ``clean_mask`` drops, in order:
 
 1. ``plane``: points on the dominant plane of a ring of pixels just outside the mask (the support
-   surface or wall the object stands against), found by RANSAC. Skipped when the ring has no
-   dominant plane (at least ``plane_min_inliers`` of it).
+   surface or wall the object stands against), found by RANSAC, whose local surface normal is
+   the plane's too: the object's sides where it meets the table are near the plane but face
+   elsewhere, and stay. Skipped when the ring has no dominant plane (at least
+   ``plane_min_inliers`` of it).
 2. ``discontinuity``: the mask's pixels are split into surfaces, 4-neighbours joined where their
    depths differ by at most ``jump_m + jump_per_m2 z²``. The largest surface is the main one. A
-   surface that borders it only across a depth edge is something else seen beside it
-   (background behind the object, a neighbour in front of it) and is dropped. So is a surface
-   apart from it with background between the two: most pixels on the image line between them
-   lie behind both, where an object split by an occluder would show the occluder in front.
+   surface that borders it only across a depth edge, behind it, is background seen past the
+   object's outline and is dropped (one in front of it may be the object's own nearer part, and
+   stays). So is a surface apart from it with background between the two: most pixels on the
+   image line between them lie on the plane or behind both, where an object split by an
+   occluder would show the occluder in front.
 3. ``small``: surfaces with fewer than ``min_component_fraction`` of the valid pixels (or fewer
    than ``min_component_points``): specks, flying pixels.
 4. ``diameter``: points farther than ``diameter_margin`` × the object's diameter from the main
@@ -41,6 +44,7 @@ class CleanConfig:
     plane_ring_px: tuple[int, int] = (3, 15)
     plane_tolerance_m: float = 0.005
     plane_min_inliers: float = 0.6
+    plane_normal_cos: float = 0.8
     plane_iterations: int = 64
     min_component_fraction: float = 0.05
     min_component_points: int = 10
@@ -117,7 +121,7 @@ def _clean_window(depth_m: np.ndarray, mask: np.ndarray, intrinsics: CameraIntri
     labels, main = _surfaces(depth_m, result.mask, config)
     kept = result.mask.copy()
     if main >= 0:
-        apart = _across_edges_of(labels, main) | _beyond_background(depth_m, labels, main, plane, config)
+        apart = _behind_edges_of(labels, depth_m, main) | _beyond_background(depth_m, labels, main, plane, config)
         drop = np.isin(labels, list(apart)) & kept
         result.dropped["discontinuity"] = int(drop.sum())
         kept &= ~drop
@@ -169,14 +173,17 @@ def _surfaces(depth_m: np.ndarray, keep: np.ndarray, config: CleanConfig) -> tup
     return labels, main
 
 
-def _across_edges_of(labels: np.ndarray, main: int) -> set[int]:
-    """Labels of the surfaces that are 4-neighbours of surface ``main`` (so only across a depth edge)."""
-    touching: set[int] = set()
-    for a, b in ((labels[:, :-1], labels[:, 1:]), (labels[:-1, :], labels[1:, :])):
-        for x, y in ((a, b), (b, a)):
+def _behind_edges_of(labels: np.ndarray, depth_m: np.ndarray, main: int) -> set[int]:
+    """Labels of the surfaces that are 4-neighbours of surface ``main`` (so only across a depth
+    edge) and lie behind it on most of their shared edge."""
+    behind: dict[int, int] = {}
+    for (a, b), (za, zb) in zip(((labels[:, :-1], labels[:, 1:]), (labels[:-1, :], labels[1:, :])),
+                                ((depth_m[:, :-1], depth_m[:, 1:]), (depth_m[:-1, :], depth_m[1:, :]))):
+        for x, y, zx, zy in ((a, b, za, zb), (b, a, zb, za)):
             pair = (x == main) & (y >= 0) & (y != main)
-            touching.update(np.unique(y[pair]).tolist())
-    return touching
+            for label, farther in zip(y[pair], zy[pair] > zx[pair]):
+                behind[int(label)] = behind.get(int(label), 0) + (1 if farther else -1)
+    return {label for label, votes in behind.items() if votes > 0}
 
 
 def _beyond_background(depth_m: np.ndarray, labels: np.ndarray, main: int, plane: np.ndarray,
@@ -235,4 +242,22 @@ def _support_plane(depth_m: np.ndarray, mask: np.ndarray, points: np.ndarray, co
     centroid = inl.mean(axis=0)
     n = np.linalg.svd(inl - centroid, full_matrices=False)[2][-1]
     distance = np.abs((points - centroid) @ n)
-    return (depth_m > 0) & (distance < config.plane_tolerance_m * (1.0 + depth_m ** 2))
+    near = (depth_m > 0) & (distance < config.plane_tolerance_m * (1.0 + depth_m ** 2))
+    return near & (np.abs(_normals(points, depth_m > 0) @ n) >= config.plane_normal_cos)
+
+
+def _normals(points: np.ndarray, valid: np.ndarray, half: int = 2) -> np.ndarray:
+    """(H, W, 3) unit surface normals from the point map (H, W, 3), over ±``half`` pixels; 0 where
+    a neighbour needed is missing."""
+    h, w, _ = points.shape
+    normals = np.zeros_like(points)
+    if h <= 2 * half or w <= 2 * half:
+        return normals
+    du = points[half:-half, 2 * half:] - points[half:-half, :-2 * half]
+    dv = points[2 * half:, half:-half] - points[:-2 * half, half:-half]
+    n = np.cross(du, dv)
+    ok = (valid[half:-half, 2 * half:] & valid[half:-half, :-2 * half] & valid[2 * half:, half:-half]
+          & valid[:-2 * half, half:-half])
+    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    normals[half:-half, half:-half] = np.where(ok[..., None] & (norm > 0), n / np.maximum(norm, 1e-12), 0.0)
+    return normals

@@ -84,13 +84,17 @@ def apply_sensor_noise(
     if noise.edge_dropout > 0:
         keep &= ~(_near_depth_edge(depth_m, noise.edge_jump_m) & (rng.random(depth_m.shape) < noise.edge_dropout))
     if noise.grazing_cos > 0 and normals is not None:
-        rays = intrinsics.pixel_rays()
-        rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
-        cos_incidence = np.abs(np.einsum("hwc,hwc->hw", rays, normals))
-        keep &= cos_incidence >= noise.grazing_cos
+        keep &= _facing(normals, intrinsics, noise.grazing_cos)
     if noise.random_dropout > 0:
         keep &= rng.random(depth_m.shape) >= noise.random_dropout
     return np.where(keep, noisy, 0.0).astype(np.float32)
+
+
+def _facing(normals: np.ndarray, intrinsics: CameraIntrinsics, min_cos: float) -> np.ndarray:
+    """(H, W) bool: pixels whose surface meets the ray at |cos incidence| >= min_cos (not grazing)."""
+    rays = intrinsics.pixel_rays()
+    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+    return np.abs(np.einsum("hwc,hwc->hw", rays, normals)) >= min_cos
 
 
 def _near_depth_edge(depth_m: np.ndarray, jump_m: float) -> np.ndarray:
@@ -290,7 +294,5 @@ def _tof(depth_m: np.ndarray, normals: np.ndarray | None, intrinsics: CameraIntr
     out = out + rng.standard_normal(depth_m.shape) * (s.sigma_base_m + s.sigma_relative * out)
     keep = valid & (rng.random(depth_m.shape) >= s.random_dropout)
     if s.grazing_cos > 0 and normals is not None:
-        rays = intrinsics.pixel_rays()
-        rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
-        keep &= np.abs(np.einsum("hwc,hwc->hw", rays, normals)) >= s.grazing_cos
+        keep &= _facing(normals, intrinsics, s.grazing_cos)
     return _in_range(np.where(keep, out, 0.0), s.min_range_m, s.max_range_m)

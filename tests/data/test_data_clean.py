@@ -38,6 +38,16 @@ def diameter():
     return float(np.linalg.norm(BOX))
 
 
+def test_the_objects_foot_on_the_table_is_kept(scene):
+    """The box's sides meet the table: near the plane, but facing sideways."""
+    mask = scene.visible_mask(0)
+    foot = mask & (scene.depth > 0)
+    rows = np.flatnonzero(foot.any(axis=1))
+    bottom = foot & (np.arange(CAM.height)[:, None] >= rows.max() - 3)  # the lowest 4 rows of the box
+    result = clean_mask(scene.depth, mask, CAM, diameter())
+    assert (result.mask & bottom).sum() >= 0.75 * bottom.sum()
+
+
 def test_a_true_mask_keeps_almost_all_of_the_object(scene):
     mask = scene.visible_mask(0)
     result = clean_mask(scene.depth, mask, CAM, diameter())
@@ -53,7 +63,8 @@ def test_a_grown_mask_loses_most_of_the_table_it_brought_in(scene):
     extra = grown & ~truth & (scene.depth > 0)
     assert extra.sum() > 0.3 * truth.sum()  # the error is large
     result = clean_mask(scene.depth, grown, CAM, diameter())
-    assert (result.mask & extra).sum() <= 0.1 * extra.sum()
+    # Table pixels within 2 px of the object see its side in their normal's window and stay.
+    assert (result.mask & extra).sum() <= 0.25 * extra.sum()
     assert (result.mask & truth).sum() >= 0.9 * truth.sum()
     assert result.dropped["plane"] > 0
 

@@ -72,7 +72,7 @@ def bop_scene(objects_dir, tmp_path_factory):
 def test_stream_a_bop_scene_to_a_bop_csv(server, bop_scene, tmp_path):
     out = tmp_path / "results.csv"
     code = main(["--target", f"127.0.0.1:{server.port}", "stream", "--bop-scene", str(bop_scene), "--output", str(out),
-                 "--track", "--particles", "4", "--steps", "3"])
+                 "--track", "--particles", "4", "--steps", "3", "--seed", "1"])  # unseeded, the tiny model's t varies
     assert code == 0
     gts = json.loads((bop_scene / "scene_gt.json").read_text())
     with open(out) as fh:

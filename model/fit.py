@@ -1,0 +1,344 @@
+"""``particlepose fit``: a BOP models folder in, a servable model bundle out.
+
+Stages, each resumable (``--resume`` skips what is done and continues training from its last
+checkpoint):
+
+1. ``check``: the models folder is usable (models_info.json, mm units, non-empty meshes, unique ids).
+2. ``render``: randomised synthetic data of the objects (``make-dataset --randomize``): a training
+   split, a validation split (for the held-out loss), a test split from the same generator and a
+   held-out split whose sensor (time of flight) and backdrop (bin) training never sees.
+3. ``train``: the score head on the frozen encoder of the starting bundle (``--from``), on
+   segmenter-like corrupted and then cleaned masks, with checkpoints every few minutes.
+4. ``tables``: the fp32 latent tables of the objects, shipped in the bundle.
+5. ``evaluate``: the test and held-out splits, and ``--val-data`` if given.
+6. ``bundle``: ``bundle.json``, ``report.md`` and the recall curves.
+
+The budget (``--hours``) sets the images per object and the training steps; either can be set.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+MM = 1000.0
+# Measured on 2 CPU cores (2026-12-15): about 0.5 s to render a randomised image, about 5 head
+# steps of 1,024 poses per second on one thread; a GPU takes the head about 10× faster.
+RENDER_S_PER_IMAGE = 0.5
+HEAD_STEPS_PER_S = {"cpu": 5.0, "cuda": 50.0}
+# Fractions of the budget: rendering, training; the rest is encoding, tables and evaluation.
+RENDER_SHARE, TRAIN_SHARE = 0.35, 0.45
+SPLITS = {  # name: (split, seed offset, images per object or None for the budget's, extra make-dataset flags)
+    "train": ("train", 1, None, []),
+    "val": ("test", 2, 6, []),
+    "heldout": ("test", 3, 8, ["--sensors", "tof", "--backdrops", "bin"]),
+    "test": ("test", 4, 6, []),
+}
+
+
+class FitError(ValueError):
+    """Input ``fit`` cannot use, naming the file and the fix."""
+
+
+@dataclass(frozen=True)
+class Plan:
+    images_per_object: int
+    steps: int
+
+
+def plan(hours: float, objects: int, device: str, images_per_object: int | None = None,
+         steps: int | None = None) -> Plan:
+    """Images per object and head steps for a budget of ``hours`` on ``device``."""
+    budget_s = hours * 3600.0
+    images = images_per_object or int(np.clip(RENDER_SHARE * budget_s / (RENDER_S_PER_IMAGE * objects), 10, 400))
+    rate = HEAD_STEPS_PER_S["cuda" if device.startswith("cuda") else "cpu"]
+    return Plan(images, steps or int(np.clip(TRAIN_SHARE * budget_s * rate, 200, 200_000)))
+
+
+# ------------------------------------------------------------------------------------- check
+
+
+def check_objects(folder: Path, write_info: bool = False) -> list[str]:
+    """Refuse a models folder that cannot be fitted; return warnings for what merely looks odd.
+
+    ``write_info`` writes a missing models_info.json from the meshes (diameter and box, no symmetry)."""
+    import trimesh
+
+    from model.data.objects import MODELS_INFO, mesh_info
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FitError(f"--objects {folder}: not a folder (expected a BOP models folder)")
+    info_path = folder / MODELS_INFO
+    meshes = sorted(folder.glob("obj_*.ply"))
+    if not info_path.is_file():
+        if not write_info:
+            raise FitError(f"{info_path}: missing; write one with `particlepose fit --write-models-info ...` "
+                           f"(diameter and box from the meshes, no symmetries) or with bop_toolkit")
+        info = {}
+        for mesh in meshes:
+            vertices = np.asarray(trimesh.load(mesh, file_type="ply", process=False, force="mesh").vertices)
+            info[str(int(mesh.stem.split("_")[1]))] = mesh_info(vertices)
+        info_path.write_text(json.dumps(info, indent=1))
+    pairs = json.loads(info_path.read_text(), object_pairs_hook=lambda kv: kv)
+    ids = [int(k) for k, _ in pairs]
+    repeated = sorted({i for i in ids if ids.count(i) > 1})
+    if repeated:
+        raise FitError(f"{info_path}: object id(s) {repeated} appear more than once; give each object its own id")
+    if not ids:
+        raise FitError(f"{info_path}: lists no object")
+    warnings = []
+    for obj_id, entry in ((int(k), dict(v)) for k, v in pairs):
+        path = folder / f"obj_{obj_id:06d}.ply"
+        if not path.is_file():
+            raise FitError(f"{path}: object {obj_id} of {info_path} has no mesh")
+        mesh = trimesh.load(path, file_type="ply", process=False, force="mesh")
+        if len(mesh.faces) == 0 or len(mesh.vertices) < 3:
+            raise FitError(f"{path}: empty mesh (no triangles); export the object's surface")
+        areas = mesh.area_faces
+        if (areas > 0).sum() < 4 or float(areas.sum()) <= 0:
+            raise FitError(f"{path}: degenerate mesh (its triangles have no area)")
+        diameter = float(entry.get("diameter", mesh_info(np.asarray(mesh.vertices))["diameter"]))
+        if diameter < 10.0:
+            raise FitError(f"{path}: diameter {diameter:.4g} mm; the mesh looks like metres, BOP meshes are in mm "
+                           f"(scale it by 1000)")
+        if diameter > 5000.0:
+            raise FitError(f"{path}: diameter {diameter / MM:.1f} m; too large for a tabletop object, check its unit")
+        if not mesh.is_watertight:
+            warnings.append(f"{path}: not watertight (open or non-manifold edges); it renders, but check the export")
+    return warnings
+
+
+def _check_out(out: Path, objects: Path, resume: bool) -> None:
+    """Refuse an --out that holds another bundle (or another fit's work) unless it is this fit's."""
+    manifest = out / "fit.json"
+    if not out.exists() or not any(out.iterdir()):
+        return
+    if not manifest.is_file():
+        raise FitError(f"--out {out}: not empty and not a fit of these objects; choose an empty folder")
+    recorded = json.loads(manifest.read_text())
+    if recorded.get("objects_digest") != _objects_digest(objects):
+        raise FitError(f"--out {out}: holds a bundle fitted on other objects ({recorded.get('objects')}); "
+                       f"choose another folder")
+    if not resume:
+        raise FitError(f"--out {out}: holds a fit of these objects; pass --resume to continue it")
+
+
+def _objects_digest(objects: Path) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    for path in sorted(Path(objects).glob("*")):
+        if path.suffix in (".ply", ".json"):
+            h.update(path.name.encode())
+            h.update(path.read_bytes())
+    return h.hexdigest()
+
+
+# ------------------------------------------------------------------------------------- stages
+
+
+def _stage(out: Path, name: str, resume: bool, work) -> None:
+    marker = out / "work" / f"{name}.done"
+    if resume and marker.is_file():
+        print(f"fit: {name}: done before, skipped")
+        return
+    start = time.time()
+    print(f"fit: {name} ...")
+    work()
+    marker.parent.mkdir(parents=True, exist_ok=True)
+    marker.write_text(f"{time.time() - start:.0f} s\n")
+    print(f"fit: {name}: {time.time() - start:.0f} s")
+
+
+def _render(out: Path, objects: Path, images: int, seed: int) -> None:
+    from model.cli import main as cli
+
+    for name, (split, offset, per_object, extra) in SPLITS.items():
+        root = out / "data" / name
+        if (root / f"{name}.done").is_file():
+            continue
+        shutil.rmtree(root, ignore_errors=True)
+        # Evaluation splits shrink with a small budget, never below 2 images per object.
+        count = images if per_object is None else max(2, min(per_object, images // 10))
+        cli(["make-dataset", "--out", str(root), "--split", split, "--images-per-object", str(count),
+             "--seed", str(seed + offset), "--randomize", "--objects", str(objects), *extra])
+        (root / f"{name}.done").write_text("")
+
+
+def _train(out: Path, start: Path, steps: int, device: str, bf16: bool, compile: bool, resume: bool) -> None:
+    from model.checkpoint import load_checkpoint
+    from model.data.clean import CleanConfig
+    from model.head_train import HeadTrainConfig, fit_head
+    from model.latent_cache import LatentCacheConfig
+    from model.train import has_checkpoint
+    from model.train_data import BopScenes
+
+    train_root = out / "data" / "train"
+    clean = CleanConfig()
+    # The split twice: every target gets two independent mask corruptions.
+    source = BopScenes([train_root, train_root], "train", corrupt_masks=True, clean=clean, seed=0)
+    val = BopScenes(out / "data" / "val", "test", corrupt_masks=True, clean=clean, seed=1)
+    head = out / "work" / "head"
+    resuming = resume and has_checkpoint(head, "last")
+    model, _ = load_checkpoint(head / "last" if resuming else start)
+    config = HeadTrainConfig(steps=steps, samples_per_target=1, lr=3e-4, val_every=max(100, steps // 12))
+    fit_head(model.to(device), source.scenes, val.scenes, source.objects, config, head, resume=resuming, bf16=bf16,
+             compile=compile, cache=LatentCacheConfig(cache_dir=out / "work" / "tables"),
+             latents_dir=out / "work" / "latents")
+
+
+def _tables(out: Path, objects: Path, device: str, compile: bool) -> None:
+    from model.checkpoint import load_checkpoint
+    from model.data.objects import load_models
+    from model.engine import PoseEstimator
+    from model.head_train import object_tables
+    from model.latent_cache import LatentCacheConfig, tables_beside
+
+    model, _ = load_checkpoint(out / "model")
+    estimator = PoseEstimator(model, device=device, compile=compile, encoder_batch=64,
+                              latent_cache=LatentCacheConfig(cache_dir=tables_beside(out / "model")))
+    object_tables(estimator, load_models(objects))
+
+
+def evaluate_bundle(out: Path, device: str, splits: dict[str, Path], limit: int | None = None) -> dict[str, dict]:
+    """summary.json of every split (name -> BOP root with a test split), written in OUT/eval/NAME."""
+    from model.engine import InferenceParams, PoseEstimator
+    from model.evaluate import plot_recall, run_evaluation, summarise
+    from model.latent_cache import LatentCacheConfig, default_cache_dir
+    from model.refine import RefineConfig
+    from model.verify import VerifyConfig
+
+    estimator = PoseEstimator.from_checkpoint(out / "model", device=device, refine=RefineConfig(),
+                                              verify=VerifyConfig(),
+                                              latent_cache=LatentCacheConfig(cache_dir=default_cache_dir()))
+    summaries = {}
+    for name, root in splits.items():
+        results = run_evaluation(estimator, root, "test", InferenceParams(), limit=limit)
+        summary = summarise(results)
+        folder = out / "eval" / name
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "summary.json").write_text(json.dumps(summary, indent=2))
+        plot_recall(folder / "recall.png", results)
+        summaries[name] = summary
+    return summaries
+
+
+def report(summaries: dict[str, dict], names: dict[int, str]) -> str:
+    """report.md's table: one row per split, then per-object ACC-0.1 by score."""
+    lines = ["| split | targets | ACC-0.1 score | latent | oracle | AUC score | s/target |", "|---|---|---|---|---|---|---|"]
+    for split, s in summaries.items():
+        r = s["rules"]
+        lines.append(f"| {split} | {s['targets']} | {100 * r['score']['mean']['acc']:.1f}% | "
+                     f"{100 * r['latent']['mean']['acc']:.1f}% | {100 * r['oracle']['mean']['acc']:.1f}% | "
+                     f"{r['score']['mean']['auc']:.3f} | {s['seconds_per_target']:.2f} |")
+    lines += ["", "Per object, ACC-0.1 by score:", "", "| object | " + " | ".join(summaries) + " |",
+              "|---|" + "---|" * len(summaries)]
+    ids = sorted({int(o) for s in summaries.values() for o in s["rules"]["score"]["per_object"]})
+    for obj_id in ids:
+        cells = []
+        for s in summaries.values():
+            entry = s["rules"]["score"]["per_object"].get(str(obj_id))
+            cells.append(f"{100 * entry['acc']:.0f}% ({entry['targets']})" if entry else "")
+        lines.append(f"| {obj_id} {names.get(obj_id, '')} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------------- command
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--objects", type=Path, required=True, help="BOP models folder (meshes in mm, models_info.json)")
+    p.add_argument("--out", type=Path, required=True, help="the bundle folder to write")
+    p.add_argument("--name", default=None, help="the bundle's name (default: the --out folder's name)")
+    p.add_argument("--hours", type=float, default=2.0, help="time budget; sets the data and the steps")
+    p.add_argument("--from", dest="start", default="default", metavar="NAME|DIR",
+                   help="the bundle whose encoder is kept and whose head training starts from")
+    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
+                   help="torch.compile the encoder for encoding scenes and tables (a minute to compile, then ~2× faster)")
+    p.add_argument("--val-data", type=Path, default=None, help="a BOP dataset (test split) to evaluate on too")
+    p.add_argument("--resume", action="store_true", help="continue a fit in --out")
+    p.add_argument("--images-per-object", type=int, default=None, help="override the budget's training images")
+    p.add_argument("--steps", type=int, default=None, help="override the budget's head steps")
+    p.add_argument("--seed", type=int, default=1000)
+    p.add_argument("--write-models-info", action="store_true",
+                   help="write a missing models_info.json from the meshes (no symmetries)")
+    p.add_argument("--eval-limit", type=int, default=None, help="evaluate at most N targets per split")
+
+
+def run(args: argparse.Namespace) -> int:
+    from model.bundle import resolve_bundle
+    from model.checkpoint import checkpoint_paths
+    from model.data.objects import MODELS_INFO, read_models_info
+
+    try:
+        for warning in check_objects(args.objects, args.write_models_info):
+            print(f"fit: warning: {warning}")
+        _check_out(args.out, args.objects, args.resume)
+    except FitError as e:
+        print(f"fit: {e}")
+        return 2
+    out = args.out
+    info = read_models_info(args.objects / MODELS_INFO)
+    schedule = plan(args.hours, len(info), args.device, args.images_per_object, args.steps)
+    start = resolve_bundle(args.start)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "fit.json").write_text(json.dumps({
+        "objects": str(args.objects), "objects_digest": _objects_digest(args.objects), "from": start.name,
+        "hours": args.hours, "images_per_object": schedule.images_per_object, "steps": schedule.steps,
+        "device": args.device, "seed": args.seed}, indent=2))
+    print(f"fit: {len(info)} objects, {schedule.images_per_object} training images each, {schedule.steps} head "
+          f"steps from '{start.name}' on {args.device}")
+
+    _stage(out, "render", args.resume, lambda: _render(out, args.objects, schedule.images_per_object, args.seed))
+    _stage(out, "train", args.resume,
+           lambda: _train(out, start.checkpoint, schedule.steps, args.device, args.device == "cpu", args.compile,
+                          args.resume))
+
+    def ship() -> None:
+        head = out / "work" / "head"
+        best = head / "best" if checkpoint_paths(head / "best")[0].is_file() else head / "last"
+        for src, dst in zip(checkpoint_paths(best), checkpoint_paths(out / "model")):
+            shutil.copyfile(src, dst)
+        if (out / "objects").resolve() != args.objects.resolve():
+            shutil.copytree(args.objects, out / "objects", dirs_exist_ok=True)
+        _tables(out, out / "objects", args.device, args.compile)
+
+    _stage(out, "tables", args.resume, ship)
+    splits = {"synthetic test": out / "data" / "test", "held-out sensor and backdrop": out / "data" / "heldout"}
+    if args.val_data is not None:
+        splits[f"{args.val_data.name}"] = args.val_data
+    summaries: dict[str, dict] = {}
+
+    def evaluate() -> None:
+        summaries.update(evaluate_bundle(out, args.device, splits, args.eval_limit))
+        (out / "work" / "evaluation.json").write_text(json.dumps(summaries))
+
+    _stage(out, "evaluate", args.resume, evaluate)
+    if not summaries:
+        summaries.update(json.loads((out / "work" / "evaluation.json").read_text()))
+    names = {k: v.get("ycb_name", v.get("name", "")) for k, v in info.items()}
+    name = args.name or out.name
+    figures = {f"{split}, ACC-0.1 by score": f"{100 * s['rules']['score']['mean']['acc']:.1f}%"
+               for split, s in summaries.items()}
+    (out / "bundle.json").write_text(json.dumps({
+        "name": name, "description": f"{len(info)} objects of {args.objects.name}, fitted from '{start.name}'",
+        "checkpoint": "model", "objects": "objects",
+        "training_data": f"make-dataset --randomize, {schedule.images_per_object} images per object "
+                         f"(structured light and stereo; table, wall, none), corrupted and cleaned masks",
+        "figures": figures}, indent=2))
+    (out / "report.md").write_text(
+        f"# Model bundle `{name}`\n\nMade by `particlepose fit` from `{start.name}` on {len(info)} objects "
+        f"({schedule.images_per_object} randomised training images per object, {schedule.steps} head steps, "
+        f"{args.device}). Evaluated with the default pipeline (20 particles, 100 steps, latent cache, ICP, depth "
+        f"check, mask cleaning, fp32). Recall curves: `eval/*/recall.png` beside this file (not shipped).\n\n"
+        + report(summaries, names) + "\n")
+    print(f"fit: bundle '{name}' in {out}")
+    print(report(summaries, names))
+    return 0

@@ -1,0 +1,122 @@
+"""``particlepose fit``: refusals that name the file and the fix, and a tiny fit end to end."""
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from model.bundle import BundleError, load_bundle, resolve_bundle
+from model.checkpoint import save_checkpoint
+from model.cli import main as cli
+from model.config import tiny
+from model.data.objects import make_object, save_models
+from model.fit import FitError, check_objects, plan
+from model.network import ScoreModel
+
+
+def write_objects(folder: Path, scale: float = 1.0) -> Path:
+    box = trimesh.creation.box((0.06 * scale, 0.04 * scale, 0.03 * scale))
+    cyl = trimesh.creation.cylinder(radius=0.02 * scale, height=0.05 * scale, sections=16)
+    save_models(folder, [make_object(1, "box", box.vertices, box.faces), make_object(2, "cyl", cyl.vertices, cyl.faces)])
+    return folder
+
+
+def test_good_objects_pass(tmp_path):
+    assert check_objects(write_objects(tmp_path)) == []
+
+
+def test_missing_models_info_names_the_fix_and_can_be_written(tmp_path):
+    folder = write_objects(tmp_path)
+    info = json.loads((folder / "models_info.json").read_text())
+    (folder / "models_info.json").unlink()
+    with pytest.raises(FitError, match="models_info.json: missing; write one with .*--write-models-info"):
+        check_objects(folder)
+    check_objects(folder, write_info=True)
+    written = json.loads((folder / "models_info.json").read_text())
+    assert written["1"]["diameter"] == pytest.approx(info["1"]["diameter"], rel=1e-6)
+
+
+def test_metre_meshes_are_refused(tmp_path):
+    folder = write_objects(tmp_path, scale=0.001)  # written as if metres were mm
+    with pytest.raises(FitError, match=r"obj_000001.ply: diameter .* looks like metres.*scale it by 1000"):
+        check_objects(folder)
+
+
+def test_a_repeated_id_and_an_empty_mesh_are_refused(tmp_path):
+    folder = write_objects(tmp_path)
+    text = (folder / "models_info.json").read_text()
+    (folder / "models_info.json").write_text(text.rstrip()[:-1] + ', "1": {"diameter": 80.0}}')
+    with pytest.raises(FitError, match=r"id\(s\) \[1\] appear more than once"):
+        check_objects(folder)
+    folder = write_objects(tmp_path / "b")
+    (folder / "obj_000002.ply").write_text("ply\nformat ascii 1.0\nelement vertex 0\nelement face 0\n"
+                                           "property list uchar int vertex_indices\nend_header\n")
+    with pytest.raises(FitError, match="obj_000002.ply: empty mesh"):
+        check_objects(folder)
+
+
+def test_an_open_mesh_is_a_warning(tmp_path):
+    folder = write_objects(tmp_path)
+    box = trimesh.creation.box((0.06, 0.04, 0.03))
+    save_models(folder, [make_object(1, "box", box.vertices, box.faces[:-2])])  # two triangles short
+    warnings = check_objects(folder)
+    assert any("obj_000001.ply: not watertight" in w for w in warnings)
+
+
+def test_the_budget_sets_images_and_steps():
+    small, large = plan(0.5, 21, "cpu"), plan(4.0, 21, "cpu")
+    assert small.images_per_object < large.images_per_object and small.steps < large.steps
+    assert plan(1.0, 21, "cuda").steps > plan(1.0, 21, "cpu").steps
+    assert plan(1.0, 21, "cpu", images_per_object=7, steps=9) == plan(0.1, 5, "cpu", 7, 9)
+
+
+@pytest.fixture(scope="module")
+def tiny_bundle(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("start")
+    torch.manual_seed(0)
+    save_checkpoint(ScoreModel(tiny()), folder / "model")
+    write_objects(folder / "objects")
+    (folder / "bundle.json").write_text(json.dumps({"name": "tiny", "checkpoint": "model", "objects": "objects"}))
+    return folder
+
+
+def test_a_tiny_fit_writes_a_servable_bundle_and_refuses_to_overwrite_another(tiny_bundle, tmp_path):
+    objects = write_objects(tmp_path / "mine")
+    out = tmp_path / "bundle"
+    args = ["fit", "--objects", str(objects), "--out", str(out), "--from", str(tiny_bundle), "--images-per-object", "2",
+            "--steps", "3", "--eval-limit", "2", "--no-compile"]
+    assert cli(args) == 0
+    bundle = load_bundle(out)
+    assert bundle.name == "bundle" and bundle.checkpoint == (out / "model").resolve()
+    assert (out / "model.latents").is_dir() and len(list((out / "model.latents").glob("*.safetensors"))) == 2
+    assert "| synthetic test |" in bundle.report.read_text() and (out / "eval" / "synthetic test" / "recall.png").is_file()
+    assert json.loads((out / "work" / "head" / "history.jsonl").read_text().splitlines()[-1])["step"] == 3
+    # Resumed, every stage is skipped; a plain rerun is refused, as is another object set.
+    assert cli([*args, "--resume"]) == 0
+    assert cli(args) == 2
+    other = write_objects(tmp_path / "other", scale=1.5)
+    assert cli(["fit", "--objects", str(other), "--out", str(out), "--from", str(tiny_bundle), "--resume"]) == 2
+
+
+def test_bundles_resolve_by_name_or_folder_and_bad_ones_name_the_file(tmp_path, tiny_bundle):
+    assert resolve_bundle("default").objects.name == "objects"
+    assert resolve_bundle(tiny_bundle).name == "tiny"
+    with pytest.raises(BundleError, match="neither a bundled model"):
+        resolve_bundle(tmp_path / "nothing")
+    broken = tmp_path / "broken"
+    shutil.copytree(tiny_bundle, broken)
+    (broken / "model.safetensors").unlink()
+    with pytest.raises(BundleError, match=r"bundle.json: checkpoint .*model.safetensors does not exist"):
+        load_bundle(broken)
+
+
+def test_models_lists_the_bundled_ones(capsys):
+    assert cli(["models"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("default:") and "objects: 10" in out
+    assert cli(["models", "--json"]) == 0
+    names = [b["name"] for b in json.loads(capsys.readouterr().out)]
+    assert "default" in names and names == sorted(names)
