@@ -171,7 +171,8 @@ def _render(out: Path, objects: Path, images: int, seed: int) -> None:
         (root / f"{name}.done").write_text("")
 
 
-def _train(out: Path, start: Path, steps: int, device: str, bf16: bool, compile: bool, resume: bool) -> None:
+def _train(out: Path, start: Path, steps: int, device: str, bf16: bool, compile: bool, mask_draws: int,
+           resume: bool) -> None:
     from model.checkpoint import load_checkpoint
     from model.data.clean import CleanConfig
     from model.head_train import HeadTrainConfig, fit_head
@@ -181,8 +182,8 @@ def _train(out: Path, start: Path, steps: int, device: str, bf16: bool, compile:
 
     train_root = out / "data" / "train"
     clean = CleanConfig()
-    # The split twice: every target gets two independent mask corruptions.
-    source = BopScenes([train_root, train_root], "train", corrupt_masks=True, clean=clean, seed=0)
+    # The split once per draw: every target gets that many independent mask corruptions.
+    source = BopScenes([train_root] * mask_draws, "train", corrupt_masks=True, clean=clean, seed=0)
     val = BopScenes(out / "data" / "val", "test", corrupt_masks=True, clean=clean, seed=1)
     head = out / "work" / "head"
     resuming = resume and has_checkpoint(head, "last")
@@ -266,6 +267,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", action="store_true", help="continue a fit in --out")
     p.add_argument("--images-per-object", type=int, default=None, help="override the budget's training images")
     p.add_argument("--steps", type=int, default=None, help="override the budget's head steps")
+    p.add_argument("--mask-draws", type=int, default=2,
+                   help="mask corruptions drawn per training target (each loads and encodes the split once more)")
     p.add_argument("--seed", type=int, default=1000)
     p.add_argument("--write-models-info", action="store_true",
                    help="write a missing models_info.json from the meshes (no symmetries)")
@@ -299,7 +302,7 @@ def run(args: argparse.Namespace) -> int:
     _stage(out, "render", args.resume, lambda: _render(out, args.objects, schedule.images_per_object, args.seed))
     _stage(out, "train", args.resume,
            lambda: _train(out, start.checkpoint, schedule.steps, args.device, args.device == "cpu", args.compile,
-                          args.resume))
+                          args.mask_draws, args.resume))
 
     def ship() -> None:
         head = out / "work" / "head"

@@ -127,6 +127,8 @@ def _corrupt_window(mask: np.ndarray, radius: float, rng: np.random.Generator,
     if rng.random() < 0.2:
         for _ in range(int(rng.integers(1, 4))):
             rows, cols = np.nonzero(out)
+            if len(rows) == 0:  # a small mask the earlier errors took away
+                break
             i = int(rng.integers(len(rows)))
             out &= ~_blob(mask.shape, (rows[i], cols[i]), rng.uniform(0.05, 0.15) * radius, rng)
     if rng.random() < 0.25:

@@ -56,3 +56,11 @@ def test_corruption_is_seeded_bounded_and_never_empty():
     assert not any((o & ~grow(mask, 6 + 4 + 30)).any() for o in outs)
     assert any((o & neighbour).any() for o in outs)  # sometimes a piece of the neighbour
     assert any(o.sum() > mask.sum() for o in outs) and any(o.sum() < mask.sum() for o in outs)
+
+
+def test_corruption_of_tiny_masks_never_fails_or_empties():
+    for size in (1, 2, 3, 5):
+        mask = np.zeros((40, 40), dtype=bool)
+        mask[20:20 + size, 20:20 + size] = True
+        for seed in range(200):
+            assert corrupt_mask(mask, np.random.default_rng(seed), neighbours=rectangle((40, 40), 0, 0, 10, 10)).any()
