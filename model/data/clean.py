@@ -5,16 +5,16 @@ neighbour, and any mask brings in flying pixels and specks. ``clean_mask`` drops
 
 1. ``plane``: points on the dominant plane of a ring of pixels just outside the mask (the support
    surface or wall the object stands against), found by RANSAC, whose local surface normal is
-   the plane's too: the object's sides where it meets the table are near the plane but face
-   elsewhere, and stay. Skipped when the ring has no dominant plane (at least
-   ``plane_min_inliers`` of it).
+   the plane's too, in patches that reach the mask's outline: the object's sides where it meets
+   the table are near the plane but face elsewhere, and a mug's floor is walled in, so both
+   stay. Skipped when the ring has no dominant plane (at least ``plane_min_inliers`` of it).
 2. ``discontinuity``: the mask's pixels are split into surfaces, 4-neighbours joined where their
    depths differ by at most ``jump_m + jump_per_m2 z²``. The largest surface is the main one. A
-   surface that borders it only across a depth edge, behind it, is background seen past the
-   object's outline and is dropped (one in front of it may be the object's own nearer part, and
-   stays). So is a surface apart from it with background between the two: most pixels on the
-   image line between them lie on the plane or behind both, where an object split by an
-   occluder would show the occluder in front.
+   surface apart from it with background between the two is dropped: most pixels on the image
+   line between them lie on the support plane or behind both, where an object cut in two by an
+   occluder shows the occluder in front. (A surface that meets the main one across a depth edge
+   stays: on real frames, dropping the ones behind it removed under 1% more of a grown mask's
+   background and, on a mug seen from above, half of the mug.)
 3. ``small``: surfaces with fewer than ``min_component_fraction`` of the valid pixels (or fewer
    than ``min_component_points``): specks, flying pixels.
 4. ``diameter``: points farther than ``diameter_margin`` × the object's diameter from the main
@@ -31,7 +31,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from model.data.masks import grow
+from model.data.masks import grow, shrink
 from model.data.pointcloud import CameraIntrinsics
 
 RULES = ("plane", "discontinuity", "small", "diameter")
@@ -114,14 +114,14 @@ def _clean_window(depth_m: np.ndarray, mask: np.ndarray, intrinsics: CameraIntri
     points = _points(depth_m, intrinsics)
 
     plane = _support_plane(depth_m, mask, points, config)
-    on_plane = plane & result.mask
+    on_plane = _reaching_outline(plane & result.mask, mask)
     result.dropped["plane"] = int(on_plane.sum())
     result.mask &= ~on_plane
 
     labels, main = _surfaces(depth_m, result.mask, config)
     kept = result.mask.copy()
     if main >= 0:
-        apart = _behind_edges_of(labels, depth_m, main) | _beyond_background(depth_m, labels, main, plane, config)
+        apart = _beyond_background(depth_m, labels, main, plane, config)
         drop = np.isin(labels, list(apart)) & kept
         result.dropped["discontinuity"] = int(drop.sum())
         kept &= ~drop
@@ -173,17 +173,16 @@ def _surfaces(depth_m: np.ndarray, keep: np.ndarray, config: CleanConfig) -> tup
     return labels, main
 
 
-def _behind_edges_of(labels: np.ndarray, depth_m: np.ndarray, main: int) -> set[int]:
-    """Labels of the surfaces that are 4-neighbours of surface ``main`` (so only across a depth
-    edge) and lie behind it on most of their shared edge."""
-    behind: dict[int, int] = {}
-    for (a, b), (za, zb) in zip(((labels[:, :-1], labels[:, 1:]), (labels[:-1, :], labels[1:, :])),
-                                ((depth_m[:, :-1], depth_m[:, 1:]), (depth_m[:-1, :], depth_m[1:, :]))):
-        for x, y, zx, zy in ((a, b, za, zb), (b, a, zb, za)):
-            pair = (x == main) & (y >= 0) & (y != main)
-            for label, farther in zip(y[pair], zy[pair] > zx[pair]):
-                behind[int(label)] = behind.get(int(label), 0) + (1 if farther else -1)
-    return {label for label, votes in behind.items() if votes > 0}
+def _reaching_outline(candidates: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """The parts of ``candidates`` (H, W) bool, 8-connected, that reach the mask's outline: a
+    support surface continues out of the mask, where a floor inside a mug is walled in."""
+    from scipy.ndimage import label
+
+    parts, count = label(candidates, structure=np.ones((3, 3), dtype=bool))
+    if count == 0:
+        return candidates
+    touching = np.unique(parts[candidates & ~shrink(mask, 1)])
+    return np.isin(parts, touching[touching > 0])
 
 
 def _beyond_background(depth_m: np.ndarray, labels: np.ndarray, main: int, plane: np.ndarray,

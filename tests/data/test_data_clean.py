@@ -134,3 +134,20 @@ def test_bad_settings_are_refused():
         CleanConfig(jump_m=-1)
     with pytest.raises(ValueError, match="plane_ring_px"):
         CleanConfig(plane_ring_px=(5, 2))
+
+
+def test_a_floor_walled_in_by_the_object_stays_while_the_table_around_it_goes():
+    """A mug seen from above: a ring wall at 0.9 m around its floor, 5 mm above a table at 1.0 m."""
+    depth = np.full((CAM.height, CAM.width), 1.0)
+    rows, cols = np.ogrid[: CAM.height, : CAM.width]
+    r = np.hypot(rows - 60, cols - 80)
+    depth[r <= 30] = 0.9
+    depth[r <= 22] = 0.995
+    truth = r <= 30
+    grown = r <= 34  # four pixels of table brought in
+    result = clean_mask(depth, grown, CAM, diameter_m=0.2)
+    assert result.mask[r <= 22].all()  # the floor is the object's
+    # The table ring is not, but for the pixels whose normal's window reaches over the wall.
+    assert not result.mask[(r > 32.5) & (r <= 34)].any()
+    assert result.dropped["plane"] >= ((r > 32.5) & (r <= 34)).sum()
+    assert (result.mask & truth).sum() >= 0.97 * truth.sum()
