@@ -54,6 +54,8 @@ COPY assets/objects /opt/particlepose/assets/objects
 COPY assets/model/default.json assets/model/default.safetensors /opt/particlepose/assets/model/
 # The latent tables of the bundled model and objects, so that start-up encodes none of them.
 COPY assets/model/default.latents /opt/particlepose/assets/model/default.latents
+# The model bundles (`--model ycbv`); the default one points at the model and objects above.
+COPY assets/bundles /opt/particlepose/assets/bundles
 RUN chmod -R a+rX,go-w /opt/particlepose
 
 # -- runtime -------------------------------------------------------------------------------------
@@ -75,7 +77,8 @@ COPY --from=build /opt/particlepose /opt/particlepose
 ENV PATH=/opt/venv/bin:$PATH \
     HOME=/home/particlepose \
     PYTHONUNBUFFERED=1 \
-    PYTHONDONTWRITEBYTECODE=1
+    PYTHONDONTWRITEBYTECODE=1 \
+    PARTICLEPOSE_BUNDLES=/opt/particlepose/assets/bundles
 
 # Numeric, so that Kubernetes' runAsNonRoot can verify it without reading /etc/passwd.
 USER 10001

@@ -10,15 +10,18 @@ in ``model.latents/``) and ``objects`` a BOP models folder, both relative to the
 (a bundle may point at objects or weights outside it, as ``default`` does). ``report.md`` beside
 it holds the bundle's evaluation.
 
-Bundled ones live in ``assets/bundles/NAME``; ``--model NAME|DIR`` selects one.
+Bundled ones live in ``assets/bundles/NAME`` (or ``$PARTICLEPOSE_BUNDLES/NAME``); ``--model NAME|DIR``
+selects one.
 """
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-BUNDLES = Path(__file__).resolve().parent.parent / "assets" / "bundles"
+# An installed package (the container's) has no assets beside it: PARTICLEPOSE_BUNDLES says where they are.
+BUNDLES = Path(os.environ.get("PARTICLEPOSE_BUNDLES", Path(__file__).resolve().parent.parent / "assets" / "bundles"))
 MANIFEST = "bundle.json"
 
 
