@@ -12,11 +12,13 @@ neighbour, and any mask brings in flying pixels and specks. ``clean_mask`` drops
    depths differ by at most ``jump_m + jump_per_m2 z²``. The largest surface is the main one. A
    surface apart from it with background between the two is dropped: most pixels on the image
    line between them lie on the support plane or behind both, where an object cut in two by an
-   occluder shows the occluder in front. (A surface that meets the main one across a depth edge
-   stays: on real frames, dropping the ones behind it removed under 1% more of a grown mask's
-   background and, on a mug seen from above, half of the mug.)
+   occluder shows the occluder in front.
+   A surface that touches the main one across a depth edge, or comes within ``attached_m`` of it
+   in space, is attached and stays, here and in the next rule: a mug's handle, seen over the table
+   through its hole. (Dropping the surfaces behind the main one across an edge removed under 1%
+   more of a grown mask's background on real frames and, on a mug seen from above, half of it.)
 3. ``small``: surfaces with fewer than ``min_component_fraction`` of the valid pixels (or fewer
-   than ``min_component_points``): specks, flying pixels.
+   than ``min_component_points``) that are not attached: specks, flying pixels.
 4. ``diameter``: points farther than ``diameter_margin`` × the object's diameter from the main
    surface's median point; no two points of the object are farther apart than its diameter.
 
@@ -48,6 +50,7 @@ class CleanConfig:
     plane_iterations: int = 64
     min_component_fraction: float = 0.05
     min_component_points: int = 10
+    attached_m: float = 0.015
     diameter_margin: float = 1.1
     seed: int = 0
 
@@ -121,13 +124,16 @@ def _clean_window(depth_m: np.ndarray, mask: np.ndarray, intrinsics: CameraIntri
     labels, main = _surfaces(depth_m, result.mask, config)
     kept = result.mask.copy()
     if main >= 0:
-        apart = _beyond_background(depth_m, labels, main, plane, config)
+        # Surfaces touching the main one, or within ``attached_m`` of it in space, are the object's
+        # own parts (a mug's handle) as often as not: they stay.
+        attached = set(_neighbours_of(labels, depth_m, main)) | _close_to(points, labels, main, config.attached_m)
+        apart = _beyond_background(depth_m, labels, main, plane, attached, config)
         drop = np.isin(labels, list(apart)) & kept
         result.dropped["discontinuity"] = int(drop.sum())
         kept &= ~drop
         sizes = np.bincount(labels[kept], minlength=labels.max() + 1)
         small = max(config.min_component_points, config.min_component_fraction * result.valid)
-        tiny = kept & (sizes[np.maximum(labels, 0)] < small)
+        tiny = kept & (sizes[np.maximum(labels, 0)] < small) & ~np.isin(labels, list(attached))
         result.dropped["small"] = int(tiny.sum())
         kept &= ~tiny
         centre = np.median(points[labels == main], axis=0) if kept[labels == main].any() else None
@@ -185,14 +191,45 @@ def _reaching_outline(candidates: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return np.isin(parts, touching[touching > 0])
 
 
+def _neighbours_of(labels: np.ndarray, depth_m: np.ndarray, main: int) -> set[int]:
+    """Labels of the surfaces that touch surface ``main`` (4-neighbours across a depth edge)."""
+    touching: set[int] = set()
+    for a, b in ((labels[:, :-1], labels[:, 1:]), (labels[:-1, :], labels[1:, :])):
+        for x, y in ((a, b), (b, a)):
+            touching.update(np.unique(y[(x == main) & (y >= 0) & (y != main)]).tolist())
+    return touching
+
+
+def _close_to(points: np.ndarray, labels: np.ndarray, main: int, distance_m: float, sample: int = 2000) -> set[int]:
+    """Labels of the surfaces with a point within ``distance_m`` of the main surface's points."""
+    from scipy.spatial import cKDTree
+
+    others = np.unique(labels[(labels >= 0) & (labels != main)])
+    if len(others) == 0:
+        return set()
+    rng = np.random.default_rng(0)
+    main_points = points[labels == main]
+    if len(main_points) > sample:
+        main_points = main_points[rng.choice(len(main_points), sample, replace=False)]
+    tree = cKDTree(main_points)
+    close = set()
+    for label in others.tolist():
+        own = points[labels == label]
+        if len(own) > 200:
+            own = own[rng.choice(len(own), 200, replace=False)]
+        if tree.query(own, k=1)[0].min() <= distance_m:
+            close.add(label)
+    return close
+
+
 def _beyond_background(depth_m: np.ndarray, labels: np.ndarray, main: int, plane: np.ndarray,
-                       config: CleanConfig, samples: int = 24) -> set[int]:
-    """Labels of surfaces with background between them and the main surface: on the image line from
+                       attached: set[int], config: CleanConfig, samples: int = 24) -> set[int]:
+    """Labels of surfaces apart from the main one with background between them: on the image line from
     the surface's centre to the main surface's nearest pixel, most pixels off the mask with depth
     lie on the support ``plane`` (H, W) bool or behind both ends by more than the jump."""
     main_px = np.argwhere(labels == main)
     found: set[int] = set()
-    for label in np.unique(labels[(labels >= 0) & (labels != main)]):
+    for label in set(np.unique(labels[(labels >= 0) & (labels != main)]).tolist()) - attached:
         own = np.argwhere(labels == label)
         centre = own[np.argmin(np.linalg.norm(own - own.mean(axis=0), axis=1))]
         anchor = main_px[np.argmin(np.linalg.norm(main_px - centre, axis=1))]

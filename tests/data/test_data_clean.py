@@ -93,19 +93,22 @@ def test_points_beyond_the_diameter_and_specks_are_dropped():
     depth = np.zeros((CAM.height, CAM.width))
     depth[40:80, 40:80] = 0.8  # the object: a 4.3 cm square at 0.8 m
     depth[10:14, 140:150] = 0.8  # same depth, 27 cm away: not the object
-    depth[60, 100] = 0.8  # a speck
+    depth[60, 110] = 0.8  # a speck 8 cm away
+    depth[60, 81] = 0.8  # a speck beside the object: attached, the object's own as far as the rules can tell
     mask = depth > 0
     result = clean_mask(depth, mask, CAM, diameter_m=0.1, config=CleanConfig(plane_min_inliers=1.1,
                                                                           min_component_fraction=0.0))
     assert result.mask[40:80, 40:80].all()
     assert not result.mask[10:14, 140:150].any() and result.dropped["diameter"] == 40
     result = clean_mask(depth, mask, CAM, diameter_m=1.0, config=CleanConfig(plane_min_inliers=1.1))
-    assert not result.mask[60, 100] and result.dropped["small"] >= 1
+    assert not result.mask[60, 110] and result.dropped["small"] >= 1
+    assert result.mask[60, 81]
 
 
 def test_a_mask_of_specks_only_is_emptied_and_names_the_rule():
     depth = np.zeros((CAM.height, CAM.width))
-    depth[::4, ::4] = 0.8  # isolated pixels, none a surface
+    depth[::20, ::20] = 0.8  # isolated pixels 5 cm apart, none a surface
+    depth[60, 100] = 0.0
     result = clean_mask(depth, depth > 0, CAM, diameter_m=1.0)
     assert not result.mask.any() and result.emptied_by == "small"
     with pytest.raises(EmptyAfterCleaning, match="'small' rule"):
@@ -151,3 +154,15 @@ def test_a_floor_walled_in_by_the_object_stays_while_the_table_around_it_goes():
     assert not result.mask[(r > 32.5) & (r <= 34)].any()
     assert result.dropped["plane"] >= ((r > 32.5) & (r <= 34)).sum()
     assert (result.mask & truth).sum() >= 0.97 * truth.sum()
+
+
+def test_a_handle_beside_the_body_stays_and_a_blob_farther_off_goes():
+    """A mug side-on: its handle is apart from the body in the image, wall seen between."""
+    depth = np.full((CAM.height, CAM.width), 1.0)
+    depth[40:80, 40:80] = 0.8  # the body
+    depth[55:61, 83:89] = 0.8  # the handle, 3 px (8 mm) off the body
+    depth[55:61, 110:116] = 0.8  # a blob 30 px (8 cm) off: a neighbour's piece
+    mask = depth < 0.9
+    result = clean_mask(depth, mask, CAM, diameter_m=0.3, config=CleanConfig(plane_min_inliers=1.1))
+    assert result.mask[55:61, 83:89].all()
+    assert not result.mask[55:61, 110:116].any()

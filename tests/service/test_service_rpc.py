@@ -146,9 +146,9 @@ def test_list_objects_and_server_info(server, client):
 def test_a_mask_the_cleaning_empties_fails_alone_naming_the_rule(server, client):
     view = render(server)
     specks = np.zeros_like(view.mask)
-    specks[::3, ::3] = True  # isolated pixels on the box: no surface among them
+    specks[::12, ::12] = True  # isolated pixels on the box, over 1.5 cm apart: no surface among them
     specks &= view.mask
-    assert specks.sum() >= 16
+    assert specks.sum() >= 2
     frame = Frame(view.depth_mm, "mm", INTRINSICS, [ObjectQuery(BOX, view.mask), ObjectQuery(BOX, specks, instance=1)],
                   InferenceParams(particles=4, steps=3, seed=1))
     ok, emptied = client.estimate(frame).objects
