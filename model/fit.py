@@ -32,7 +32,7 @@ MM = 1000.0
 RENDER_S_PER_IMAGE = 0.5
 HEAD_STEPS_PER_S = {"cpu": 5.0, "cuda": 50.0}
 # Fractions of the budget: rendering, training; the rest is encoding, tables and evaluation.
-RENDER_SHARE, TRAIN_SHARE = 0.35, 0.45
+RENDER_SHARE, TRAIN_SHARE = 0.5, 0.3
 SPLITS = {  # name: (split, seed offset, images per object or None for the budget's, extra make-dataset flags)
     "train": ("train", 1, None, []),
     "val": ("test", 2, 6, []),
@@ -171,8 +171,9 @@ def _render(out: Path, objects: Path, images: int, seed: int) -> None:
         (root / f"{name}.done").write_text("")
 
 
-def _train(out: Path, start: Path, steps: int, device: str, bf16: bool, compile: bool, mask_draws: int,
-           resume: bool) -> None:
+def _train(out: Path, start: Path, steps: int | None, budget_steps: int, device: str, bf16: bool, compile: bool,
+           mask_draws: int, resume: bool) -> None:
+    """Train the head; ``steps`` None: half the number of training clouds, at most ``budget_steps``."""
     from model.checkpoint import load_checkpoint
     from model.data.clean import CleanConfig
     from model.head_train import HeadTrainConfig, fit_head
@@ -185,6 +186,12 @@ def _train(out: Path, start: Path, steps: int, device: str, bf16: bool, compile:
     # The split once per draw: every target gets that many independent mask corruptions.
     source = BopScenes([train_root] * mask_draws, "train", corrupt_masks=True, clean=clean, seed=0)
     val = BopScenes(out / "data" / "val", "test", corrupt_masks=True, clean=clean, seed=1)
+    if steps is None:
+        # Measured on 2026-12-15: with about 10,000 training clouds the held-out loss stopped
+        # falling after 2,000-6,000 steps of 1,024 poses and rose after that (the head learns the
+        # clouds); more images or mask draws pay where more steps do not.
+        steps = int(np.clip(len(source.scenes) // 2, 200, budget_steps))
+        print(f"fit: {len(source.scenes)} training clouds: {steps} head steps")
     head = out / "work" / "head"
     resuming = resume and has_checkpoint(head, "last")
     model, _ = load_checkpoint(head / "last" if resuming else start)
@@ -278,7 +285,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from model.bundle import resolve_bundle
     from model.checkpoint import checkpoint_paths
-    from model.data.objects import MODELS_INFO, read_models_info
+    from model.data.objects import MODELS_INFO, load_models, read_models_info
 
     try:
         for warning in check_objects(args.objects, args.write_models_info):
@@ -296,13 +303,13 @@ def run(args: argparse.Namespace) -> int:
         "objects": str(args.objects), "objects_digest": _objects_digest(args.objects), "from": start.name,
         "hours": args.hours, "images_per_object": schedule.images_per_object, "steps": schedule.steps,
         "device": args.device, "seed": args.seed}, indent=2))
-    print(f"fit: {len(info)} objects, {schedule.images_per_object} training images each, {schedule.steps} head "
-          f"steps from '{start.name}' on {args.device}")
+    print(f"fit: {len(info)} objects, {schedule.images_per_object} training images each, up to {schedule.steps} "
+          f"head steps from '{start.name}' on {args.device}")
 
     _stage(out, "render", args.resume, lambda: _render(out, args.objects, schedule.images_per_object, args.seed))
     _stage(out, "train", args.resume,
-           lambda: _train(out, start.checkpoint, schedule.steps, args.device, args.device == "cpu", args.compile,
-                          args.mask_draws, args.resume))
+           lambda: _train(out, start.checkpoint, args.steps, schedule.steps, args.device, args.device == "cpu",
+                          args.compile, args.mask_draws, args.resume))
 
     def ship() -> None:
         head = out / "work" / "head"
@@ -326,7 +333,7 @@ def run(args: argparse.Namespace) -> int:
     _stage(out, "evaluate", args.resume, evaluate)
     if not summaries:
         summaries.update(json.loads((out / "work" / "evaluation.json").read_text()))
-    names = {k: v.get("ycb_name", v.get("name", "")) for k, v in info.items()}
+    names = {k: info[k].get("ycb_name", m.name) for k, m in load_models(args.objects).items()}
     name = args.name or out.name
     figures = {f"{split}, ACC-0.1 by score": f"{100 * s['rules']['score']['mean']['acc']:.1f}%"
                for split, s in summaries.items()}
