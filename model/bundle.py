@@ -67,6 +67,11 @@ def load_bundle(folder: Path) -> Bundle:
                   figures=dict(spec.get("figures", {})))
 
 
+def checkpoint_of(model: str | None, checkpoint: Path) -> Path:
+    """The checkpoint a command uses: the ``--model`` bundle's when one is named, else ``checkpoint``."""
+    return checkpoint if model is None else resolve_bundle(model).checkpoint
+
+
 def bundled() -> list[Bundle]:
     """Every bundle under assets/bundles, by name."""
     return sorted((load_bundle(p) for p in BUNDLES.iterdir() if (p / MANIFEST).is_file()), key=lambda b: b.name)

@@ -18,9 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from model.data.clean import CleanConfig, clean_mask
+from model.data.clean import CleanConfig, observed_cloud
 from model.data.masks import MaskNoise, perturb_mask
-from model.data.pointcloud import backproject
 
 from .config import from_settings
 from .engine import EstimationRequest, InferenceParams, ObjectCloud, PoseEstimator
@@ -74,15 +73,6 @@ class TargetResult:
 def metric_points(vertices: np.ndarray) -> np.ndarray:
     step = max(1, len(vertices) // MAX_METRIC_POINTS)
     return vertices[::step]
-
-
-def observed_cloud(depth: np.ndarray, mask: np.ndarray, intrinsics, diameter: float,
-                   clean: CleanConfig | None) -> np.ndarray:
-    """The masked points (P, 3) m that the model sees: after ``clean_mask`` unless ``clean`` is None;
-    empty when nothing is left."""
-    if clean is not None:
-        mask = clean_mask(depth, mask, intrinsics, diameter, clean).mask
-    return backproject(depth, mask, intrinsics)
 
 
 def run_evaluation(
@@ -327,10 +317,9 @@ def cache_config(args: argparse.Namespace) -> LatentCacheConfig:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.model is not None:
-        from .bundle import resolve_bundle
+    from .bundle import checkpoint_of
 
-        args.checkpoint = resolve_bundle(args.model).checkpoint
+    args.checkpoint = checkpoint_of(args.model, args.checkpoint)
     if args.threads:
         import torch
 

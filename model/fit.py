@@ -201,19 +201,6 @@ def _train(out: Path, start: Path, steps: int | None, budget_steps: int, device:
              latents_dir=out / "work" / "latents")
 
 
-def _tables(out: Path, objects: Path, device: str, compile: bool) -> None:
-    from model.checkpoint import load_checkpoint
-    from model.data.objects import load_models
-    from model.engine import PoseEstimator
-    from model.head_train import object_tables
-    from model.latent_cache import LatentCacheConfig, tables_beside
-
-    model, _ = load_checkpoint(out / "model")
-    estimator = PoseEstimator(model, device=device, compile=compile, encoder_batch=64,
-                              latent_cache=LatentCacheConfig(cache_dir=tables_beside(out / "model")))
-    object_tables(estimator, load_models(objects))
-
-
 def evaluate_bundle(out: Path, device: str, splits: dict[str, Path], limit: int | None = None) -> dict[str, dict]:
     """summary.json of every split (name -> BOP root with a test split), written in OUT/eval/NAME."""
     from model.engine import InferenceParams, PoseEstimator
@@ -318,7 +305,9 @@ def run(args: argparse.Namespace) -> int:
             shutil.copyfile(src, dst)
         if (out / "objects").resolve() != args.objects.resolve():
             shutil.copytree(args.objects, out / "objects", dirs_exist_ok=True)
-        _tables(out, out / "objects", args.device, args.compile)
+        from model.head_train import ship_tables
+
+        ship_tables(out / "model", out / "objects", args.device, compile=args.compile)
 
     _stage(out, "tables", args.resume, ship)
     splits = {"synthetic test": out / "data" / "test", "held-out sensor and backdrop": out / "data" / "heldout"}

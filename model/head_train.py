@@ -27,7 +27,7 @@ from safetensors.torch import load_file, save_file
 from .checkpoint import load_checkpoint
 from .diffusion import dsm_loss, perturb, sample_times
 from .engine import ObjectCloud, PoseEstimator
-from .latent_cache import LatentCacheConfig, LatentTable, encoder_digest, posed_latents
+from .latent_cache import LatentCacheConfig, LatentTable, encoder_digest, posed_latents, tables_beside
 from .network import ScoreModel
 from .train import band_summary, cosine_lr, has_checkpoint, load_training_state, make_batch, save_training_state
 from .train_data import TrainScene
@@ -210,6 +210,21 @@ def object_tables(estimator: PoseEstimator, models: dict) -> tuple[list[int], li
     ids = sorted(models)
     return ids, [estimator.prepare(ObjectCloud(*object_cloud(models[k], estimator.config.cloud.object_points)))
                  for k in ids]
+
+
+def ship_tables(checkpoint: Path, objects: Path, device: str = "cpu", bf16: bool = False,
+                compile: bool = True) -> tuple[list[int], Path]:
+    """Build the latent tables of every object in the BOP models folder ``objects`` into
+    ``CHECKPOINT.latents/``, where any later use of the checkpoint reads them (read-only); returns
+    the object ids and the folder."""
+    from model.data.objects import load_models
+
+    out = tables_beside(checkpoint)
+    model, _ = load_checkpoint(checkpoint)
+    estimator = PoseEstimator(model, device=device, bf16=bf16, compile=compile, encoder_batch=64,
+                              latent_cache=LatentCacheConfig(cache_dir=out))
+    ids, _ = object_tables(estimator, load_models(objects))
+    return ids, out
 
 
 def fit_head(

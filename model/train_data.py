@@ -11,7 +11,7 @@ from typing import Protocol
 
 import numpy as np
 
-from model.data.clean import CleanConfig, clean_mask
+from model.data.clean import CleanConfig, observed_cloud
 from model.data.generate import draw_visible_scene
 from model.data.masks import corrupt_mask
 from model.data.objects import ObjectModel
@@ -81,9 +81,7 @@ class BopScenes:
             others = [g.mask for g in image if g is not target]
             neighbours = np.logical_or.reduce(others) if others else None
             mask = corrupt_mask(mask, rng, neighbours)
-        if clean is not None:
-            mask = clean_mask(target.depth, mask, target.intrinsics, self.objects[target.obj_id].diameter, clean).mask
-        return backproject(target.depth, mask, target.intrinsics)
+        return observed_cloud(target.depth, mask, target.intrinsics, self.objects[target.obj_id].diameter, clean)
 
     def __len__(self) -> int:
         return len(self.scenes)

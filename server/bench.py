@@ -220,10 +220,9 @@ def format_server(rows: list[dict], header: bool = True) -> str:
 
 def run(args: argparse.Namespace) -> int:
     logs.configure("WARNING")
-    if args.model is not None:
-        from model.bundle import resolve_bundle
+    from model.bundle import checkpoint_of
 
-        args.checkpoint = resolve_bundle(args.model).checkpoint
+    args.checkpoint = checkpoint_of(args.model, args.checkpoint)
     if args.threads:
         import torch
 

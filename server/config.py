@@ -63,7 +63,7 @@ class ServerConfig:
                               "(surface that would hide depth seen behind it; not the paper's method: "
                               "--no-verify ranks by the model alone, and then sampler = noise_scale=0.5 ranks best)")
     clean_masks: bool = _opt(True, "drop what cannot be the object from each mask before estimating: the support "
-                                   "plane around it, surfaces beyond a depth edge, specks, points beyond the "
+                                   "plane around it, surfaces apart from it with background between, specks, points beyond the "
                                    "object's diameter (model.data.clean); a mask left empty fails that object "
                                    "with FAILED_PRECONDITION")
     sampler: str = _opt("", "sampler settings over the defaults, FIELD=VALUE,... (the paper's sampler and ranking: "

@@ -21,7 +21,7 @@ from PIL import Image, UnidentifiedImageError
 
 from client.convert import SELECTIONS
 from client.stubs import pose_estimator_pb2 as pb
-from model.data.clean import CleanConfig, clean_mask
+from model.data.clean import CleanConfig, EmptyAfterCleaning, clean_mask
 from model.data.pointcloud import CameraIntrinsics, backproject
 from model.engine import InferenceParams
 from model.verify import DepthView
@@ -315,9 +315,8 @@ def _prepare_object(i: int, q: pb.ObjectQuery, objects: Mapping[int, ServedObjec
         if cleaned.emptied_by is not None:
             obj.error = RequestError(
                 grpc.StatusCode.FAILED_PRECONDITION,
-                f"{where}.mask: the mask cleaning left no point: its '{cleaned.emptied_by}' rule dropped the last "
-                f"{cleaned.dropped[cleaned.emptied_by]} of {cleaned.valid} masked pixels with depth (dropped per "
-                f"rule: {cleaned.dropped}); send a mask on the object's own surface, or serve with --no-clean-masks",
+                f"{where}.mask: {EmptyAfterCleaning(cleaned)}; send a mask on the object's own surface, or serve "
+                f"with --no-clean-masks",
                 [(f"{where}.mask", f"emptied by the cleaning rule '{cleaned.emptied_by}'")],
             )
             return obj

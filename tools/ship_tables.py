@@ -11,11 +11,7 @@ from pathlib import Path
 
 import torch
 
-from model.checkpoint import load_checkpoint
-from model.data.objects import load_models
-from model.engine import PoseEstimator
-from model.head_train import object_tables
-from model.latent_cache import LatentCacheConfig, tables_beside
+from model.head_train import ship_tables
 
 
 def main() -> None:
@@ -27,12 +23,7 @@ def main() -> None:
     a = p.parse_args()
     if a.threads:
         torch.set_num_threads(a.threads)
-    out = tables_beside(a.checkpoint)
-    # The folder is written as a cache here, and read-only wherever the checkpoint is used.
-    model, _ = load_checkpoint(a.checkpoint)
-    estimator = PoseEstimator(model, bf16=a.bf16, compile=True, encoder_batch=64,
-                              latent_cache=LatentCacheConfig(cache_dir=out))
-    ids, _ = object_tables(estimator, load_models(a.objects))
+    ids, out = ship_tables(a.checkpoint, a.objects, bf16=a.bf16)
     print(f"tables of objects {ids} in {out}")
 
 

@@ -33,8 +33,8 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from model.data.masks import grow, shrink
-from model.data.pointcloud import CameraIntrinsics
+from model.data.masks import bbox_window, grow, shrink
+from model.data.pointcloud import CameraIntrinsics, backproject
 
 RULES = ("plane", "discontinuity", "small", "diameter")
 
@@ -93,21 +93,27 @@ class EmptyAfterCleaning(ValueError):
 def clean_mask(depth_m: np.ndarray, mask: np.ndarray, intrinsics: CameraIntrinsics, diameter_m: float,
                config: CleanConfig = CleanConfig()) -> CleanResult:
     """Apply the rules of this module to ``mask (H, W)`` bool over ``depth_m (H, W)`` metres (0: none)."""
-    rows, cols = np.nonzero(mask)
-    if len(rows) == 0:
+    if not mask.any():
         return CleanResult(mask=np.zeros(mask.shape, dtype=bool), valid=0, dropped=dict.fromkeys(RULES, 0))
     # Every rule looks at most plane_ring_px[1] pixels beyond the mask: work on that window.
-    pad = config.plane_ring_px[1] + 1
-    r0, r1 = max(rows.min() - pad, 0), min(rows.max() + pad + 1, mask.shape[0])
-    c0, c1 = max(cols.min() - pad, 0), min(cols.max() + pad + 1, mask.shape[1])
-    window = CameraIntrinsics(intrinsics.fx, intrinsics.fy, intrinsics.cx - c0, intrinsics.cy - r0,
-                              int(c1 - c0), int(r1 - r0))
-    result = _clean_window(np.asarray(depth_m, dtype=np.float64)[r0:r1, c0:c1], mask[r0:r1, c0:c1], window,
+    rows, cols = bbox_window(mask, config.plane_ring_px[1] + 1)
+    camera = CameraIntrinsics(intrinsics.fx, intrinsics.fy, intrinsics.cx - cols.start, intrinsics.cy - rows.start,
+                              cols.stop - cols.start, rows.stop - rows.start)
+    result = _clean_window(np.asarray(depth_m, dtype=np.float64)[rows, cols], mask[rows, cols], camera,
                            diameter_m, config)
     full = np.zeros(mask.shape, dtype=bool)
-    full[r0:r1, c0:c1] = result.mask
+    full[rows, cols] = result.mask
     result.mask = full
     return result
+
+
+def observed_cloud(depth_m: np.ndarray, mask: np.ndarray, intrinsics: CameraIntrinsics, diameter_m: float,
+                   config: CleanConfig | None) -> np.ndarray:
+    """The masked points (P, 3) m that the model sees: back-projected after ``clean_mask``, or
+    straight when ``config`` is None; empty when nothing is left."""
+    if config is not None:
+        mask = clean_mask(depth_m, mask, intrinsics, diameter_m, config).mask
+    return backproject(depth_m, mask, intrinsics)
 
 
 def _clean_window(depth_m: np.ndarray, mask: np.ndarray, intrinsics: CameraIntrinsics, diameter_m: float,
@@ -126,7 +132,7 @@ def _clean_window(depth_m: np.ndarray, mask: np.ndarray, intrinsics: CameraIntri
     if main >= 0:
         # Surfaces touching the main one, or within ``attached_m`` of it in space, are the object's
         # own parts (a mug's handle) as often as not: they stay.
-        attached = set(_neighbours_of(labels, depth_m, main)) | _close_to(points, labels, main, config.attached_m)
+        attached = _neighbours_of(labels, main) | _close_to(points, labels, main, config.attached_m)
         apart = _beyond_background(depth_m, labels, main, plane, attached, config)
         drop = np.isin(labels, list(apart)) & kept
         result.dropped["discontinuity"] = int(drop.sum())
@@ -158,7 +164,6 @@ def _jump(z: np.ndarray, config: CleanConfig) -> np.ndarray:
 
 def _surfaces(depth_m: np.ndarray, keep: np.ndarray, config: CleanConfig) -> tuple[np.ndarray, int]:
     """(H, W) int surface labels (-1 off ``keep``) and the largest surface's label (-1 if none)."""
-    h, w = keep.shape
     index = np.full(keep.shape, -1, dtype=np.int64)
     count = int(keep.sum())
     if count == 0:
@@ -191,7 +196,7 @@ def _reaching_outline(candidates: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return np.isin(parts, touching[touching > 0])
 
 
-def _neighbours_of(labels: np.ndarray, depth_m: np.ndarray, main: int) -> set[int]:
+def _neighbours_of(labels: np.ndarray, main: int) -> set[int]:
     """Labels of the surfaces that touch surface ``main`` (4-neighbours across a depth edge)."""
     touching: set[int] = set()
     for a, b in ((labels[:, :-1], labels[:, 1:]), (labels[:-1, :], labels[1:, :])):

@@ -68,6 +68,14 @@ def jitter(mask: np.ndarray, px: int, rng: np.random.Generator, scale_px: float 
     return np.where(grown & ~shrunk, signed + px * field > 0.5, mask)
 
 
+def bbox_window(mask: np.ndarray, pad: int) -> tuple[slice, slice]:
+    """Row and column slices of ``mask``'s bounding box grown by ``pad`` pixels, clipped to the image;
+    ``mask`` must have a pixel set."""
+    rows, cols = np.nonzero(mask)
+    return (slice(max(rows.min() - pad, 0), min(rows.max() + pad + 1, mask.shape[0])),
+            slice(max(cols.min() - pad, 0), min(cols.max() + pad + 1, mask.shape[1])))
+
+
 def perturb_mask(mask: np.ndarray, noise: MaskNoise, rng: np.random.Generator) -> np.ndarray:
     """(H, W) bool: ``mask`` with ``noise`` applied."""
     if noise.kind == "dilate":
@@ -105,14 +113,9 @@ def corrupt_mask(mask: np.ndarray, rng: np.random.Generator, neighbours: np.ndar
     radius = max(2.0, float(np.sqrt(mask.sum() / np.pi)))  # the mask's equivalent-disc radius, px
     # No error reaches farther than 6 px of growth, 4 of jitter and a blob of 0.75 radius beyond the
     # mask: work on that window.
-    rows, cols = np.nonzero(mask)
-    pad = int(np.ceil(11 + 0.75 * radius))
-    r0, r1 = max(rows.min() - pad, 0), min(rows.max() + pad + 1, mask.shape[0])
-    c0, c1 = max(cols.min() - pad, 0), min(cols.max() + pad + 1, mask.shape[1])
-    window = _corrupt_window(mask[r0:r1, c0:c1], radius, rng,
-                             None if neighbours is None else neighbours[r0:r1, c0:c1])
+    window = bbox_window(mask, int(np.ceil(11 + 0.75 * radius)))
     out = np.zeros(mask.shape, dtype=bool)
-    out[r0:r1, c0:c1] = window
+    out[window] = _corrupt_window(mask[window], radius, rng, None if neighbours is None else neighbours[window])
     return out
 
 
