@@ -73,16 +73,15 @@ def read_scene(scene_dir: str | Path, params: InferenceParams = InferenceParams(
 def csv_rows(scene: SceneFrame, result: FrameResult, seconds: float) -> list[tuple]:
     """BOP result rows of one image: the selected pose of every object that was estimated,
     ``seconds`` the image's processing time.
-    BOP ranks by a larger-is-better score, so the score is 1 / (1 + key) of the selection key
-    (score norm, or latent distance in metres)."""
+    BOP ranks by a larger-is-better score, so the score is 1 / (1 + rank_key) of the key the
+    hypotheses were ranked by (Hypothesis.rank_key)."""
     rows = []
     for obj in result.objects:
         best = obj.best
         if best is None:
             continue
-        key = best.latent_distance if result.params.selection == "latent" else best.score_norm
         rows.append((
-            scene.scene_id, scene.im_id, obj.object_id, f"{1.0 / (1.0 + key):.6g}",
+            scene.scene_id, scene.im_id, obj.object_id, f"{1.0 / (1.0 + best.rank_key):.6g}",
             " ".join(f"{v:.8f}" for v in best.R.reshape(9)),
             " ".join(f"{v * 1000.0:.4f}" for v in best.t),
             f"{seconds:.4f}",

@@ -30,7 +30,14 @@ from .types import (
 
 MaskEncoding = Literal["png", "raw"]
 
+# The protocol revision this package speaks (ServerInfo.protocol_revision; the .proto's notes).
+PROTOCOL_REVISION = 2
 SELECTIONS: dict[str, int] = {"score": pb.SELECTION_RULE_SCORE, "latent": pb.SELECTION_RULE_LATENT}
+RANK_KEY_KINDS: dict[str, int] = {
+    "denoising_error": pb.RANK_KEY_KIND_DENOISING_ERROR, "score_norm": pb.RANK_KEY_KIND_SCORE_NORM,
+    "noise_norm": pb.RANK_KEY_KIND_NOISE_NORM, "latent_distance": pb.RANK_KEY_KIND_LATENT_DISTANCE,
+}
+_RANK_KEY_NAMES = {v: k for k, v in RANK_KEY_KINDS.items()}
 DEPTH_UNITS: dict[str, int] = {"m": pb.DEPTH_UNIT_METRE, "mm": pb.DEPTH_UNIT_MILLIMETRE}
 TRACKING_STATES: dict[int, str] = {
     pb.TRACKING_STATE_UNSPECIFIED: "",
@@ -150,7 +157,9 @@ def frame_to_proto(frame: Frame, mask_encoding: MaskEncoding = "png") -> pb.Esti
 def _hypothesis(msg: pb.Hypothesis) -> Hypothesis:
     R, t = pose_from_proto(msg.pose)
     return Hypothesis(R=R, t=t, score_norm=msg.score_norm, latent_distance=msg.latent_distance, rank=msg.rank,
-                      free_space_violation=msg.free_space_violation if msg.HasField("free_space_violation") else None)
+                      free_space_violation=msg.free_space_violation if msg.HasField("free_space_violation") else None,
+                      rank_key=msg.rank_key, rank_key_kind=_RANK_KEY_NAMES.get(msg.rank_key_kind, ""),  # type: ignore[arg-type]
+                      denoising_error=msg.denoising_error if msg.HasField("denoising_error") else None)
 
 
 def object_result_from_proto(msg: pb.ObjectResult) -> ObjectResult:
@@ -163,6 +172,7 @@ def object_result_from_proto(msg: pb.ObjectResult) -> ObjectResult:
         tracking=TRACKING_STATES.get(msg.tracking, ""),  # type: ignore[arg-type]
         scene_points=msg.scene_points,
         violations=violations_from_status(msg.status),
+        object_renders=msg.object_renders,
     )
 
 
@@ -171,7 +181,8 @@ def frame_result_from_proto(msg: pb.EstimatePoseResponse) -> FrameResult:
     return FrameResult(
         request_id=msg.request_id,
         objects=[object_result_from_proto(r) for r in msg.results],
-        timing=Timing(t.queue_ms, t.preprocess_ms, t.inference_ms, t.total_ms, t.batch_requests, t.batch_particles),
+        timing=Timing(t.queue_ms, t.preprocess_ms, t.inference_ms, t.total_ms, t.batch_requests, t.batch_particles,
+                      t.object_renders),
         params=params_from_proto(msg.params),
         code=status_code(msg.status.code),
         message=msg.status.message,
@@ -206,6 +217,8 @@ def server_info_from_proto(msg: pb.ServerInfo) -> ServerInfo:
         ),
         defaults=params_from_proto(msg.defaults),
         tracking_defaults=tracking_from_proto(msg.tracking_defaults),
+        protocol_revision=msg.protocol_revision,
+        preset=msg.preset,
     )
 
 
@@ -213,7 +226,8 @@ def result_to_dict(result: FrameResult) -> dict:
     """A JSON-ready view of a frame's result (rotations row-major, metres)."""
     def hyp(h: Hypothesis) -> dict:
         return {"rank": h.rank, "R": h.R.reshape(9).tolist(), "t": h.t.tolist(),
-                "score_norm": h.score_norm, "latent_distance": h.latent_distance,
+                "rank_key": h.rank_key, "rank_key_kind": h.rank_key_kind, "score_norm": h.score_norm,
+                "denoising_error": h.denoising_error, "latent_distance": h.latent_distance,
                 "free_space_violation": h.free_space_violation}
 
     def obj(o: ObjectResult) -> dict:

@@ -1,5 +1,6 @@
-"""An overlay image: the depth image with each object's selected pose drawn on it, as the
-projected edges of its bounding box and its axes (x red, y green, z blue)."""
+"""Overlay images: the depth image with each object's selected pose drawn on it, as the projected
+edges of its bounding box and its axes (x red, y green, z blue), or as the outline of the
+object's silhouette at that pose."""
 from __future__ import annotations
 
 import itertools
@@ -53,3 +54,21 @@ def draw_overlay(depth_m: np.ndarray, intrinsics: Intrinsics,
             if not np.isnan(axes[[0, axis + 1]]).any():
                 draw.line([tuple(axes[0]), tuple(axes[axis + 1])], fill=_AXIS_COLOURS[axis], width=2)
     return image
+
+
+def draw_outlines(image: Image.Image, silhouettes: list[tuple[np.ndarray, tuple[int, int, int]]],
+                  width: int = 2) -> Image.Image:
+    """``image`` with the outline of each ``(silhouette (H, W) bool, colour)`` drawn on it: the
+    silhouette's pixels within ``width`` pixels of its border."""
+    pixels = np.array(image)
+    for mask, colour in silhouettes:
+        inner = np.asarray(mask, dtype=bool)
+        for _ in range(width):  # erode by one pixel (4-neighbourhood) per pass
+            shrunk = inner.copy()
+            shrunk[1:] &= inner[:-1]
+            shrunk[:-1] &= inner[1:]
+            shrunk[:, 1:] &= inner[:, :-1]
+            shrunk[:, :-1] &= inner[:, 1:]
+            inner = shrunk
+        pixels[np.asarray(mask, dtype=bool) & ~inner] = colour
+    return Image.fromarray(pixels)

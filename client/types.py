@@ -17,6 +17,8 @@ DepthUnit = Literal["m", "mm"]
 Selection = Literal["score", "latent"]
 # "" when the frame was not tracked (EstimatePose, or a stream without warm start).
 TrackingState = Literal["", "initialised", "tracked", "recovered"]
+# What Hypothesis.rank_key is (the proto's RankKeyKind).
+RankKeyKind = Literal["", "denoising_error", "score_norm", "noise_norm", "latent_distance"]
 
 
 @dataclass(frozen=True)
@@ -105,10 +107,13 @@ class FieldViolation:
 class Hypothesis:
     R: np.ndarray  # (3, 3), object -> camera
     t: np.ndarray  # (3,), metres
-    score_norm: float
+    score_norm: float  # norm of the model's final score at the pose
     latent_distance: float  # metres
     rank: int  # 1 is best
     free_space_violation: float | None = None  # fraction of the pose the depth contradicts; None: not checked
+    rank_key: float = 0.0  # what the hypotheses were sorted by, smaller first (rank_key_kind, weighed by the check)
+    rank_key_kind: RankKeyKind = ""
+    denoising_error: float | None = None  # when the score rule ranks by it (the default pipeline)
 
     @property
     def matrix(self) -> np.ndarray:
@@ -129,6 +134,7 @@ class ObjectResult:
     tracking: TrackingState = ""
     scene_points: int = 0
     violations: list[FieldViolation] = field(default_factory=list)
+    object_renders: int = 0  # render-and-encode passes over this object's particles (0 with the latent cache)
 
     @property
     def ok(self) -> bool:
@@ -148,6 +154,7 @@ class Timing:
     total_ms: float
     batch_requests: int
     batch_particles: int
+    object_renders: int = 0  # summed over the frame's objects; 0 with the latent cache
 
 
 @dataclass(frozen=True)
@@ -204,3 +211,5 @@ class ServerInfo:
     limits: ServerLimits
     defaults: InferenceParams
     tracking_defaults: TrackingOptions
+    protocol_revision: int = 0  # 0: a server from before revision 2 (score_norm held the ranking key)
+    preset: str = ""

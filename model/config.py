@@ -196,8 +196,8 @@ def load_config(name_or_path: str) -> ModelConfig:
     return ModelConfig.from_json(path)
 
 
-def from_settings(config: type, text: str):
-    """The dataclass ``config`` with its defaults overridden by ``text``:
+def from_settings(config: type, text: str, base: Any = None):
+    """The dataclass ``config`` with its defaults (or the instance ``base``) overridden by ``text``:
     ``from_settings(SamplerConfig, 'noise_scale=0.01,rank_units=score')``. Values are typed by the
     defaults (a tuple's items are ``:``-separated: ``rank_times=0.1:0.2``). Raises ``ValueError``
     naming an unknown setting, a mistyped value, or what the dataclass itself refuses."""
@@ -215,4 +215,4 @@ def from_settings(config: type, text: str):
                 out[name] = value if isinstance(default, str) else type(default)(value)
         except ValueError:
             raise ValueError(f"setting {name}: '{value}' is not a {type(default).__name__}") from None
-    return config(**out)
+    return config(**out) if base is None else dataclasses.replace(base, **out)

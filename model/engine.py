@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from .checkpoint import load_checkpoint
+from .data.objects import ObjectModel, object_cloud
 from .config import DiffusionConfig, ModelConfig
 from .diffusion import perturb
 from .latent_cache import (
@@ -33,7 +34,7 @@ from .network import ScoreModel
 from .render import partial_render
 from .refine import RefineConfig, icp
 from .sampler import SamplerConfig, initial_particles, langevin, step_noise
-from .selection import RULES, latent_distance, rank_order
+from .selection import RULES, latent_distance, rank_key
 from .verify import DepthView, VerifyConfig, free_space_violation
 
 
@@ -58,10 +59,21 @@ class InferenceParams:
 
 @dataclass(frozen=True)
 class ObjectCloud:
-    """An object's surface samples in its own frame, metres. ``points, normals (M, 3)``."""
+    """An object's surface samples in its own frame, metres. ``points, normals (M, 3)``.
+    ``source`` names what they were sampled from (:meth:`of`); latent tables are keyed by it where
+    it is set, by the samples' bytes where not."""
 
     points: np.ndarray
     normals: np.ndarray
+    source: str = ""
+
+    @classmethod
+    def of(cls, model: ObjectModel, max_points: int) -> "ObjectCloud":
+        """The cloud :func:`~model.data.objects.object_cloud` samples from a mesh, its source the
+        mesh's digest: the same mesh finds the same latent table on any CPU, though the samples'
+        last bits differ between CPUs."""
+        points, normals = object_cloud(model, max_points)
+        return cls(points, normals, source=f"{model.digest}/{max_points}")
 
     def __post_init__(self):
         for name in ("points", "normals"):
@@ -112,12 +124,18 @@ class EstimationRequest:
             raise ValueError("scene points: contain NaN or inf")
 
 
+# What the score rule ranks by, per SamplerConfig.rank_units.
+SCORE_KEY_KINDS = {"denoising": "denoising_error", "score": "score_norm", "noise": "noise_norm"}
+
+
 @dataclass(frozen=True)
 class Hypothesis:
     R: np.ndarray  # (3, 3), object -> camera
     t: np.ndarray  # (3,), metres
-    score_norm: float  # what ranks by score, smaller first (SamplerConfig.rank_units): by default the denoising error
+    score_key: float  # what the score rule ranks by, smaller first (EstimationResult.score_key_kind)
+    score_norm: float  # ‖s‖ of the model's final score at the pose (the paper's ranking key)
     latent_distance: float  # mean ‖z_s,i − z_o,i‖, metres
+    rank_key: float  # what this hypothesis was sorted by: the rule's key × (1 + weight × free_space_violation)
     rank: int  # 1 is best under the request's selection rule
     particle: int  # index of the particle in the request's draw (rank-independent)
     free_space_violation: float | None = None  # fraction of the posed surface the depth contradicts (model.verify)
@@ -125,10 +143,21 @@ class Hypothesis:
 
 @dataclass
 class EstimationResult:
+    """``render_interval`` is the k the sampler ran with: 0 when the latent cache supplied every
+    object latent (no renders), whatever the request asked. ``object_encodes`` counts the
+    render-and-encode passes over the request's particles that it ran."""
+
     hypotheses: list[Hypothesis]  # best first
     selection: str
+    score_key_kind: str  # 'denoising_error', 'score_norm' or 'noise_norm' (SCORE_KEY_KINDS)
+    render_interval: int
     object_encodes: int
     seconds: float
+
+    @property
+    def rank_key_kind(self) -> str:
+        """What ``Hypothesis.rank_key`` weighs: the score rule's key or the latent distance."""
+        return "latent_distance" if self.selection == "latent" else self.score_key_kind
 
     @property
     def best(self) -> Hypothesis:
@@ -223,9 +252,9 @@ class PoseEstimator:
     def prepare(self, obj: ObjectCloud) -> LatentTable:
         """The object's latent table: from memory, from the disk cache, or encoded now (about
         ``directions`` encoder passes). A no-op cost after the first call per object."""
-        return self._table(*self._object_tensors(obj))
+        return self._table(*self._object_tensors(obj), obj.source)
 
-    def _table(self, points: torch.Tensor, normals: torch.Tensor) -> LatentTable:
+    def _table(self, points: torch.Tensor, normals: torch.Tensor, source: str = "") -> LatentTable:
         """:meth:`prepare` for the network-unit cloud of :meth:`_object_tensors`."""
         if self.latent_cache is None:
             raise RuntimeError("prepare: this estimator has no latent cache configured")
@@ -233,7 +262,7 @@ class PoseEstimator:
         if memo not in self._tables:
             if self._encoder_hash is None:
                 self._encoder_hash = encoder_digest(self.model)
-            key = table_key(self._encoder_hash, points, normals, self.latent_cache, self.bf16)
+            key = table_key(self._encoder_hash, points, normals, self.latent_cache, self.bf16, source)
             self._tables[memo] = load_or_build(
                 key, lambda: build_table(points, normals, self.encode, self.config.cloud.points,
                                          self.config.cloud.unit_m, self.latent_cache), self.latent_cache,
@@ -309,7 +338,8 @@ class PoseEstimator:
         z_s = self.encode(torch.stack(scenes).to(dev))[groups_t]  # (P, D, 3)
         cameras = [-c for c in centroid_t]  # the camera centre in each scene-centred frame
 
-        tables = [self._table(pts, nrm) for pts, nrm in objects] if self.latent_cache else None
+        tables = ([self._table(pts, nrm, req.obj.source) for (pts, nrm), req in zip(objects, requests)]
+                  if self.latent_cache else None)
         particle_cameras = -centroid_t[groups_t]
 
         def latent_fn(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
@@ -336,27 +366,30 @@ class PoseEstimator:
             torch.cat(noise, dim=1), groups_t, sampler, diffusion,
             refine_fn=refine_fn if self.refine is not None else None,
         )
-        score_norm = out.rank_key
         latent_dist = latent_distance(z_s, out.z_o) * unit
         t_cam = (out.t + centroid_t[groups_t]) * unit
+        weight = self.verify.weight if self.verify else 0.0
         results = []
         for g, req in enumerate(requests):
             sl = slice(sum(counts[:g]), sum(counts[: g + 1]))
             violation = self._violation(req, objects[g], out.R[sl], t_cam[sl])
-            order = rank_order(req.params.selection, score_norm[sl], latent_dist[sl], violation,
-                               self.verify.weight if self.verify else 0.0)
+            rule = req.params.selection
+            key = rank_key(rule, out.rank_key[sl], latent_dist[sl], violation, weight)
+            order = torch.sort(key, stable=True).indices
             keep = order[: req.params.num_hypotheses or len(order)]
             R_g, t_g = out.R[sl].cpu().numpy(), t_cam[sl].cpu().numpy()
             hyps = [
                 Hypothesis(
-                    R=R_g[i].astype(np.float64), t=t_g[i].astype(np.float64),
-                    score_norm=float(score_norm[sl][i]), latent_distance=float(latent_dist[sl][i]), rank=r + 1,
-                    particle=i, free_space_violation=None if violation is None else float(violation[i]),
+                    R=R_g[i].astype(np.float64), t=t_g[i].astype(np.float64), score_key=float(out.rank_key[sl][i]),
+                    score_norm=float(out.score_norm[sl][i]), latent_distance=float(latent_dist[sl][i]),
+                    rank_key=float(key[i]), rank=r + 1, particle=i,
+                    free_space_violation=None if violation is None else float(violation[i]),
                 )
                 for r, i in enumerate(keep.tolist())
             ]
-            encodes = 0 if tables is not None else out.encodes
-            results.append(EstimationResult(hyps, req.params.selection, encodes, 0.0))
+            cached = tables is not None
+            results.append(EstimationResult(hyps, rule, SCORE_KEY_KINDS[sampler.rank_units],
+                                            0 if cached else sampler.render_interval, 0 if cached else out.encodes, 0.0))
         return results
 
     def _violation(self, req: EstimationRequest, obj: tuple[torch.Tensor, torch.Tensor], R: torch.Tensor,

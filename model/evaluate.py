@@ -25,10 +25,10 @@ from .config import from_settings
 from .engine import EstimationRequest, InferenceParams, ObjectCloud, PoseEstimator
 from .latent_cache import LatentCacheConfig, default_cache_dir
 from .metrics import ACC_THRESHOLD, AUC_THRESHOLDS, auc, pose_error, rank_correlation, recall, recall_curve
-from .refine import RefineConfig
+from .pipeline import PRESETS, Pipeline, pipeline
 from .sampler import SamplerConfig
-from .selection import verified
-from .verify import DepthView, VerifyConfig
+from .selection import rank_key
+from .verify import DepthView
 
 RULES = ("score", "latent", "single", "oracle")
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "assets" / "model" / "default"
@@ -45,7 +45,7 @@ class TargetResult:
     obj_id: int
     symmetric: bool
     errors: np.ndarray  # (P,) per particle, in diameters, particle order
-    score_norm: np.ndarray  # (P,)
+    score_key: np.ndarray  # (P,) what the score rule ranks by (Hypothesis.score_key)
     latent: np.ndarray  # (P,) metres
     R: np.ndarray  # (P, 3, 3)
     t: np.ndarray  # (P, 3) metres
@@ -65,8 +65,7 @@ class TargetResult:
 
     def ranking_key(self, rule: str) -> np.ndarray:
         if rule in ("score", "latent"):
-            key = self.score_norm if rule == "score" else self.latent
-            return verified(key, self.violation, self.verify_weight)
+            return rank_key(rule, self.score_key, self.latent, self.violation, self.verify_weight)
         return {"single": np.arange(len(self.errors)), "oracle": self.errors}[rule]
 
 
@@ -88,10 +87,10 @@ def run_evaluation(
     (:mod:`model.data.clean`; None passes the mask through). A target left with no point is
     counted as failed, with every particle's error infinite."""
     from model.data.bop import iter_targets
-    from model.data.objects import load_models, object_cloud
+    from model.data.objects import load_models
 
     models = load_models(data / "models")
-    clouds = {k: ObjectCloud(*object_cloud(m, estimator.config.cloud.object_points)) for k, m in models.items()}
+    clouds = {k: ObjectCloud.of(m, estimator.config.cloud.object_points) for k, m in models.items()}
     points = {k: metric_points(m.vertices) for k, m in models.items()}
     targets = iter_targets(data / split, min_visib_fract=min_visib_fract)
     results: list[TargetResult] = []
@@ -140,7 +139,7 @@ def run_evaluation(
             checked = hyps[0].free_space_violation is not None  # what the engine did, not what it was told
             results.append(TargetResult(
                 scene_id, im_id, g.obj_id, model.symmetric, errors,
-                np.array([h.score_norm for h in hyps]), np.array([h.latent_distance for h in hyps]), R, t, seconds,
+                np.array([h.score_key for h in hyps]), np.array([h.latent_distance for h in hyps]), R, t, seconds,
                 np.array([h.free_space_violation for h in hyps]) if checked else None,
                 estimator.verify.weight if checked else 0.0,
             ))
@@ -263,15 +262,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--particles", type=int, default=20)
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--sampler", type=sampler_config, default=SamplerConfig(), metavar="FIELD=VALUE,...",
-                   help="sampler settings over the defaults, e.g. the paper's sampler and ranking: "
-                        "'noise_scale=0.01,rank_units=score'")
-    p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
-                   help="ICP every final particle onto the observed depth before ranking (the default; not the "
-                        "paper's method); without it, --sampler noise_scale=0.3,rank_times=0.05:0.1:0.2:0.3 ranks best")
-    p.add_argument("--verify", action=argparse.BooleanOptionalAction, default=True,
-                   help="weigh the ranking by how much of each pose the depth image contradicts (the default; "
-                        "not the paper's method, model.verify); without it, --sampler noise_scale=0.5 ranks best")
+    add_pipeline_arguments(p)
     p.add_argument("--mask-noise", type=mask_noise, default=None, metavar="KIND=PX",
                    help="corrupt every target's mask first: dilate=PX, erode=PX or jitter=PX (a ragged boundary "
                         "of up to PX), drawn per target from --seed")
@@ -293,12 +284,33 @@ def mask_noise(text: str) -> MaskNoise:
         raise argparse.ArgumentTypeError(str(e)) from None
 
 
-def sampler_config(text: str) -> SamplerConfig:
-    """The defaults with ``text``'s settings; a bad one is an argparse error naming it."""
+def sampler_settings(text: str) -> str:
+    """``text`` once it parses as sampler settings; a bad one is an argparse error naming it."""
     try:
-        return from_settings(SamplerConfig, text)
+        from_settings(SamplerConfig, text)
     except ValueError as e:
         raise argparse.ArgumentTypeError(str(e)) from None
+    return text
+
+
+def add_pipeline_arguments(p: argparse.ArgumentParser) -> None:
+    """``--preset`` and the settings that override it (:mod:`model.pipeline`)."""
+    p.add_argument("--preset", choices=tuple(PRESETS), default="default",
+                   help="the pipeline: 'default' (ICP, depth check, ranked by the denoising error) or 'paper' "
+                        "(the paper's sampler, step 2/|s|^2, noise 0.01, wrapped-normal start, ranked by the "
+                        "final score norm, no ICP, no depth check); the flags below override it")
+    p.add_argument("--sampler", type=sampler_settings, default="", metavar="FIELD=VALUE,...",
+                   help="sampler settings over the preset's, e.g. 'noise_scale=0.5,rank_units=score'")
+    p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=None,
+                   help="ICP every final particle onto the observed depth before ranking (on in the default "
+                        "preset; not the paper's method)")
+    p.add_argument("--verify", action=argparse.BooleanOptionalAction, default=None,
+                   help="weigh the ranking by how much of each pose the depth image contradicts (on in the "
+                        "default preset; not the paper's method, model.verify)")
+
+
+def pipeline_of(args: argparse.Namespace) -> Pipeline:
+    return pipeline(args.preset, args.sampler, args.refine, args.verify)
 
 
 def add_cache_arguments(p: argparse.ArgumentParser, switch: bool = True) -> None:
@@ -324,12 +336,11 @@ def run(args: argparse.Namespace) -> int:
         import torch
 
         torch.set_num_threads(args.threads)
-    refine = RefineConfig() if args.refine else None
-    verify = VerifyConfig() if args.verify else None
+    pipe = pipeline_of(args)
+    refine, verify = pipe.refine, pipe.verify
     estimator = PoseEstimator.from_checkpoint(args.checkpoint, device=args.device, bf16=args.bf16, compile=args.compile,
                                               latent_cache=cache_config(args) if args.latent_cache else None,
-                                              sampler=args.sampler, refine=refine,
-                                              verify=verify)
+                                              sampler=pipe.sampler, refine=refine, verify=verify)
     params = InferenceParams(particles=args.particles, steps=args.steps, render_interval=args.render_interval,
                              selection=args.selection, seed=args.seed)
     clean = CleanConfig() if args.clean else None
@@ -340,7 +351,7 @@ def run(args: argparse.Namespace) -> int:
     summary["settings"] = {**asdict(params), "checkpoint": str(args.checkpoint), "data": str(args.data),
                            "split": args.split, "bf16": args.bf16, "compile": args.compile, "device": args.device,
                            "latent_cache_directions": args.cache_directions if args.latent_cache else None,
-                           "sampler": asdict(args.sampler), "refine": asdict(refine) if refine else None,
+                           "preset": args.preset, "sampler": asdict(pipe.sampler), "refine": asdict(refine) if refine else None,
                            "verify": asdict(verify) if verify else None,
                            "mask_noise": asdict(args.mask_noise) if args.mask_noise else None,
                            "clean": asdict(clean) if clean else None}

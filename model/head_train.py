@@ -205,11 +205,8 @@ def object_tables(estimator: PoseEstimator, models: dict) -> tuple[list[int], li
     """The sorted object ids and their latent tables, built (or loaded from the caches) from the
     same object clouds as inference uses. The tables are inference-mode tensors, as
     :meth:`PoseEstimator.prepare` makes them."""
-    from model.data.objects import object_cloud
-
     ids = sorted(models)
-    return ids, [estimator.prepare(ObjectCloud(*object_cloud(models[k], estimator.config.cloud.object_points)))
-                 for k in ids]
+    return ids, [estimator.prepare(ObjectCloud.of(models[k], estimator.config.cloud.object_points)) for k in ids]
 
 
 def ship_tables(checkpoint: Path, objects: Path, device: str = "cpu", bf16: bool = False,

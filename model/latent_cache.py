@@ -33,7 +33,9 @@ from .render import partial_render
 from .se3 import transform_points
 
 log = logging.getLogger(__name__)
-FORMAT_VERSION = 2  # 2: the file holds the latents only; directions are derived from the size
+# 2: the file holds the latents only; directions are derived from the size. 3: a cloud with a
+# source (a mesh digest) is keyed by it, not by its samples' bytes.
+FORMAT_VERSION = 3
 
 
 @dataclass(frozen=True)
@@ -203,14 +205,17 @@ def encoder_digest(model: torch.nn.Module) -> str:
 
 
 def table_key(encoder_hash: str, points: torch.Tensor, normals: torch.Tensor, config: LatentCacheConfig,
-              bf16: bool) -> str:
+              bf16: bool, source: str = "") -> str:
     """SHA-256 of everything a table's latents depend on: the encoder (see :func:`encoder_digest`),
-    the object cloud and the table settings."""
+    the object cloud and the table settings. ``source`` (``ObjectCloud.source``) stands for the
+    cloud where given: the digest of the mesh it was sampled from, which, unlike the samples'
+    bytes, is the same on every CPU."""
     settings = {"format": FORMAT_VERSION, "encoder": encoder_hash, "bf16": bf16,
-                "directions": config.directions, "distance_m": config.distance_m}
+                "directions": config.directions, "distance_m": config.distance_m, "source": source}
     h = hashlib.sha256(json.dumps(settings, sort_keys=True).encode())
-    for tensor in (points, normals):
-        h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    if not source:
+        for tensor in (points, normals):
+            h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
     return h.hexdigest()
 
 

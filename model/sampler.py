@@ -13,12 +13,13 @@ particle: the SE(3)-equivariant latent satisfies ``z_o(H) = R L + t`` for the ob
 ``L``, so the number of object encodes is ``⌊L / k⌋ + 1``.
 
 An optional refinement (``refine_fn``: ICP onto the depth, :mod:`model.refine`) then moves the
-final particles, and their latent is taken again at the moved poses (one more encode at k = 1).
+final particles, and their latent is taken again at the moved poses: rendered anew, at every k, so
+that no latent of a pose ICP has left ranks it (one more encode).
 The particles are ranked by score (``rank_units``) where they are returned: by the norm of a final
 score at ``rank_time`` (``t_min`` by default), as the paper does, or by the network's denoising
 error at the final pose, which tells a right mode from a wrong one where the final score, near
 zero at both, cannot. At k = 1 its ``T·K`` noisy draws are rendered too (``T·K`` more encodes); at
-k > 1 they are moved from the last render.
+k > 1 they are moved from the last render. The final score norm is returned whatever ranks.
 """
 from __future__ import annotations
 
@@ -29,7 +30,7 @@ import torch
 
 from .config import DiffusionConfig
 from .diffusion import noise_scales
-from .se3 import random_rotation, so3_exp, so3_log, transform_points
+from .se3 import random_rotation, so3_exp, transform_points
 from .score_net import to_hypothesis_frame
 from .selection import ranking_norm
 
@@ -45,8 +46,10 @@ RefineFn = Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tens
 class SamplerConfig:
     """``step_rule='sigma2'`` is annealed Langevin's ``α = γ·std(t)²`` per dimension (so a step
     moves a fraction γ of the way to the mode; γ = 1 is Tweedie's denoising step, straight to the
-    posterior mean, and γ ≥ 2 diverges); ``'score_norm'`` is the paper's code,
+    posterior mean, and γ ≥ 2 diverges); ``'particle_norm'`` is the paper's Algorithm 1,
+    ``α = γ / ‖s_p‖²`` per particle (γ = 2 there); ``'score_norm'`` is the paper's code,
     ``α = γ / mean_p ‖s_p‖²`` per group (γ = 0.48 there). ``noise_scale`` η is 0.01 in the paper.
+    ``init_rotation='wrapped_normal'`` is the paper's ``Exp(ε)``, ``ε ~ N(0, std(t_max)² I)``.
     The defaults are chosen on validation for ranking after ICP and the depth check
     (:mod:`model.verify`): η = 1 spreads the particles over more modes (best of 20 after ICP on
     eval_hemi: 97.4% at η = 0.5, 98.8% at η = 1), ICP pulls each onto the depth, and the denoising
@@ -54,11 +57,11 @@ class SamplerConfig:
     tells the right one apart. Without the depth check η = 0.5 ranks best (η = 1 ranks no better
     by score, and far worse by latent); without ICP, η = 0.3 and
     ``rank_times=(0.05, 0.1, 0.2, 0.3)``. Paper sampler and ranking:
-    ``noise_scale=0.01, rank_units='score'``."""
+    :data:`PAPER` (``--preset paper``)."""
 
     steps: int = 100
     render_interval: int = 1
-    step_rule: Literal["sigma2", "score_norm"] = "sigma2"
+    step_rule: Literal["sigma2", "particle_norm", "score_norm"] = "sigma2"
     step_scale: float = 1.0
     noise_scale: float = 1.0
     noise_free_steps: int = 5
@@ -77,6 +80,10 @@ class SamplerConfig:
     def __post_init__(self):
         if self.steps < 1:
             raise ValueError(f"steps must be ≥ 1, got {self.steps}")
+        if self.step_rule not in ("sigma2", "particle_norm", "score_norm"):
+            raise ValueError(f"step_rule must be 'sigma2', 'particle_norm' or 'score_norm', got '{self.step_rule}'")
+        if self.init_rotation not in ("uniform", "wrapped_normal"):
+            raise ValueError(f"init_rotation must be 'uniform' or 'wrapped_normal', got '{self.init_rotation}'")
         if self.render_interval < 1:
             raise ValueError(f"render_interval must be ≥ 1, got {self.render_interval}")
         if not 0.0 <= self.rank_time <= 1.0:
@@ -92,6 +99,13 @@ class SamplerConfig:
         return len(self.rank_times) * self.rank_draws if self.rank_units == "denoising" else 0
 
 
+# The paper's sampler and ranking (Algorithm 1 and §Particle selection): per-particle step
+# α = 2/‖s‖², Langevin noise 0.01, none in the last 5 steps, wrapped-normal initial rotations,
+# particles ranked by the final score norm.
+PAPER = SamplerConfig(step_rule="particle_norm", step_scale=2.0, noise_scale=0.01, noise_free_steps=5,
+                      init_rotation="wrapped_normal", rank_units="score", rank_time=0.0)
+
+
 @dataclass
 class SamplerResult:
     """Final particles and what was measured at them (network frame)."""
@@ -99,6 +113,7 @@ class SamplerResult:
     R: torch.Tensor  # (P, 3, 3)
     t: torch.Tensor  # (P, 3)
     rank_key: torch.Tensor  # (P,) what ranks by score, smallest first (SamplerConfig.rank_units)
+    score_norm: torch.Tensor  # (P,) ‖s‖ of the final score at rank_time (t_min by default)
     z_o: torch.Tensor  # (P, D, 3) object latent at the final pose
     encodes: int  # number of object render+encode calls
 
@@ -113,9 +128,7 @@ def initial_particles(
     if config.init_rotation == "uniform":
         R = random_rotation(n, generator)
     else:
-        # The paper code's wrapped normal: Exp(std · Log(Exp(π n))), n ~ N(0, I).
-        wrapped = so3_log(so3_exp(torch.pi * torch.randn(n, 3, generator=generator)))
-        R = so3_exp(std[3:] * wrapped)
+        R = so3_exp(std[3:] * torch.randn(n, 3, generator=generator))
     return R, t
 
 
@@ -177,7 +190,7 @@ def langevin(
         t = t + delta[:, :3]
         R = R @ so3_exp(delta[:, 3:])
     # After the steps, latents are seen as the steps see them: rendered at k = 1, else moved from
-    # the last render. The refined poses and the ranking's draws both take them so.
+    # the last render. The ranking's draws take them so.
     def final_latent(R_final: torch.Tensor, t_final: torch.Tensor) -> torch.Tensor:
         nonlocal encodes
         if config.render_interval > 1:
@@ -187,14 +200,18 @@ def langevin(
 
     if refine_fn is not None:
         R, t = refine_fn(R, t)
-        z_o = final_latent(R, t)
+        # ICP moved the poses off the last render, whose visible set is then stale: render again.
+        z_o = latent_fn(R, t)
+        encodes += 1
+        L_ref = to_hypothesis_frame(z_o, R, t)
+    final_time = torch.full((P,), config.rank_time or diffusion.t_min, dtype=dtype, device=device)
+    s = score_fn(z_o, R, t, final_time)
+    score_norm = s.norm(dim=-1)
     if config.rank_units == "denoising":
         rank_key = denoising_error(score_fn, final_latent, R, t, noise[config.steps:].to(device, dtype), config, diffusion)
     else:
-        final_time = torch.full((P,), config.rank_time or diffusion.t_min, dtype=dtype, device=device)
-        s = score_fn(z_o, R, t, final_time)
         rank_key = ranking_norm(s, noise_scales(final_time, diffusion).to(s.dtype), config.rank_units)
-    return SamplerResult(R=R, t=t, rank_key=rank_key, z_o=z_o, encodes=encodes)
+    return SamplerResult(R=R, t=t, rank_key=rank_key, score_norm=score_norm, z_o=z_o, encodes=encodes)
 
 
 def denoising_error(
@@ -226,6 +243,8 @@ def _step_size(
     """``α (P, 6)`` for the step rule."""
     if config.step_rule == "sigma2":
         return config.step_scale * noise_scales(time, diffusion).to(s.dtype) ** 2
+    if config.step_rule == "particle_norm":
+        return (config.step_scale / s.pow(2).sum(-1).clamp_min(1e-12))[:, None].expand(-1, 6)
     norm_sum = torch.zeros(n_groups, dtype=s.dtype, device=s.device).index_add_(0, groups, s.norm(dim=-1))
     mean_norm = norm_sum / torch.bincount(groups, minlength=n_groups).to(s.dtype)
     return (config.step_scale / mean_norm.clamp_min(1e-12) ** 2)[groups, None].expand(-1, 6)

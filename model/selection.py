@@ -1,7 +1,8 @@
-"""Ranking particles: by score norm and by latent proximity (paper §Particle selection).
+"""Ranking particles: by score and by latent proximity (paper §Particle selection).
 
-Both rules rank ascending: a small final score means a particle at a mode of the learned
-density; a small latent distance means its rendered object latent sits on the scene latent.
+Both rules rank ascending: a small final score norm (the paper's key) or denoising error means a
+particle at a mode of the learned density; a small latent distance means its rendered object
+latent sits on the scene latent.
 Either key can be weighed by the depth check of :mod:`model.verify` (not the paper's method).
 
 Example:
@@ -44,14 +45,22 @@ def verified(key: torch.Tensor, violation: torch.Tensor | None, weight: float) -
     return key if violation is None else key * (1.0 + weight * violation)
 
 
-def rank_order(rule: str, score_norm: torch.Tensor, latent_dist: torch.Tensor,
-               violation: torch.Tensor | None = None, weight: float = 0.0) -> torch.Tensor:
-    """Particle indices, best first, under ``rule``, its key weighed by ``violation`` (see
-    :func:`verified`). ``(P,), (P,), (P,) -> (P,)``; ties keep particle order."""
+def rank_key(rule: str, score_key: torch.Tensor, latent_dist: torch.Tensor,
+             violation: torch.Tensor | None = None, weight: float = 0.0) -> torch.Tensor:
+    """What particles are sorted by under ``rule``, smaller first: the score rule's key (the final
+    score norm or the denoising error, :class:`~model.sampler.SamplerConfig` ``rank_units``) or the
+    latent distance, weighed by ``violation`` (see :func:`verified`). ``(P,), (P,), (P,) -> (P,)``."""
     if rule == "score":
-        key = score_norm
+        key = score_key
     elif rule == "latent":
         key = latent_dist
     else:
         raise ValueError(f"selection: unknown rule '{rule}', expected one of {RULES}")
-    return torch.sort(verified(key, violation, weight), stable=True).indices
+    return verified(key, violation, weight)
+
+
+def rank_order(rule: str, score_key: torch.Tensor, latent_dist: torch.Tensor,
+               violation: torch.Tensor | None = None, weight: float = 0.0) -> torch.Tensor:
+    """Particle indices, best first, by :func:`rank_key`; ties keep particle order.
+    ``(P,), (P,), (P,) -> (P,)``."""
+    return torch.sort(rank_key(rule, score_key, latent_dist, violation, weight), stable=True).indices

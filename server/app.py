@@ -27,15 +27,12 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from client.api import PoseClient
-from client.convert import SELECTIONS
+from client.convert import PROTOCOL_REVISION, SELECTIONS
 from client.stubs import pose_estimator_pb2 as pb
 from client.stubs import pose_estimator_pb2_grpc as pb_grpc
-from model.config import from_settings
 from model.data.clean import CleanConfig
 from model.engine import InferenceParams
-from model.refine import RefineConfig
-from model.verify import VerifyConfig
-from model.sampler import SamplerConfig
+from model.pipeline import pipeline
 
 from . import auth, logs
 from .batcher import Batcher, BatcherConfig
@@ -101,8 +98,7 @@ class PoseServer:
             torch.set_num_threads(config.torch_threads)
         self.estimator, model_info = load_estimator(
             config.checkpoint, resolve_device(config.device), config.bf16, latent_cache_config(config), config.compile,
-            from_settings(SamplerConfig, config.sampler), RefineConfig() if config.refine else None,
-            VerifyConfig() if config.verify else None)
+            pipeline(config.preset, config.sampler, config.refine, config.verify))
         self.objects = load_objects(config.objects, self.estimator.config.cloud.object_points)
         self.metrics = Metrics()
         self.batcher = Batcher(
@@ -120,7 +116,8 @@ class PoseServer:
             experimental_non_blocking=True, experimental_thread_pool=futures.ThreadPoolExecutor(max_workers=1)
         )
         self._defaults = Defaults(config.default_particles, config.default_steps, config.default_render_interval,
-                                  config.default_selection, config.default_num_hypotheses)
+                                  config.default_selection, config.default_num_hypotheses,
+                                  latent_cache=self.estimator.latent_cache is not None)
         limits = Limits(config.max_particles, config.max_steps, config.max_objects_per_request,
                         config.max_batch_particles, config.min_scene_points,
                         CleanConfig() if config.clean_masks else None)
@@ -164,12 +161,14 @@ class PoseServer:
                 max_send_message_bytes=c.max_send_message_bytes, min_scene_points=limits.min_scene_points,
             ),
             defaults=pb.InferenceParams(
-                particles=d.particles, steps=d.steps, render_interval=d.render_interval,
+                particles=d.particles, steps=d.steps, render_interval=0 if d.latent_cache else d.render_interval,
                 selection=SELECTIONS[d.selection],
                 num_hypotheses=d.num_hypotheses,
             ),
             tracking_defaults=pb.TrackingOptions(start_time=c.tracking_start_time,
                                                  lost_score_ratio=c.tracking_lost_score_ratio),
+            protocol_revision=PROTOCOL_REVISION,
+            preset=c.preset,
         )
 
     def _bind(self) -> int:

@@ -29,11 +29,11 @@ from client import InferenceParams as WireParams
 from client import PoseClient
 from client.bop import read_scene
 from client.types import Frame
-from model.data.objects import load_models, object_cloud
+from model.data.objects import load_models
 from model.engine import InferenceParams, ObjectCloud, PoseEstimator
-from model.evaluate import DEFAULT_CHECKPOINT, add_cache_arguments, cache_config, run_evaluation, summarise
-from model.refine import RefineConfig
-from model.verify import VerifyConfig
+from model.evaluate import (
+    DEFAULT_CHECKPOINT, add_cache_arguments, add_pipeline_arguments, cache_config, pipeline_of, run_evaluation, summarise,
+)
 
 from . import logs
 from .app import PoseServer
@@ -60,10 +60,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--compile", action="store_true", help="torch.compile the encoder")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     p.add_argument("--device", default="cpu")
-    p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
-                   help="ICP the final poses onto the depth (the default of evaluate and serve)")
-    p.add_argument("--verify", action=argparse.BooleanOptionalAction, default=True,
-                   help="weigh the ranking by the depth check (the default of evaluate and serve)")
+    add_pipeline_arguments(p)
     add_cache_arguments(p)
 
 
@@ -80,9 +77,10 @@ def machine() -> str:
 def accuracy_rows(args: argparse.Namespace) -> list[dict]:
     import torch
 
+    pipe = pipeline_of(args)
     rendering = PoseEstimator.from_checkpoint(args.checkpoint, device=args.device, bf16=args.bf16,
-                                              compile=args.compile, refine=RefineConfig() if args.refine else None,
-                                              verify=VerifyConfig() if args.verify else None)
+                                              compile=args.compile, sampler=pipe.sampler, refine=pipe.refine,
+                                              verify=pipe.verify)
     rows = []
     for mode in args.modes:
         k = MODES[mode]
@@ -93,7 +91,7 @@ def accuracy_rows(args: argparse.Namespace) -> list[dict]:
             start = time.perf_counter()
             models = load_models(args.data / "models")
             for m in models.values():
-                estimator.prepare(ObjectCloud(*object_cloud(m, estimator.config.cloud.object_points)))
+                estimator.prepare(ObjectCloud.of(m, estimator.config.cloud.object_points))
             build_s = (time.perf_counter() - start) / len(models)
         params = InferenceParams(particles=args.particles, steps=args.steps, render_interval=k or 1, seed=args.seed)
         encodes_before = estimator.object_encodes
@@ -137,7 +135,8 @@ def server_rows(args: argparse.Namespace) -> list[dict]:
         latent_cache_dir=str(cache_config(args).cache_dir), workers=most + 2, max_queue_size=2 * most,
         max_batch_particles=most * args.particles, max_particles=args.particles,
         max_steps=max(args.steps, ServerConfig.max_steps),
-        default_particles=args.particles, default_steps=args.steps, refine=args.refine, verify=args.verify,
+        default_particles=args.particles, default_steps=args.steps, preset=args.preset, sampler=args.sampler,
+        refine=args.refine, verify=args.verify,
     )
     server = PoseServer(config)
     frames = single_object_frames(args.data, args.split, most * args.requests,
@@ -231,8 +230,9 @@ def run(args: argparse.Namespace) -> int:
         "data": str(args.data), "split": args.split, "checkpoint": str(args.checkpoint), "limit": args.limit,
         "particles": args.particles, "steps": args.steps, "seed": args.seed, "bf16": args.bf16,
         "compile": args.compile, "threads": args.threads, "device": args.device,
-        "cache_directions": args.cache_directions}}
-    print(f"{report['machine']}; {args.particles} particles × {args.steps} steps, bf16 {args.bf16}, "
+        "cache_directions": args.cache_directions, "preset": args.preset, "sampler": args.sampler,
+        "refine": args.refine, "verify": args.verify}}
+    print(f"{report['machine']}; preset {args.preset}; {args.particles} particles × {args.steps} steps, bf16 {args.bf16}, "
           f"compile {args.compile}, threads {args.threads or 'default'}", flush=True)
     report["modes"] = accuracy_rows(args) if args.modes else []
     by_mode = {r["mode"]: r for r in report["modes"]}

@@ -21,8 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
-from model.config import from_settings
-from model.sampler import SamplerConfig
+from model.pipeline import pipeline
 from model.selection import RULES
 
 REPO = Path(__file__).resolve().parents[1]
@@ -55,19 +54,20 @@ class ServerConfig:
                                     "model and mesh: tables persist on disk) instead of rendering and encoding "
                                     "them; k = 1 fidelity at k ≫ 10 speed, and what the bundled head is trained on")
     latent_cache_directions: int = _opt(2562, "viewing directions per object table")
-    refine: bool = _opt(True, "ICP every final pose onto the observed depth before ranking (not the paper's "
-                              "method: --no-refine turns it off, and then sampler = "
-                              "noise_scale=0.3,rank_times=0.05:0.1:0.2:0.3 ranks best; about 2× the inference "
-                              "time with the latent cache)")
-    verify: bool = _opt(True, "weigh the ranking by how much of each pose the frame's depth image contradicts "
-                              "(surface that would hide depth seen behind it; not the paper's method: "
-                              "--no-verify ranks by the model alone, and then sampler = noise_scale=0.5 ranks best)")
+    preset: str = _opt("default", "the pipeline: default (ICP, the depth check, ranked by the denoising error) or "
+                                  "paper (the paper's sampler and ranking, no ICP, no depth check); sampler, "
+                                  "refine and verify override it")
+    refine: bool | None = _opt(None, "ICP every final pose onto the observed depth before ranking (not the paper's "
+                                     "method; on in the default preset, about 2× the inference time with the "
+                                     "latent cache)")
+    verify: bool | None = _opt(None, "weigh the ranking by how much of each pose the frame's depth image contradicts "
+                                     "(surface that would hide depth seen behind it; not the paper's method; on "
+                                     "in the default preset)")
     clean_masks: bool = _opt(True, "drop what cannot be the object from each mask before estimating: the support "
                                    "plane around it, surfaces apart from it with background between, specks, points beyond the "
                                    "object's diameter (model.data.clean); a mask left empty fails that object "
                                    "with FAILED_PRECONDITION")
-    sampler: str = _opt("", "sampler settings over the defaults, FIELD=VALUE,... (the paper's sampler and ranking: "
-                            "noise_scale=0.01,rank_units=score)")
+    sampler: str = _opt("", "sampler settings over the preset's, FIELD=VALUE,... (e.g. noise_scale=0.5)")
     latent_cache_dir: str = _opt("", "where tables persist, keyed by encoder and mesh hashes "
                                      "(empty: $PARTICLEPOSE_CACHE_DIR or ~/.cache/particlepose/latents)")
     torch_threads: int = _opt(0, "CPU threads of torch's operators (0: torch's default); 1 avoids "
@@ -123,9 +123,9 @@ class ServerConfig:
         if self.latent_cache_directions < 4:
             problems.append(f"latent_cache_directions must be ≥ 4, got {self.latent_cache_directions}")
         try:
-            from_settings(SamplerConfig, self.sampler)
+            pipeline(self.preset, self.sampler)
         except ValueError as e:
-            problems.append(f"sampler: {e}")
+            problems.append(f"preset or sampler: {e}")
         if self.torch_threads < 0:
             problems.append(f"torch_threads must be ≥ 0, got {self.torch_threads}")
         if self.default_num_hypotheses < 0:
@@ -159,8 +159,11 @@ class ServerConfig:
 
 
 def _fields() -> dict[str, tuple[type, dataclasses.Field]]:
+    """Each setting's type (``bool`` for ``bool | None``: None means the preset's) and field."""
     hints = typing.get_type_hints(ServerConfig)
-    return {f.name: (hints[f.name], f) for f in dataclasses.fields(ServerConfig)}
+    return {f.name: (next(a for a in typing.get_args(hints[f.name]) if a is not type(None))
+                     if typing.get_args(hints[f.name]) else hints[f.name], f)
+            for f in dataclasses.fields(ServerConfig)}
 
 
 def config_from_mapping(values: Mapping[str, Any], base: ServerConfig | None = None) -> ServerConfig:
@@ -235,7 +238,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", metavar="FILE", help="JSON or TOML file with the settings below")
     for name, (kind, f) in _fields().items():
         flag = "--" + name.replace("_", "-")
-        help_text = f"{f.metadata['help']} (default: {f.default})"
+        default = "the preset's" if f.default is None else f.default
+        help_text = f"{f.metadata['help']} (default: {default})"
         if kind is bool:
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=None, help=help_text)
         else:

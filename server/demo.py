@@ -15,6 +15,7 @@ from scipy.spatial.transform import Rotation
 
 from client import InferenceParams
 from model.data.pointcloud import CameraIntrinsics
+from model.pipeline import PRESETS
 
 from . import logs
 from .app import PoseServer, serving
@@ -35,6 +36,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--selection", choices=("score", "latent"))
     parser.add_argument("--device", default="auto")
     parser.add_argument("--torch-threads", type=int, default=0, help="0: torch's default")
+    parser.add_argument("--preset", choices=tuple(PRESETS), default="default",
+                        help="the pipeline: default, or paper (the paper's sampler and ranking, no ICP, no depth check)")
+    parser.add_argument("--latent-cache", action=argparse.BooleanOptionalAction, default=True,
+                        help="look object latents up in tables (the default) instead of rendering every k-th step")
 
 
 def _axis_angle(R: np.ndarray) -> str:
@@ -51,7 +56,8 @@ def _mm(t: np.ndarray) -> str:
 def run(args: argparse.Namespace) -> int:
     logs.configure("WARNING")
     config = ServerConfig(port=0, metrics_port=-1, model=args.model, checkpoint=args.checkpoint, objects=args.objects,
-                          device=args.device, torch_threads=args.torch_threads, grace_s=5.0)
+                          device=args.device, torch_threads=args.torch_threads, grace_s=5.0, preset=args.preset,
+                          latent_cache=args.latent_cache)
     try:
         server = PoseServer(config)
     except ConfigError as e:
@@ -80,25 +86,39 @@ def run(args: argparse.Namespace) -> int:
           f"{int(view.mask.sum())} visible pixels of a {camera.width}×{camera.height} rendered depth frame")
     print(f"true     t = {_mm(view.t)} mm, R = {_axis_angle(view.R)}")
     print(f"model    {info.model_name} ({info.model_version}) on {info.device}: {p.particles} particles × "
-          f"{p.steps} steps, k = {p.render_interval}, ranked by {p.selection}, seed {p.seed}")
+          f"{p.steps} steps, {_mode(p.render_interval, t.object_renders)}, ranked by {p.selection}, seed {p.seed}")
     print(f"time     {t.total_ms:.0f} ms (queue {t.queue_ms:.0f}, preprocessing {t.preprocess_ms:.0f}, "
           f"inference {t.inference_ms:.0f})")
     if not out.ok:
         print(f"the server could not estimate the object: {out.code.name}: {out.message}")
         return 1
     print()
-    print(f"{'rank':>4}  {'score norm':>10}  {'latent mm':>9}  {'depth f':>7}  {metric + ' mm':>9}  {'rot err °':>9}  "
-          f"{'trans mm':>8}  {'t (mm)':^25}  <0.1d")
+    key = KEY_COLUMNS.get(out.hypotheses[0].rank_key_kind, "rank key")
+    print(f"{'rank':>4}  {key:>11}  {'score norm':>10}  {'latent mm':>9}  {'depth f':>7}  {metric + ' mm':>9}  "
+          f"{'rot err °':>9}  {'trans mm':>8}  {'t (mm)':^25}  <0.1d")
     for h in out.hypotheses:
         e = pose_errors(obj, h.R, h.t, view.R, view.t)
         f = "-" if h.free_space_violation is None else f"{h.free_space_violation:.3f}"
-        print(f"{h.rank:>4}  {h.score_norm:>10.4g}  {h.latent_distance * 1000:>9.2f}  {f:>7}  {e.add_m * 1000:>9.1f}  "
+        print(f"{h.rank:>4}  {h.rank_key:>11.4g}  {h.score_norm:>10.4g}  {h.latent_distance * 1000:>9.2f}  {f:>7}  "
+              f"{e.add_m * 1000:>9.1f}  "
               f"{e.rotation_deg:>9.1f}  {e.translation_m * 1000:>8.1f}  {_mm(h.t):^25}  {'yes' if e.correct else 'no'}")
     best = pose_errors(obj, out.best.R, out.best.t, view.R, view.t)
     print()
     print(f"selected (rank 1): {metric} {best.add_m * 1000:.1f} mm = {best.add_m / obj.diameter:.3f} × diameter "
           f"({'correct' if best.correct else 'not correct'} at 0.1 × diameter)")
     return 0
+
+
+# The ranking key's column, by Hypothesis.rank_key_kind (weighed by the depth check when "depth f" is set).
+KEY_COLUMNS = {"denoising_error": "denoise err", "score_norm": "score key", "noise_norm": "noise norm",
+               "latent_distance": "latent key"}
+
+
+def _mode(render_interval: int, renders: int) -> str:
+    """How the object latents were made: looked up, or rendered every k-th step."""
+    if render_interval == 0:
+        return "latent cache (no renders)"
+    return f"k = {render_interval}, {renders} renders"
 
 
 def main(argv: list[str] | None = None) -> int:

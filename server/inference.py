@@ -14,9 +14,7 @@ from client.stubs import pose_estimator_pb2 as pb
 from model.checkpoint import CheckpointError, checkpoint_paths, load_checkpoint
 from model.engine import EstimationRequest, EstimationResult, InferenceParams, PoseEstimator, WarmStart
 from model.latent_cache import LatentCacheConfig, default_cache_dir, with_shipped_tables
-from model.refine import RefineConfig
-from model.verify import VerifyConfig
-from model.sampler import SamplerConfig
+from model.pipeline import PRESETS, Pipeline
 
 from .config import ConfigError, ServerConfig
 from .objects import ServedObject
@@ -62,8 +60,7 @@ def latent_cache_config(config: ServerConfig) -> LatentCacheConfig | None:
 
 def load_estimator(
     checkpoint: str | Path, device: str, bf16: bool, latent_cache: LatentCacheConfig | None = None,
-    compile: bool = False, sampler: SamplerConfig = SamplerConfig(), refine: RefineConfig | None = None,
-    verify: VerifyConfig | None = None,
+    compile: bool = False, pipeline: Pipeline = PRESETS["default"],
 ) -> tuple[PoseEstimator, pb.ModelInfo]:
     """The estimator and what GetServerInfo says of its model. Raises ConfigError with the reason
     when the checkpoint cannot be loaded."""
@@ -79,8 +76,8 @@ def load_estimator(
     except CheckpointError as e:
         raise ConfigError(str(e)) from e
     estimator = PoseEstimator(model, device=device, bf16=bf16, compile=compile,
-                              latent_cache=with_shipped_tables(latent_cache, weights), sampler=sampler,
-                              refine=refine, verify=verify)
+                              latent_cache=with_shipped_tables(latent_cache, weights), sampler=pipeline.sampler,
+                              refine=pipeline.refine, verify=pipeline.verify)
     info = pb.ModelInfo(
         name=model.config.name,
         version="sha256:" + _file_sha256(weights)[:16],

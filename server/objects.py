@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from client.stubs import pose_estimator_pb2 as pb
-from model.data.objects import MODELS_INFO, ObjectModel, load_models, model_filename, object_cloud, read_models_info
+from model.data.objects import MODELS_INFO, ObjectModel, load_models, model_filename, read_models_info
 from model.engine import ObjectCloud
 
 from .config import ConfigError
@@ -51,8 +51,7 @@ def load_objects(folder: str | Path, cloud_points: int) -> dict[int, ServedObjec
     for obj_id in ids:
         try:
             model = load_models(folder, [obj_id])[obj_id]
-            points, normals = object_cloud(model, cloud_points)
-            served[obj_id] = ServedObject(model, ObjectCloud(points=points, normals=normals))
+            served[obj_id] = ServedObject(model, ObjectCloud.of(model, cloud_points))
         except Exception as e:  # trimesh's parsers fail in many ways (KeyError, struct.error, ...)
             raise ConfigError(f"objects: object {obj_id} ({folder / model_filename(obj_id)}) cannot be loaded: "
                               f"{type(e).__name__}: {e}") from e

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import grpc
 from grpc_status import rpc_status
 
-from client.convert import pose_to_proto
+from client.convert import RANK_KEY_KINDS, pose_to_proto
 from client.stubs import pose_estimator_pb2 as pb
 from client.stubs import pose_estimator_pb2_grpc as pb_grpc
 from model.engine import EstimationRequest, EstimationResult, WarmStart
@@ -194,12 +194,14 @@ class PoseEstimatorServicer(pb_grpc.PoseEstimatorServicer):
             start = WarmStart(track.R, track.t, tracking.start_time, tracking.steps) if track else None
             jobs.append(Job(EstimationRequest(o.scene_points, o.served.cloud, frame.params, view=frame.view), start))
         results, stats = self._run(jobs, context, watch) if jobs else ([], [])
+        renders = sum(r.object_encodes for r in results)
         lost: list[int] = []
         if warm:
             lost = [i for i, job in enumerate(jobs)
                     if job.warm_start is not None and is_lost(results[i], tracks[ready[i].key], tracking.lost_score_ratio)]
             if lost:
                 redo, more = self._run([Job(jobs[i].request) for i in lost], context, watch)
+                renders += sum(r.object_encodes for r in redo)
                 for i, result in zip(lost, redo):
                     results[i] = result
                 stats += more
@@ -214,9 +216,10 @@ class PoseEstimatorServicer(pb_grpc.PoseEstimatorServicer):
         response = pb.EstimatePoseResponse(
             request_id=request.request_id,
             results=[self._object_result(o, by_key.get(o.key), states.get(o.key, 0)) for o in frame.objects],
-            params=params_to_proto(frame.params),
+            params=params_to_proto(frame.params, self._defaults.latent_cache),
         )
         timing = response.timing
+        timing.object_renders = renders
         timing.preprocess_ms = preprocess_s * 1e3
         timing.queue_ms = sum(s.queue_s for s in stats) * 1e3
         timing.inference_ms = sum(s.inference_s for s in stats) * 1e3
@@ -263,7 +266,7 @@ class PoseEstimatorServicer(pb_grpc.PoseEstimatorServicer):
         for i, o in enumerate(ready):
             best = results[i].best
             full = jobs[i].warm_start is None or i in lost
-            reference = best.score_norm if full else tracks[o.key].reference_score
+            reference = best.score_key if full else tracks[o.key].reference_score
             new[o.key] = Track(best.R, best.t, reference)
         tracks.clear()
         tracks.update(new)
@@ -275,9 +278,14 @@ class PoseEstimatorServicer(pb_grpc.PoseEstimatorServicer):
             self._metrics.object_errors.labels(o.error.code.name).inc()
             return msg
         assert result is not None
+        kind = RANK_KEY_KINDS[result.rank_key_kind]
+        denoising = result.score_key_kind == "denoising_error"
+        msg.object_renders = result.object_encodes
         for h in result.hypotheses:
             msg.hypotheses.append(pb.Hypothesis(pose=pose_to_proto(h.R, h.t), score_norm=h.score_norm,
                                                 latent_distance=h.latent_distance, rank=h.rank,
-                                                free_space_violation=h.free_space_violation))
+                                                free_space_violation=h.free_space_violation,
+                                                rank_key=h.rank_key, rank_key_kind=kind,
+                                                denoising_error=h.score_key if denoising else None))
         msg.selected_pose.CopyFrom(msg.hypotheses[0].pose)
         return msg

@@ -20,8 +20,8 @@ from model.engine import EstimationResult
 
 @dataclass
 class Track:
-    """One tracked object of a stream: its last selected pose, and the score norm its last full
-    search reached (the yardstick of :func:`is_lost`)."""
+    """One tracked object of a stream: its last selected pose, and the score-rule key (by default
+    the denoising error) its last full search reached: the yardstick of :func:`is_lost`."""
 
     R: np.ndarray
     t: np.ndarray
@@ -29,4 +29,4 @@ class Track:
 
 
 def is_lost(result: EstimationResult, track: Track, lost_score_ratio: float) -> bool:
-    return result.best.score_norm > lost_score_ratio * track.reference_score
+    return result.best.score_key > lost_score_ratio * track.reference_score

@@ -92,6 +92,7 @@ class Defaults:
     render_interval: int
     selection: str
     num_hypotheses: int
+    latent_cache: bool = False  # the estimator looks object latents up: k does not apply
 
 
 @dataclass(frozen=True)
@@ -149,8 +150,11 @@ def resolve_params(msg: pb.InferenceParams, defaults: Defaults, limits: Limits) 
                            num_hypotheses=hypotheses, seed=seed)
 
 
-def params_to_proto(params: InferenceParams) -> pb.InferenceParams:
-    return pb.InferenceParams(particles=params.particles, steps=params.steps, render_interval=params.render_interval,
+def params_to_proto(params: InferenceParams, latent_cache: bool) -> pb.InferenceParams:
+    """The parameters a frame ran with, as its response echoes them: ``render_interval`` is 0 when
+    the ``latent_cache`` supplied the object latents (nothing was rendered)."""
+    return pb.InferenceParams(particles=params.particles, steps=params.steps,
+                              render_interval=0 if latent_cache else params.render_interval,
                               selection=SELECTIONS[params.selection], num_hypotheses=params.num_hypotheses, seed=params.seed)
 
 

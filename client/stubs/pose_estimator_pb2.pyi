@@ -20,6 +20,14 @@ class DepthUnit(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     DEPTH_UNIT_METRE: _ClassVar[DepthUnit]
     DEPTH_UNIT_MILLIMETRE: _ClassVar[DepthUnit]
 
+class RankKeyKind(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    RANK_KEY_KIND_UNSPECIFIED: _ClassVar[RankKeyKind]
+    RANK_KEY_KIND_DENOISING_ERROR: _ClassVar[RankKeyKind]
+    RANK_KEY_KIND_SCORE_NORM: _ClassVar[RankKeyKind]
+    RANK_KEY_KIND_NOISE_NORM: _ClassVar[RankKeyKind]
+    RANK_KEY_KIND_LATENT_DISTANCE: _ClassVar[RankKeyKind]
+
 class SelectionRule(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
     SELECTION_RULE_UNSPECIFIED: _ClassVar[SelectionRule]
@@ -38,6 +46,11 @@ DEPTH_ENCODING_FLOAT32: DepthEncoding
 DEPTH_UNIT_UNSPECIFIED: DepthUnit
 DEPTH_UNIT_METRE: DepthUnit
 DEPTH_UNIT_MILLIMETRE: DepthUnit
+RANK_KEY_KIND_UNSPECIFIED: RankKeyKind
+RANK_KEY_KIND_DENOISING_ERROR: RankKeyKind
+RANK_KEY_KIND_SCORE_NORM: RankKeyKind
+RANK_KEY_KIND_NOISE_NORM: RankKeyKind
+RANK_KEY_KIND_LATENT_DISTANCE: RankKeyKind
 SELECTION_RULE_UNSPECIFIED: SelectionRule
 SELECTION_RULE_SCORE: SelectionRule
 SELECTION_RULE_LATENT: SelectionRule
@@ -151,21 +164,27 @@ class Pose(_message.Message):
     def __init__(self, rotation: _Optional[_Iterable[float]] = ..., translation: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class Hypothesis(_message.Message):
-    __slots__ = ("pose", "score_norm", "latent_distance", "rank", "free_space_violation")
+    __slots__ = ("pose", "score_norm", "latent_distance", "rank", "free_space_violation", "rank_key", "rank_key_kind", "denoising_error")
     POSE_FIELD_NUMBER: _ClassVar[int]
     SCORE_NORM_FIELD_NUMBER: _ClassVar[int]
     LATENT_DISTANCE_FIELD_NUMBER: _ClassVar[int]
     RANK_FIELD_NUMBER: _ClassVar[int]
     FREE_SPACE_VIOLATION_FIELD_NUMBER: _ClassVar[int]
+    RANK_KEY_FIELD_NUMBER: _ClassVar[int]
+    RANK_KEY_KIND_FIELD_NUMBER: _ClassVar[int]
+    DENOISING_ERROR_FIELD_NUMBER: _ClassVar[int]
     pose: Pose
     score_norm: float
     latent_distance: float
     rank: int
     free_space_violation: float
-    def __init__(self, pose: _Optional[_Union[Pose, _Mapping]] = ..., score_norm: _Optional[float] = ..., latent_distance: _Optional[float] = ..., rank: _Optional[int] = ..., free_space_violation: _Optional[float] = ...) -> None: ...
+    rank_key: float
+    rank_key_kind: RankKeyKind
+    denoising_error: float
+    def __init__(self, pose: _Optional[_Union[Pose, _Mapping]] = ..., score_norm: _Optional[float] = ..., latent_distance: _Optional[float] = ..., rank: _Optional[int] = ..., free_space_violation: _Optional[float] = ..., rank_key: _Optional[float] = ..., rank_key_kind: _Optional[_Union[RankKeyKind, str]] = ..., denoising_error: _Optional[float] = ...) -> None: ...
 
 class ObjectResult(_message.Message):
-    __slots__ = ("object_id", "instance", "status", "hypotheses", "selected_pose", "tracking", "scene_points")
+    __slots__ = ("object_id", "instance", "status", "hypotheses", "selected_pose", "tracking", "scene_points", "object_renders")
     OBJECT_ID_FIELD_NUMBER: _ClassVar[int]
     INSTANCE_FIELD_NUMBER: _ClassVar[int]
     STATUS_FIELD_NUMBER: _ClassVar[int]
@@ -173,6 +192,7 @@ class ObjectResult(_message.Message):
     SELECTED_POSE_FIELD_NUMBER: _ClassVar[int]
     TRACKING_FIELD_NUMBER: _ClassVar[int]
     SCENE_POINTS_FIELD_NUMBER: _ClassVar[int]
+    OBJECT_RENDERS_FIELD_NUMBER: _ClassVar[int]
     object_id: int
     instance: int
     status: _status_pb2.Status
@@ -180,23 +200,26 @@ class ObjectResult(_message.Message):
     selected_pose: Pose
     tracking: TrackingState
     scene_points: int
-    def __init__(self, object_id: _Optional[int] = ..., instance: _Optional[int] = ..., status: _Optional[_Union[_status_pb2.Status, _Mapping]] = ..., hypotheses: _Optional[_Iterable[_Union[Hypothesis, _Mapping]]] = ..., selected_pose: _Optional[_Union[Pose, _Mapping]] = ..., tracking: _Optional[_Union[TrackingState, str]] = ..., scene_points: _Optional[int] = ...) -> None: ...
+    object_renders: int
+    def __init__(self, object_id: _Optional[int] = ..., instance: _Optional[int] = ..., status: _Optional[_Union[_status_pb2.Status, _Mapping]] = ..., hypotheses: _Optional[_Iterable[_Union[Hypothesis, _Mapping]]] = ..., selected_pose: _Optional[_Union[Pose, _Mapping]] = ..., tracking: _Optional[_Union[TrackingState, str]] = ..., scene_points: _Optional[int] = ..., object_renders: _Optional[int] = ...) -> None: ...
 
 class Timing(_message.Message):
-    __slots__ = ("queue_ms", "preprocess_ms", "inference_ms", "total_ms", "batch_requests", "batch_particles")
+    __slots__ = ("queue_ms", "preprocess_ms", "inference_ms", "total_ms", "batch_requests", "batch_particles", "object_renders")
     QUEUE_MS_FIELD_NUMBER: _ClassVar[int]
     PREPROCESS_MS_FIELD_NUMBER: _ClassVar[int]
     INFERENCE_MS_FIELD_NUMBER: _ClassVar[int]
     TOTAL_MS_FIELD_NUMBER: _ClassVar[int]
     BATCH_REQUESTS_FIELD_NUMBER: _ClassVar[int]
     BATCH_PARTICLES_FIELD_NUMBER: _ClassVar[int]
+    OBJECT_RENDERS_FIELD_NUMBER: _ClassVar[int]
     queue_ms: float
     preprocess_ms: float
     inference_ms: float
     total_ms: float
     batch_requests: int
     batch_particles: int
-    def __init__(self, queue_ms: _Optional[float] = ..., preprocess_ms: _Optional[float] = ..., inference_ms: _Optional[float] = ..., total_ms: _Optional[float] = ..., batch_requests: _Optional[int] = ..., batch_particles: _Optional[int] = ...) -> None: ...
+    object_renders: int
+    def __init__(self, queue_ms: _Optional[float] = ..., preprocess_ms: _Optional[float] = ..., inference_ms: _Optional[float] = ..., total_ms: _Optional[float] = ..., batch_requests: _Optional[int] = ..., batch_particles: _Optional[int] = ..., object_renders: _Optional[int] = ...) -> None: ...
 
 class EstimatePoseResponse(_message.Message):
     __slots__ = ("request_id", "status", "results", "timing", "params")
@@ -288,17 +311,21 @@ class ServerLimits(_message.Message):
     def __init__(self, max_particles: _Optional[int] = ..., max_steps: _Optional[int] = ..., max_objects_per_request: _Optional[int] = ..., max_batch_particles: _Optional[int] = ..., max_queue_delay_ms: _Optional[float] = ..., max_queue_size: _Optional[int] = ..., max_receive_message_bytes: _Optional[int] = ..., max_send_message_bytes: _Optional[int] = ..., min_scene_points: _Optional[int] = ...) -> None: ...
 
 class ServerInfo(_message.Message):
-    __slots__ = ("server_version", "model", "objects", "limits", "defaults", "tracking_defaults")
+    __slots__ = ("server_version", "model", "objects", "limits", "defaults", "tracking_defaults", "protocol_revision", "preset")
     SERVER_VERSION_FIELD_NUMBER: _ClassVar[int]
     MODEL_FIELD_NUMBER: _ClassVar[int]
     OBJECTS_FIELD_NUMBER: _ClassVar[int]
     LIMITS_FIELD_NUMBER: _ClassVar[int]
     DEFAULTS_FIELD_NUMBER: _ClassVar[int]
     TRACKING_DEFAULTS_FIELD_NUMBER: _ClassVar[int]
+    PROTOCOL_REVISION_FIELD_NUMBER: _ClassVar[int]
+    PRESET_FIELD_NUMBER: _ClassVar[int]
     server_version: str
     model: ModelInfo
     objects: _containers.RepeatedCompositeFieldContainer[ObjectInfo]
     limits: ServerLimits
     defaults: InferenceParams
     tracking_defaults: TrackingOptions
-    def __init__(self, server_version: _Optional[str] = ..., model: _Optional[_Union[ModelInfo, _Mapping]] = ..., objects: _Optional[_Iterable[_Union[ObjectInfo, _Mapping]]] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ..., defaults: _Optional[_Union[InferenceParams, _Mapping]] = ..., tracking_defaults: _Optional[_Union[TrackingOptions, _Mapping]] = ...) -> None: ...
+    protocol_revision: int
+    preset: str
+    def __init__(self, server_version: _Optional[str] = ..., model: _Optional[_Union[ModelInfo, _Mapping]] = ..., objects: _Optional[_Iterable[_Union[ObjectInfo, _Mapping]]] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ..., defaults: _Optional[_Union[InferenceParams, _Mapping]] = ..., tracking_defaults: _Optional[_Union[TrackingOptions, _Mapping]] = ..., protocol_revision: _Optional[int] = ..., preset: _Optional[str] = ...) -> None: ...

@@ -7,6 +7,7 @@ beside them; BOP readers ignore it, and folders without it (e.g. Linemod's) get 
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 from collections.abc import Iterable
@@ -67,6 +68,15 @@ class ObjectModel:
         if self.symmetric_declared is not None:
             return self.symmetric_declared
         return len(self.symmetries_discrete) > 0 or len(self.symmetries_continuous) > 0
+
+    @cached_property
+    def digest(self) -> str:
+        """SHA-256 of the geometry as loaded (vertices and faces). Everything sampled from it (face
+        normals, areas, the object cloud) differs in its last bits between CPUs, whose SIMD paths
+        round sums and square roots differently; the loaded geometry does not."""
+        h = hashlib.sha256(np.ascontiguousarray(self.vertices, dtype=np.float64).tobytes())
+        h.update(np.ascontiguousarray(self.faces, dtype=np.int64).tobytes())
+        return h.hexdigest()
 
     @cached_property
     def face_areas(self) -> np.ndarray:

@@ -47,9 +47,20 @@ def test_max_and_mean_pooling_differ_and_both_are_equivariant():
     torch.manual_seed(0)
     points = torch.randn(1, 64, 3)
     R = random_rotation(1, torch.Generator().manual_seed(2))
-    for pooling in ("mean", "max"):
-        enc = VNEncoder(dataclasses.replace(tiny().encoder, pooling=pooling))
+    latents = {}
+    mean = VNEncoder(dataclasses.replace(tiny().encoder, pooling="mean"))
+    top = VNEncoder(dataclasses.replace(tiny().encoder, pooling="max"))
+    # The same weights but for the max pool's own direction layer: what differs is the pooling.
+    missing, unexpected = top.load_state_dict(mean.state_dict(), strict=False)
+    assert missing and all(k.startswith("pool.") for k in missing) and not unexpected
+    for pooling, enc in (("mean", mean), ("max", top)):
         with torch.no_grad():
             z = equivariant_latent(enc, points)
             z_rot = equivariant_latent(enc, points @ R[0].T)
         assert (z_rot - z @ R[0].T).norm() / z.norm() < 1e-5
+        latents[pooling] = z
+    # An ignored pooling setting gives exactly 0; measured 6% (the untrained latents share a large
+    # common vector), and the max pool spreads its vectors the more.
+    assert (latents["max"] - latents["mean"]).norm() > 0.02 * latents["mean"].norm()
+    spread = {k: (z - z.mean(1, keepdim=True)).norm() for k, z in latents.items()}
+    assert spread["max"] > 2 * spread["mean"]

@@ -10,8 +10,12 @@ def test_results_are_ranked_deterministic_and_complete(estimator, box_object, bo
     a = estimator.estimate(EstimationRequest(box_scene, box_object, params))
     b = estimator.estimate(EstimationRequest(box_scene, box_object, params))
     assert [h.rank for h in a.hypotheses] == list(range(1, 7))
-    norms = [h.score_norm for h in a.hypotheses]
-    assert norms == sorted(norms)
+    keys = [h.rank_key for h in a.hypotheses]
+    assert keys == sorted(keys)
+    # No depth image: nothing weighs the denoising error, the default score rule's key.
+    assert a.score_key_kind == a.rank_key_kind == "denoising_error"
+    assert all(h.rank_key == h.score_key and h.score_norm > 0 for h in a.hypotheses)
+    assert len({h.score_norm for h in a.hypotheses}) == 6  # the final score norm, a quantity of its own
     for ha, hb in zip(a.hypotheses, b.hypotheses):
         np.testing.assert_array_equal(ha.t, hb.t)
         np.testing.assert_array_equal(ha.R, hb.R)
@@ -46,8 +50,12 @@ def test_batched_requests_equal_single_requests(tiny_model, box_object, box_scen
 def test_hypotheses_are_in_metres_near_the_observed_cloud(estimator, box_object, box_scene):
     res = estimator.estimate(EstimationRequest(box_scene, box_object, InferenceParams(particles=8, steps=5)))
     centroid = box_scene.mean(0)
-    # Particles start within a few noise stds (0.15 × 0.74 × 0.5 m ≈ 5.5 cm) of the centroid.
-    assert max(np.linalg.norm(h.t - centroid) for h in res.hypotheses) < 0.5
+    # Particles start around the centroid with a std of 0.15 × 0.74 × 0.5 m ≈ 5.5 cm per axis, and
+    # the untrained model's 5 steps and ICP move them a few cm more (measured on seeds 0-7: median
+    # 3-6 cm, max 7-17 cm). A pose in network units (× 2) or millimetres would be far off.
+    dist = [np.linalg.norm(h.t - centroid) for h in res.hypotheses]
+    assert np.median(dist) < 0.08 and max(dist) < 0.25
+    assert np.median([abs(h.t[2] - 0.7) for h in res.hypotheses]) < 0.08  # the box is 70 cm away
 
 
 @pytest.mark.parametrize(

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from model.engine import EstimationRequest, InferenceParams, PoseEstimator
+from model.engine import EstimationRequest, InferenceParams, ObjectCloud, PoseEstimator
 from model.checkpoint import save_checkpoint
 from model.latent_cache import DirectionGrid, LatentCacheConfig, fibonacci_sphere, posed_latents, tables_beside
 from model.render import partial_render
@@ -54,14 +54,20 @@ def test_lookup_at_a_table_direction_equals_render_and_encode(tiny_model, box_ob
 
 def test_lookup_blends_only_the_nearest_directions(tiny_model, box_object):
     table = PoseEstimator(tiny_model, latent_cache=SMALL).prepare(box_object)
-    a, b = table.directions[10], table.directions[11]
+    cos = table.directions @ table.directions[10]
+    cos[10] = -1.0
+    j = int(cos.argmax())  # the nearest neighbour of entry 10
+    a, b = table.directions[10], table.directions[j]
     between = (a + b) / (a + b).norm()
-    blended = table.lookup(between[None])[0]
-    # Halfway between two entries, the latent is a convex blend dominated by those two.
-    lo = torch.minimum(table.latents[10], table.latents[11]) - 1e-5
-    hi = torch.maximum(table.latents[10], table.latents[11]) + 1e-5
-    inside = ((blended >= lo) & (blended <= hi)).float().mean()
-    assert inside > 0.5
+    index, weight = table.blend(between[None])
+    w = dict(zip(index[0].tolist(), weight[0].tolist()))
+    # Halfway between two neighbouring entries: those two, equally weighed, and a lighter third.
+    assert len(w) == SMALL.neighbours == 3 and {10, j} <= set(w)
+    assert w[10] == pytest.approx(w[j], rel=1e-4) and sum(w.values()) == pytest.approx(1.0)
+    third = min(w, key=w.get)
+    assert third not in (10, j) and w[third] < w[10]
+    expected = sum(wi * table.latents[i] for i, wi in w.items())
+    torch.testing.assert_close(table.lookup(between[None])[0], expected)
     nearest = PoseEstimator(tiny_model, latent_cache=LatentCacheConfig(directions=64, neighbours=1))
     assert torch.equal(nearest.prepare(box_object).lookup(a[None])[0], table.latents[10])
 
@@ -190,7 +196,7 @@ def test_from_checkpoint_reads_the_tables_shipped_beside_it(tmp_path, tiny_model
 def test_the_shipped_tables_match_the_bundled_model_and_objects():
     """After a change of the encoder or a mesh, rerun tools/ship_tables.py (else every server
     start would encode all tables again)."""
-    from model.data.objects import load_models, object_cloud
+    from model.data.objects import load_models
     from model.engine import ObjectCloud
     from model.evaluate import DEFAULT_CHECKPOINT
 
@@ -198,5 +204,28 @@ def test_the_shipped_tables_match_the_bundled_model_and_objects():
     calls = EncoderCalls(est.model)
     models = load_models(Path(__file__).resolve().parents[2] / "assets" / "objects")
     for obj_id, m in models.items():
-        est.prepare(ObjectCloud(*object_cloud(m, est.config.cloud.object_points)))
+        est.prepare(ObjectCloud.of(m, est.config.cloud.object_points))
         assert calls.clouds == 0, f"object {obj_id}: no shipped table for the bundled model"
+
+
+def test_shipped_cache_stays_near_rendered_latents_at_random_off_grid_poses():
+    """The shipped model's tables against render-and-encode at random rotations, 0.3-1.5 m and
+    off-axis positions (model.cache_fidelity). Measured on 2026-12-17 over 48 such poses of 3
+    objects, seeds 0-2: mean gap 8.1-8.9 mm, 1.15-1.25 × the render's own sampling noise (two
+    renders of one pose keeping other visible points), max 20-31 mm; over all 10 objects and 320
+    poses, 8.3 mm mean against 6.6 mm of sampling noise. The bound: mean under 11 mm and under 1.5
+    × the sampling noise, max under 45 mm."""
+    from model.cache_fidelity import latent_gaps, random_poses
+    from model.data.objects import load_models
+    from model.evaluate import DEFAULT_CHECKPOINT
+
+    est = PoseEstimator.from_checkpoint(DEFAULT_CHECKPOINT, latent_cache=LatentCacheConfig())
+    gen = torch.Generator().manual_seed(0)
+    gaps = []
+    with torch.inference_mode():
+        for m in load_models(Path(__file__).resolve().parents[2] / "assets" / "objects", [2, 5, 8]).values():
+            gaps.append(latent_gaps(est, ObjectCloud.of(m, est.config.cloud.object_points), *random_poses(16, gen), gen))
+    cache = torch.cat([g["cache"] for g in gaps])
+    noise = torch.cat([g["resample"] for g in gaps])
+    assert float(cache.mean()) < 11.0 and float(cache.mean()) < 1.5 * float(noise.mean())
+    assert float(cache.max()) < 45.0

@@ -58,9 +58,9 @@ def test_refined_hypotheses_fit_the_depth_better_and_are_ranked_where_they_end(t
     # for 10 iterations to close, so the gain is in the mean.
     assert mean_fit(refined.hypotheses, box_object, box_scene) < 0.6 * mean_fit(plain.hypotheses, box_object, box_scene)
     # The ranking judges the refined poses: their scores are not the unrefined ones, and they are in order.
-    by_particle = {h.particle: h.score_norm for h in plain.hypotheses}
-    assert all(h.score_norm != by_particle[h.particle] for h in refined.hypotheses)
-    scores = [h.score_norm for h in refined.hypotheses]
+    by_particle = {h.particle: h.score_key for h in plain.hypotheses}
+    assert all(h.score_key != by_particle[h.particle] for h in refined.hypotheses)
+    scores = [h.score_key for h in refined.hypotheses]
     assert scores == sorted(scores)
     for h in refined.hypotheses:
         np.testing.assert_allclose(h.R @ h.R.T, np.eye(3), atol=1e-5)

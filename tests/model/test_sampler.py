@@ -36,15 +36,15 @@ def test_latent_transform_equals_reencoding_while_visible_set_is_unchanged(tiny_
     assert (moved - z2).norm() / z2.norm() < 1e-5
 
 
-@pytest.mark.parametrize("k, expected", [(1, 101 + 1 + 12), (10, 11), (7, 15)])
+@pytest.mark.parametrize("k, expected", [(1, 101 + 1 + 12), (10, 11 + 1), (7, 15 + 1)])
 def test_render_interval_sets_the_number_of_encoder_calls(estimator, box_object, box_scene, k, expected):
     calls = []
     estimator.model.encoder.register_forward_hook(lambda module, args, out: calls.append(len(args[0])))
     params = InferenceParams(particles=3, steps=100, render_interval=k)
     result = estimator.estimate(EstimationRequest(box_scene, box_object, params))
-    # One scene encode plus ⌊100/k⌋ + 1 object renders of all 3 particles; at k = 1 the refined
-    # poses are rendered once more and the denoising ranking renders its 3 × 4 draws too, at k > 1
-    # both move the last render.
+    # One scene encode plus ⌊100/k⌋ + 1 object renders of all 3 particles, and the refined poses
+    # once more (ICP moved them off the last render); at k = 1 the denoising ranking renders its
+    # 3 × 4 draws too, at k > 1 it moves the refined poses' render.
     assert calls == [1] + [3] * expected
     assert result.object_encodes == expected
 
@@ -172,3 +172,53 @@ def test_ranking_draws_are_shared_by_the_particles_of_a_group():
 def test_bad_ranking_settings_are_refused(bad):
     with pytest.raises(ValueError, match="rank_"):
         SamplerConfig(**bad)
+
+
+def test_particle_norm_step_rule_is_the_papers_two_over_the_squared_norm_per_particle():
+    """Algorithm 1's α = 2 / ‖s‖², each particle by its own score: a step of 2 / ‖s‖ along s."""
+    diffusion = DiffusionConfig()
+    config = SamplerConfig(steps=1, step_rule="particle_norm", step_scale=2.0, noise_free_steps=1, rank_units="score")
+    scores = torch.tensor([[4.0, 0, 0, 0, 0, 0], [0, 0.5, 0, 0, 0, 0], [3.0, 0, 4.0, 0, 0, 0]])
+    out = langevin(lambda z_o, R, t, time: scores, lambda R, t: t[:, None], torch.eye(3).expand(3, 3, 3),
+                   torch.zeros(3, 3), torch.zeros(1, 3, 6), torch.zeros(3, dtype=torch.long), config, diffusion)
+    expected = 2.0 * scores[:, :3] / scores.pow(2).sum(-1, keepdim=True)
+    torch.testing.assert_close(out.t, expected)  # 0.5, 4.0 and (0.24, 0, 0.32): unlike per group
+    torch.testing.assert_close(out.score_norm, scores.norm(dim=-1))
+    torch.testing.assert_close(out.rank_key, out.score_norm)  # rank_units='score': the paper's ranking
+
+
+def test_paper_preset_draws_wrapped_normal_rotations_at_the_prior_scale():
+    """Exp(ε), ε ~ N(0, std(1)² I): the rotation angle is the norm of a 3-D normal of that std
+    (below π; wrapped beyond), not the uniform distribution's."""
+    from model.diffusion import noise_scales
+    from model.sampler import PAPER
+
+    diffusion = DiffusionConfig()  # the paper's: rotation std(1) ≈ 0.74 rad
+    std = float(noise_scales(torch.tensor([1.0]), diffusion)[0, 3])
+    R, _ = initial_particles(20000, PAPER, diffusion, torch.Generator().manual_seed(0))
+    angle = rotation_angle(R, torch.eye(3))
+    # The norm of N(0, std² I₃) has mean std·2·sqrt(2/π); the uniform rotation's mean angle is π/2 + 2/π.
+    assert float(angle.mean()) == pytest.approx(std * 2 * math.sqrt(2 / math.pi), rel=0.03)
+    uniform, _ = initial_particles(20000, SamplerConfig(), diffusion, torch.Generator().manual_seed(0))
+    assert float(rotation_angle(uniform, torch.eye(3)).mean()) == pytest.approx(math.pi / 2 + 2 / math.pi, rel=0.03)
+
+
+def test_at_k_above_one_the_refined_poses_are_rendered_again():
+    """ICP moves the poses off the last render; the latent that ranks them (and is returned) is
+    rendered at the refined poses, not moved from a render whose visible set is stale."""
+    diffusion = DiffusionConfig()
+    config = SamplerConfig(steps=4, render_interval=3, noise_free_steps=4, rank_units="denoising",
+                           rank_times=(0.1,), rank_draws=1)
+    rendered = []
+
+    def latent_fn(R, t):  # a latent that is not equivariant, so a moved one differs from a render
+        rendered.append(t.clone())
+        return torch.cat([t[:, None, :], t[:, None, :] ** 2 + 1.0], dim=1)
+
+    moved_to = torch.tensor([[0.1, 0.0, 0.0], [0.0, -0.2, 0.0]])
+    out = langevin(lambda z_o, R, t, time: torch.zeros(len(t), 6), latent_fn, torch.eye(3).expand(2, 3, 3),
+                   torch.zeros(2, 3), torch.zeros(5, 2, 6), torch.zeros(2, dtype=torch.long), config, diffusion,
+                   refine_fn=lambda R, t: (R, moved_to))
+    assert out.encodes == 4 // 3 + 1 + 1 == len(rendered)
+    torch.testing.assert_close(rendered[-1], moved_to)
+    torch.testing.assert_close(out.z_o, latent_fn(out.R, moved_to))

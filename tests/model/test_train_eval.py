@@ -99,6 +99,19 @@ def test_evaluate_renders_the_object_without_the_cache(dataset, tmp_path):
     assert settings["sampler"]["noise_scale"] == 0.01 and settings["sampler"]["rank_units"] == "score"
 
 
+def test_evaluate_with_the_paper_preset_runs_the_papers_method(dataset, tmp_path):
+    save_checkpoint(ScoreModel(tiny()), tmp_path / "m")
+    out = tmp_path / "eval"
+    assert cli(["evaluate", "--data", str(dataset), "--checkpoint", str(tmp_path / "m"), "--out", str(out),
+                "--particles", "2", "--steps", "3", "--limit", "2", "--cache-directions", "16",
+                "--cache-dir", str(tmp_path / "cache"), "--preset", "paper"]) == 0
+    settings = json.loads((out / "summary.json").read_text())["settings"]
+    assert settings["preset"] == "paper" and settings["refine"] is None and settings["verify"] is None
+    sampler = settings["sampler"]
+    assert (sampler["step_rule"], sampler["step_scale"], sampler["noise_scale"]) == ("particle_norm", 2.0, 0.01)
+    assert (sampler["init_rotation"], sampler["rank_units"]) == ("wrapped_normal", "score")
+
+
 @pytest.mark.parametrize("text, named", [("noise_scal=0.1", "noise_scal"), ("rank_units=radians", "rank_units"),
                                           ("rank_draws=two", "rank_draws")])
 def test_evaluate_refuses_a_bad_sampler_setting_naming_it(dataset, tmp_path, capsys, text, named):
@@ -158,9 +171,9 @@ def test_bench_compares_modes_and_drives_the_server(dataset, tmp_path):
     report = json.loads((out / "bench.json").read_text())
     modes = {r["mode"]: r for r in report["modes"]}
     assert set(modes) == {"k1", "k10", "cache"}
-    # Object encodes per pose: ⌊L/k⌋ + 1 when rendering (and at k = 1 the refined poses once more and
-    # the ranking's 12 draws), none with the cache.
-    assert modes["k1"]["encodes_per_pose"] == 13 + 1 + 12 and modes["k10"]["encodes_per_pose"] == 2
+    # Object encodes per pose: ⌊L/k⌋ + 1 when rendering, the refined poses once more, and at k = 1
+    # the ranking's 12 draws; none with the cache.
+    assert modes["k1"]["encodes_per_pose"] == 13 + 1 + 12 and modes["k10"]["encodes_per_pose"] == 2 + 1
     assert modes["cache"]["encodes_per_pose"] == 0 and modes["cache"]["table_build_s_per_object"] > 0
     assert all(r["targets"] == 2 and 0 <= r["acc_score"] <= r["acc_oracle"] <= 1 for r in modes.values())
     assert report["cache_speedup_vs_k1"] == pytest.approx(

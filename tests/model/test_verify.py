@@ -81,9 +81,10 @@ def test_the_engine_ranks_by_the_verified_key_when_the_request_has_its_depth(tin
     plain = estimator.estimate(EstimationRequest(cloud, obj, params))
     f = np.array([h.free_space_violation for h in checked.hypotheses])
     assert ((f >= 0) & (f <= 1)).all() and f.max() > 0  # an untrained model's poses are often contradicted
-    keys = [verified(h.score_norm, h.free_space_violation, 50.0) for h in checked.hypotheses]
+    keys = [verified(h.score_key, h.free_space_violation, 50.0) for h in checked.hypotheses]
     assert keys == sorted(keys)
+    np.testing.assert_allclose([h.rank_key for h in checked.hypotheses], keys, rtol=1e-6)
     # The same particles either way (one seed): the depth only reorders them.
-    assert {h.particle: h.score_norm for h in checked.hypotheses} == {h.particle: h.score_norm for h in plain.hypotheses}
+    assert {h.particle: h.score_key for h in checked.hypotheses} == {h.particle: h.score_key for h in plain.hypotheses}
     assert all(h.free_space_violation is None for h in plain.hypotheses)
-    assert [h.score_norm for h in plain.hypotheses] == sorted(h.score_norm for h in plain.hypotheses)
+    assert [h.score_key for h in plain.hypotheses] == sorted(h.score_key for h in plain.hypotheses)

@@ -49,3 +49,19 @@ def test_the_sampler_setting_reaches_the_estimator(make_server):
     default = make_server(start=False).estimator
     assert default.sampler.rank_units == "denoising" and default.refine is not None
     assert make_server(start=False, refine=False).estimator.refine is None
+
+
+def test_an_unknown_preset_is_refused_naming_the_known_ones():
+    with pytest.raises(ConfigError, match="unknown preset 'fast': expected one of default, paper"):
+        config_from_args(parse(["--preset", "fast"]), {})
+
+
+def test_refine_and_verify_are_the_presets_unless_set_by_flag_file_or_environment(tmp_path):
+    assert (config_from_args(parse(["--preset", "paper"]), {}).refine) is None  # None: the preset's
+    flagged = config_from_args(parse(["--preset", "paper", "--refine"]), {})
+    assert (flagged.preset, flagged.refine, flagged.verify) == ("paper", True, None)
+    env = config_from_args(parse([]), {"PARTICLEPOSE_PRESET": "paper", "PARTICLEPOSE_VERIFY": "on"})
+    assert (env.preset, env.verify) == ("paper", True)
+    (tmp_path / "c.toml").write_text('preset = "paper"\nrefine = false\n')
+    filed = config_from_args(parse(["--config", str(tmp_path / "c.toml")]), {})
+    assert (filed.preset, filed.refine) == ("paper", False)

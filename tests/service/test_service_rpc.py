@@ -24,8 +24,11 @@ def test_estimate_one_object(server, client):
     assert [h.rank for h in obj.hypotheses] == [1, 2, 3, 4, 5, 6]
     # Ranked by score, the default rule, weighed by the depth check (on by default).
     assert all(0.0 <= h.free_space_violation <= 1.0 for h in obj.hypotheses)
-    keys = [verified(h.score_norm, h.free_space_violation, VerifyConfig().weight) for h in obj.hypotheses]
+    keys = [verified(h.denoising_error, h.free_space_violation, VerifyConfig().weight) for h in obj.hypotheses]
     assert keys == sorted(keys)
+    assert all(h.rank_key_kind == "denoising_error" for h in obj.hypotheses)
+    np.testing.assert_allclose([h.rank_key for h in obj.hypotheses], keys, rtol=1e-6)
+    assert all(h.score_norm > 0 and h.score_norm != h.denoising_error for h in obj.hypotheses)
     for h in obj.hypotheses:
         np.testing.assert_allclose(h.R @ h.R.T, np.eye(3), atol=1e-4)
         assert 0.0 < h.t[2] < 2.0 and h.latent_distance > 0
@@ -49,6 +52,8 @@ def test_latent_selection_and_hypothesis_count(server, client):
     hyps = result.objects[0].hypotheses
     keys = [verified(h.latent_distance, h.free_space_violation, VerifyConfig().weight) for h in hyps]
     assert len(hyps) == 2 and keys[0] <= keys[1]
+    assert all(h.rank_key_kind == "latent_distance" for h in hyps)
+    np.testing.assert_allclose([h.rank_key for h in hyps], keys, rtol=1e-6)
 
 
 def test_without_the_depth_check_hypotheses_rank_by_the_model_alone(make_server):
@@ -57,7 +62,8 @@ def test_without_the_depth_check_hypotheses_rank_by_the_model_alone(make_server)
         result = client.estimate(frame_of(render(server), params=InferenceParams(particles=5, steps=3, seed=2)))
     hyps = result.objects[0].hypotheses
     assert all(h.free_space_violation is None for h in hyps)
-    assert [h.score_norm for h in hyps] == sorted(h.score_norm for h in hyps)
+    assert [h.rank_key for h in hyps] == sorted(h.rank_key for h in hyps)
+    assert all(h.rank_key == h.denoising_error for h in hyps)
 
 
 def test_several_objects_in_one_frame_share_a_batch(server, client):
@@ -141,6 +147,8 @@ def test_list_objects_and_server_info(server, client):
     assert info.limits.max_batch_particles == 256 and info.limits.max_queue_size == 64
     assert info.tracking_defaults.start_time == pytest.approx(0.15)
     assert [o.object_id for o in info.objects] == [BOX, CYLINDER]
+    assert info.protocol_revision == 2 and info.preset == "default"
+    assert info.defaults.render_interval == 1  # this server renders (no latent cache)
 
 
 def test_a_mask_the_cleaning_empties_fails_alone_naming_the_rule(server, client):
@@ -170,3 +178,46 @@ def test_without_mask_cleaning_the_server_takes_the_mask_as_it_is(make_server):
         (obj,) = c.estimate(Frame(view.depth_mm, "mm", INTRINSICS, [ObjectQuery(BOX, specks)],
                                   InferenceParams(particles=2, steps=2, seed=1))).objects
         assert obj.ok and obj.scene_points == int(specks.sum())
+
+
+def test_a_rendering_server_echoes_its_k_and_counts_the_renders_it_ran(server, client):
+    frame = frame_of(render(server), params=InferenceParams(particles=3, steps=6, render_interval=3, seed=1))
+    result = client.estimate(frame)
+    (obj,) = result.objects
+    # ⌊6/3⌋ + 1 renders over the steps and one at the ICP-refined poses; the denoising ranking's
+    # draws at k > 1 move the last render.
+    assert result.params.render_interval == 3
+    assert obj.object_renders == result.timing.object_renders == 6 // 3 + 1 + 1
+
+
+def test_a_cached_server_echoes_k_0_and_no_renders_whatever_k_was_asked(make_server, tmp_path):
+    server = make_server(latent_cache=True, latent_cache_directions=24, latent_cache_dir=str(tmp_path))
+    with PoseClient(f"127.0.0.1:{server.port}", timeout=30) as c:
+        info = c.server_info()
+        results = [c.estimate(frame_of(render(server), params=InferenceParams(particles=3, steps=6, render_interval=k,
+                                                                             seed=1))) for k in (1, 5)]
+    assert info.defaults.render_interval == 0
+    for result in results:
+        assert result.params.render_interval == 0
+        assert result.timing.object_renders == 0 and result.objects[0].object_renders == 0
+    # k played no part: the same hypotheses either way.
+    assert [h.t.tolist() for h in results[0].objects[0].hypotheses] == [h.t.tolist() for h in results[1].objects[0].hypotheses]
+
+
+def test_the_paper_preset_serves_the_papers_method_and_ranks_by_the_final_score_norm(make_server):
+    server = make_server(preset="paper")
+    with PoseClient(f"127.0.0.1:{server.port}", timeout=30) as c:
+        assert c.server_info().preset == "paper"
+        result = c.estimate(frame_of(render(server), params=InferenceParams(particles=5, steps=6, seed=3)))
+    hyps = result.objects[0].hypotheses
+    assert all(h.rank_key_kind == "score_norm" and h.rank_key == h.score_norm for h in hyps)
+    assert [h.score_norm for h in hyps] == sorted(h.score_norm for h in hyps)
+    # No depth check and no denoising ranking in the paper's method.
+    assert all(h.free_space_violation is None and h.denoising_error is None for h in hyps)
+    assert server.estimator.refine is None and server.estimator.sampler.step_rule == "particle_norm"
+
+
+def test_preset_settings_override_the_preset(make_server):
+    server = make_server(start=False, preset="paper", refine=True, sampler="noise_scale=0.2")
+    assert server.estimator.refine is not None and server.estimator.verify is None
+    assert server.estimator.sampler.noise_scale == 0.2 and server.estimator.sampler.step_rule == "particle_norm"

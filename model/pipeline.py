@@ -1,0 +1,51 @@
+"""Named pipelines: the sampler, the ICP refinement and the depth check, chosen together.
+
+``default`` is the service's pipeline: the sampler of :class:`~model.sampler.SamplerConfig`'s
+defaults (η = 1, ranked by the denoising error), ICP onto the depth before the ranking
+(:mod:`model.refine`) and the depth check weighing it (:mod:`model.verify`). ``paper`` is the
+paper's method: its sampler (:data:`~model.sampler.PAPER`), no ICP and no depth check. Settings
+given beside a preset override it: ``--preset paper --refine`` is the paper's sampler with ICP.
+
+Example:
+    >>> p = pipeline("paper")
+    >>> p.sampler.step_rule, p.refine, p.verify
+    ('particle_norm', None, None)
+    >>> pipeline("paper", sampler="noise_scale=0.1", refine=True).refine is not None
+    True
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .config import from_settings
+from .refine import RefineConfig
+from .sampler import PAPER, SamplerConfig
+from .verify import VerifyConfig
+
+
+@dataclass(frozen=True)
+class Pipeline:
+    sampler: SamplerConfig
+    refine: RefineConfig | None  # None: the sampler's poses are returned as they are
+    verify: VerifyConfig | None  # None: the model's key alone ranks
+
+
+PRESETS: dict[str, Pipeline] = {
+    "default": Pipeline(SamplerConfig(), RefineConfig(), VerifyConfig()),
+    "paper": Pipeline(PAPER, None, None),
+}
+
+
+def pipeline(preset: str = "default", sampler: str = "", refine: bool | None = None,
+             verify: bool | None = None) -> Pipeline:
+    """The preset with overrides: ``sampler`` settings (``FIELD=VALUE,...``) over its sampler, and
+    ICP and the depth check turned on or off where ``refine`` or ``verify`` is not ``None``.
+    Raises ``ValueError`` naming an unknown preset or setting."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset '{preset}': expected one of {', '.join(PRESETS)}")
+    base = PRESETS[preset]
+    return Pipeline(
+        sampler=from_settings(SamplerConfig, sampler, base=base.sampler),
+        refine=base.refine if refine is None else (RefineConfig() if refine else None),
+        verify=base.verify if verify is None else (VerifyConfig() if verify else None),
+    )
