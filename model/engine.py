@@ -31,9 +31,10 @@ from .latent_cache import (
     with_shipped_tables,
 )
 from .network import ScoreModel
+from .pipeline import Pipeline
 from .render import partial_render
 from .refine import RefineConfig, icp
-from .sampler import SamplerConfig, initial_particles, langevin, step_noise
+from .sampler import SamplerConfig, clock, initial_particles, langevin, step_noise
 from .selection import RULES, latent_distance, rank_key
 from .verify import DepthView, VerifyConfig, free_space_violation
 
@@ -153,6 +154,9 @@ class EstimationResult:
     render_interval: int
     object_encodes: int
     seconds: float
+    # Wall time of the batch's stages ('encode' the scenes, 'steps', 'icp', 'ranking', 'check'),
+    # shared by the requests of one sampler run, as ``seconds`` is.
+    stage_seconds: dict[str, float] = field(default_factory=dict)
 
     @property
     def rank_key_kind(self) -> str:
@@ -248,6 +252,12 @@ class PoseEstimator:
         other.latent_cache, other._tables = config, {}
         return other
 
+    def with_pipeline(self, pipeline: Pipeline) -> "PoseEstimator":
+        """This estimator (same model, encoder and tables) with another sampler, ICP and depth check."""
+        other = copy.copy(self)
+        other.sampler, other.refine, other.verify = pipeline.sampler, pipeline.refine, pipeline.verify
+        return other
+
     @torch.inference_mode()
     def prepare(self, obj: ObjectCloud) -> LatentTable:
         """The object's latent table: from memory, from the disk cache, or encoded now (about
@@ -335,12 +345,17 @@ class PoseEstimator:
         counts = [len(g) for g in groups]
         groups_t = torch.cat(groups).to(dev)
         centroid_t = torch.stack(centroids).to(dev)
+        start = clock(dev)
         z_s = self.encode(torch.stack(scenes).to(dev))[groups_t]  # (P, D, 3)
+        encode_s = clock(dev) - start
         cameras = [-c for c in centroid_t]  # the camera centre in each scene-centred frame
 
         tables = ([self._table(pts, nrm, req.obj.source) for (pts, nrm), req in zip(objects, requests)]
                   if self.latent_cache else None)
         particle_cameras = -centroid_t[groups_t]
+        # Every particle's own object cloud, padded to one size, so that ICP and the depth check
+        # run once for the whole batch instead of once per request.
+        model_points, model_normals, model_valid = padded_clouds(objects)
 
         def latent_fn(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
             if tables is not None:
@@ -356,10 +371,8 @@ class PoseEstimator:
             return self.model.score(z_s, z_o, R, t, time)
 
         def refine_fn(R: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-            refined = [icp(sc.to(dev).expand(n, -1, -1), pts, nrm, Rg, tg, cam.expand(n, 3), self.refine)
-                       for sc, n, (pts, nrm), Rg, tg, cam in zip(
-                           scenes, counts, objects, R.split(counts), t.split(counts), cameras)]
-            return torch.cat([r for r, _ in refined]), torch.cat([t for _, t in refined])
+            return icp(torch.stack(scenes).to(dev)[groups_t], model_points[groups_t], model_normals[groups_t], R, t,
+                       particle_cameras, self.refine)
 
         out = langevin(
             score_fn, latent_fn, torch.cat(R0).to(dev), torch.cat(t0).to(dev),
@@ -369,10 +382,15 @@ class PoseEstimator:
         latent_dist = latent_distance(z_s, out.z_o) * unit
         t_cam = (out.t + centroid_t[groups_t]) * unit
         weight = self.verify.weight if self.verify else 0.0
+        start = clock(dev)
+        violations = self._violations(requests, groups_t, counts, (model_points, model_normals, model_valid),
+                                      out.R, t_cam)
+        stages = {"encode": encode_s, "steps": out.seconds["steps"], "icp": out.seconds["refine"],
+                  "ranking": out.seconds["ranking"], "check": clock(dev) - start}
         results = []
         for g, req in enumerate(requests):
             sl = slice(sum(counts[:g]), sum(counts[: g + 1]))
-            violation = self._violation(req, objects[g], out.R[sl], t_cam[sl])
+            violation = violations[g]
             rule = req.params.selection
             key = rank_key(rule, out.rank_key[sl], latent_dist[sl], violation, weight)
             order = torch.sort(key, stable=True).indices
@@ -389,19 +407,36 @@ class PoseEstimator:
             ]
             cached = tables is not None
             results.append(EstimationResult(hyps, rule, SCORE_KEY_KINDS[sampler.rank_units],
-                                            0 if cached else sampler.render_interval, 0 if cached else out.encodes, 0.0))
+                                            0 if cached else sampler.render_interval, 0 if cached else out.encodes, 0.0,
+                                            stages))
         return results
 
-    def _violation(self, req: EstimationRequest, obj: tuple[torch.Tensor, torch.Tensor], R: torch.Tensor,
-                   t: torch.Tensor) -> torch.Tensor | None:
-        """Free-space violation ``(P,)`` of the poses ``R (P, 3, 3), t (P, 3)`` (camera frame, metres)
-        of a request's object, or ``None`` when not verifying or the request has no depth image."""
-        if self.verify is None or req.view is None:
-            return None
-        points, normals = obj
-        depth = torch.as_tensor(req.view.depth, dtype=torch.float32, device=self.device)
-        return free_space_violation(points * self.config.cloud.unit_m, normals, R, t, depth, req.view.intrinsics,
-                                    self.verify.margin_m)
+    def _violations(self, requests: list[EstimationRequest], groups: torch.Tensor, counts: list[int],
+                    clouds: tuple[torch.Tensor, torch.Tensor, torch.Tensor], R: torch.Tensor,
+                    t: torch.Tensor) -> list[torch.Tensor | None]:
+        """Each request's free-space violation ``(P_g,)`` at the poses ``R (P, 3, 3), t (P, 3)``
+        (camera frame, metres), or ``None`` when not verifying or the request has no depth image.
+        The requests that share a depth image (the objects of one frame) are checked in one call.
+        ``clouds``: :func:`padded_clouds` of the requests' objects."""
+        out: list[torch.Tensor | None] = [None] * len(requests)
+        if self.verify is None:
+            return out
+        points, normals, valid = clouds
+        starts = [sum(counts[:g]) for g in range(len(requests))]
+        by_image: dict[tuple[int, object], list[int]] = defaultdict(list)
+        for g, req in enumerate(requests):
+            if req.view is not None:
+                by_image[(id(req.view.depth), req.view.intrinsics)].append(g)
+        for members in by_image.values():
+            rows = torch.cat([torch.arange(starts[g], starts[g] + counts[g], device=R.device) for g in members])
+            view = requests[members[0]].view
+            depth = torch.as_tensor(view.depth, dtype=torch.float32, device=self.device)
+            g_rows = groups[rows]
+            f = free_space_violation(points[g_rows] * self.config.cloud.unit_m, normals[g_rows], R[rows], t[rows],
+                                     depth, view.intrinsics, self.verify.margin_m, valid=valid[g_rows])
+            for g, part in zip(members, f.split([counts[g] for g in members])):
+                out[g] = part
+        return out
 
     def _object_tensors(self, obj: ObjectCloud) -> tuple[torch.Tensor, torch.Tensor]:
         """Network-unit object cloud, subsampled to ``cloud.object_points`` in a fixed shuffled
@@ -411,6 +446,19 @@ class PoseEstimator:
         order = torch.randperm(len(points), generator=torch.Generator().manual_seed(0))
         order = order[: self.config.cloud.object_points]
         return points[order].to(self.device), normals[order].to(self.device)
+
+
+def padded_clouds(objects: list[tuple[torch.Tensor, torch.Tensor]]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Object clouds of several sizes ``[(points (M_g, 3), normals (M_g, 3))]`` as one batch: each
+    cycled through its own points up to the largest size. ``-> points, normals (G, M, 3)`` and
+    ``valid (G, M)``, True on each cloud's first pass. A cycled cloud's first ``k`` points are its
+    own first ``k`` (where ``k ≤ M_g``), and its nearest points are its own."""
+    size = max(len(p) for p, _ in objects)
+    slots = torch.arange(size, device=objects[0][0].device)
+    index = [slots % len(p) for p, _ in objects]
+    return (torch.stack([p[i] for (p, _), i in zip(objects, index)]),
+            torch.stack([n[i] for (_, n), i in zip(objects, index)]),
+            torch.stack([slots < len(p) for p, _ in objects]))
 
 
 def sample_cloud(points: torch.Tensor, n: int, generator: torch.Generator) -> torch.Tensor:

@@ -12,7 +12,7 @@ import argparse
 import csv
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from itertools import groupby
 from pathlib import Path
 
@@ -52,6 +52,7 @@ class TargetResult:
     seconds: float  # wall time of the image this target is in
     violation: np.ndarray | None = None  # (P,) free-space violation, when the ranking was verified
     verify_weight: float = 0.0
+    stages: dict[str, float] = field(default_factory=dict)  # the image's wall time by stage (EstimationResult)
 
     def pick(self, rule: str) -> int:
         """Particle chosen by ``rule``, as the engine ranks it."""
@@ -125,10 +126,14 @@ def run_evaluation(
             for r in requests:
                 estimator.prepare(r.obj)  # a one-off per object, not part of any image's time
         outputs, seconds = [], 0.0  # the image's time: its one batch, or its targets' own times summed
+        stages: dict[str, float] = {}
         for batch in ([[r] for r in requests] if per_target else [requests]):
             start = time.perf_counter()
-            outputs += estimator.estimate_batch(batch)
+            ran = estimator.estimate_batch(batch)
             seconds += time.perf_counter() - start
+            outputs += ran
+            for name, s in ran[0].stage_seconds.items():  # one sampler run: its requests share the stages
+                stages[name] = stages.get(name, 0.0) + s
         for g, out in zip(group, outputs):
             hyps = sorted(out.hypotheses, key=lambda h: h.particle)
             R = np.stack([h.R for h in hyps])
@@ -141,7 +146,7 @@ def run_evaluation(
                 scene_id, im_id, g.obj_id, model.symmetric, errors,
                 np.array([h.score_key for h in hyps]), np.array([h.latent_distance for h in hyps]), R, t, seconds,
                 np.array([h.free_space_violation for h in hyps]) if checked else None,
-                estimator.verify.weight if checked else 0.0,
+                estimator.verify.weight if checked else 0.0, stages,
             ))
         if bar is not None:
             bar.update(len(group))
@@ -170,6 +175,10 @@ def summarise(results: list[TargetResult]) -> dict:
     images = {(r.scene_id, r.im_id): r.seconds for r in results}
     summary["seconds_per_image"] = float(np.mean(list(images.values())))
     summary["seconds_per_target"] = float(sum(images.values()) / len(results))
+    by_image = {(r.scene_id, r.im_id): r.stages for r in results}
+    names = sorted({name for stages in by_image.values() for name in stages})
+    summary["stage_seconds_per_target"] = {
+        name: float(sum(stages.get(name, 0.0) for stages in by_image.values()) / len(results)) for name in names}
     for rule in RULES:
         chosen = np.array([r.errors[r.pick(rule)] for r in results])
         ids = np.array([r.obj_id for r in results])

@@ -52,13 +52,16 @@ def icp(
     scene: torch.Tensor, points: torch.Tensor, normals: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
     camera: torch.Tensor, config: RefineConfig = RefineConfig(),
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Refine the poses ``R (P, 3, 3), t (P, 3)`` of one object onto its observed cloud.
+    """Refine the poses ``R (P, 3, 3), t (P, 3)`` onto their observed clouds.
 
-    ``scene (P, N, 3)`` observed points and ``camera (P, 3)`` the camera centre, in the poses'
-    frame; ``points, normals (M, 3)`` the object cloud, object frame. Returns refined ``R, t``.
+    ``scene (P, N, 3)`` each pose's observed points and ``camera (P, 3)`` the camera centre, in
+    the poses' frame; ``points, normals`` the object cloud, object frame: ``(M, 3)`` for one object,
+    or ``(P, M, 3)`` per pose, so that the particles of several requests and objects refine in one
+    batch (a cloud padded with repeats of its own points matches as it would unpadded). Returns
+    refined ``R, t``.
     """
     scene = scene[:, : config.scene_points]
-    points, normals = points[: config.model_points], normals[: config.model_points]
+    points, normals = points[..., : config.model_points, :], normals[..., : config.model_points, :]
     centre = scene.mean(1, keepdim=True)
     for _ in range(config.iterations):
         posed, cos = facing_cosine(points, normals, R, t, camera)

@@ -23,6 +23,7 @@ k > 1 they are moved from the last render. The final score norm is returned what
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from typing import Callable, Literal
 
@@ -116,6 +117,14 @@ class SamplerResult:
     score_norm: torch.Tensor  # (P,) ‖s‖ of the final score at rank_time (t_min by default)
     z_o: torch.Tensor  # (P, D, 3) object latent at the final pose
     encodes: int  # number of object render+encode calls
+    seconds: dict[str, float]  # wall time of the stages: 'steps', 'refine' (ICP), 'ranking'
+
+
+def clock(device: torch.device) -> float:
+    """``time.perf_counter()`` once the device's queued work is done (CUDA runs asynchronously)."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    return time.perf_counter()
 
 
 def initial_particles(
@@ -172,6 +181,7 @@ def langevin(
     n_groups = int(groups.max()) + 1 if P else 0
     encodes = 0
     L_ref = None
+    start = clock(device)
     for step in range(config.steps + 1):
         if step % config.render_interval == 0:
             z_o = latent_fn(R, t)
@@ -198,12 +208,16 @@ def langevin(
         encodes += 1
         return latent_fn(R_final, t_final)
 
+    seconds = {"steps": clock(device) - start, "refine": 0.0}
     if refine_fn is not None:
+        start = clock(device)
         R, t = refine_fn(R, t)
+        seconds["refine"] = clock(device) - start
         # ICP moved the poses off the last render, whose visible set is then stale: render again.
         z_o = latent_fn(R, t)
         encodes += 1
         L_ref = to_hypothesis_frame(z_o, R, t)
+    start = clock(device)
     final_time = torch.full((P,), config.rank_time or diffusion.t_min, dtype=dtype, device=device)
     s = score_fn(z_o, R, t, final_time)
     score_norm = s.norm(dim=-1)
@@ -211,7 +225,9 @@ def langevin(
         rank_key = denoising_error(score_fn, final_latent, R, t, noise[config.steps:].to(device, dtype), config, diffusion)
     else:
         rank_key = ranking_norm(s, noise_scales(final_time, diffusion).to(s.dtype), config.rank_units)
-    return SamplerResult(R=R, t=t, rank_key=rank_key, score_norm=score_norm, z_o=z_o, encodes=encodes)
+    seconds["ranking"] = clock(device) - start
+    return SamplerResult(R=R, t=t, rank_key=rank_key, score_norm=score_norm, z_o=z_o, encodes=encodes,
+                         seconds=seconds)
 
 
 def denoising_error(

@@ -56,14 +56,16 @@ class DepthView:
 
 def free_space_violation(
     points: torch.Tensor, normals: torch.Tensor, R: torch.Tensor, t: torch.Tensor, depth: torch.Tensor,
-    intrinsics: CameraIntrinsics, margin_m: float,
+    intrinsics: CameraIntrinsics, margin_m: float, valid: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Fraction of each pose's camera-facing surface points that project onto seen depth more
     than ``margin_m`` behind them.
 
-    ``points, normals (M, 3)`` object frame, metres; ``R (P, 3, 3), t (P, 3)`` object to camera,
-    metres; ``depth (H, W)`` metres, 0 = no reading. Returns ``(P,)`` in [0, 1]; points off the
-    image or on pixels without a reading count in the denominator only.
+    ``points, normals (M, 3)`` object frame, metres, or ``(P, M, 3)`` per pose, so that the
+    particles of several objects seen in one image are checked in one batch, with ``valid (P, M)``
+    marking each pose's own points among a padded cloud; ``R (P, 3, 3), t (P, 3)`` object to
+    camera, metres; ``depth (H, W)`` metres, 0 = no reading. Returns ``(P,)`` in [0, 1]; points off
+    the image or on pixels without a reading count in the denominator only.
 
     >>> K = CameraIntrinsics(fx=500.0, fy=500.0, cx=32.0, cy=32.0, width=64, height=64)
     >>> plate = torch.tensor([[0.0, 0.0, 0.0]]), torch.tensor([[0.0, 0.0, -1.0]])
@@ -76,6 +78,8 @@ def free_space_violation(
     posed, cos = facing_cosine(points, normals, R, t)
     z = posed[..., 2]
     front = (cos < 0) & (z > 1e-3)
+    if valid is not None:
+        front = front & valid
     z_safe = torch.where(front, z, torch.ones_like(z))
     u = torch.round(intrinsics.fx * posed[..., 0] / z_safe + intrinsics.cx).long()
     v = torch.round(intrinsics.fy * posed[..., 1] / z_safe + intrinsics.cy).long()

@@ -31,6 +31,7 @@ from client.bop import read_scene
 from client.types import Frame
 from model.data.objects import load_models
 from model.engine import InferenceParams, ObjectCloud, PoseEstimator
+from model.pipeline import PRESETS, pipeline
 from model.evaluate import (
     DEFAULT_CHECKPOINT, add_cache_arguments, add_pipeline_arguments, cache_config, pipeline_of, run_evaluation, summarise,
 )
@@ -61,6 +62,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     p.add_argument("--device", default="cpu")
     add_pipeline_arguments(p)
+    p.add_argument("--compare-presets", nargs="*", choices=tuple(PRESETS), default=["paper"],
+                   help="further pipelines measured with the latent cache beside --preset's modes (none: skip)")
     add_cache_arguments(p)
 
 
@@ -74,20 +77,29 @@ def machine() -> str:
     return f"{cpu}, {os.cpu_count()} cores visible"
 
 
+STAGES = ("encode", "steps", "icp", "ranking", "check")
+
+
 def accuracy_rows(args: argparse.Namespace) -> list[dict]:
+    """One row per mode of ``--preset``'s pipeline, then one per ``--compare-presets`` pipeline
+    with the latent cache (rendering at k = 1 costs some 25× the cache: once is enough)."""
     import torch
 
     pipe = pipeline_of(args)
     rendering = PoseEstimator.from_checkpoint(args.checkpoint, device=args.device, bf16=args.bf16,
                                               compile=args.compile, sampler=pipe.sampler, refine=pipe.refine,
                                               verify=pipe.verify)
+    runs = [(args.preset, mode, rendering) for mode in args.modes]
+    for name in args.compare_presets:
+        other = pipeline(name)
+        runs.append((name, "cache", rendering.with_pipeline(other)))
     rows = []
-    for mode in args.modes:
+    for preset, mode, base in runs:
         k = MODES[mode]
-        estimator = rendering
+        estimator = base
         build_s = 0.0
         if k is None:
-            estimator = rendering.with_latent_cache(cache_config(args))
+            estimator = base.with_latent_cache(cache_config(args))
             start = time.perf_counter()
             models = load_models(args.data / "models")
             for m in models.values():
@@ -99,7 +111,9 @@ def accuracy_rows(args: argparse.Namespace) -> list[dict]:
             results = run_evaluation(estimator, args.data, args.split, params, limit=args.limit, per_target=True)
         s = summarise(results)
         rows.append({
-            "mode": mode, "render_interval": k, "targets": s["targets"], "seconds_per_pose": s["seconds_per_target"],
+            "preset": preset, "mode": mode, "render_interval": k, "targets": s["targets"],
+            "seconds_per_pose": s["seconds_per_target"],
+            "stage_seconds_per_pose": {name: s["stage_seconds_per_target"].get(name, 0.0) for name in STAGES},
             "acc_score": s["rules"]["score"]["mean"]["acc"], "auc_score": s["rules"]["score"]["mean"]["auc"],
             "acc_latent": s["rules"]["latent"]["mean"]["acc"], "auc_latent": s["rules"]["latent"]["mean"]["auc"],
             "acc_oracle": s["rules"]["oracle"]["mean"]["acc"],
@@ -200,12 +214,14 @@ def drive(target: str, frames: list[Frame], clients: int, requests: int) -> dict
 
 
 def format_accuracy(rows: list[dict], header: bool = True) -> str:
-    lines = [f"{'mode':<6} {'targets':>7} {'s/pose':>7} {'ACC score':>9} {'AUC score':>9} {'ACC latent':>10} "
-             f"{'AUC latent':>10} {'oracle':>7} {'encodes':>7}"] if header else []
+    stage_head = " ".join(f"{name + ' ms':>10}" for name in STAGES)
+    lines = [f"{'preset':<8} {'mode':<6} {'targets':>7} {'s/pose':>7} {stage_head} {'ACC score':>9} {'AUC score':>9} "
+             f"{'ACC latent':>10} {'AUC latent':>10} {'oracle':>7} {'encodes':>7}"] if header else []
     for r in rows:
-        lines.append(f"{r['mode']:<6} {r['targets']:>7} {r['seconds_per_pose']:>7.3f} {100 * r['acc_score']:>8.1f}% "
-                     f"{r['auc_score']:>9.3f} {100 * r['acc_latent']:>9.1f}% {r['auc_latent']:>10.3f} "
-                     f"{100 * r['acc_oracle']:>6.1f}% {r['encodes_per_pose']:>7.1f}")
+        stages = " ".join(f"{1000 * r['stage_seconds_per_pose'][name]:>10.1f}" for name in STAGES)
+        lines.append(f"{r['preset']:<8} {r['mode']:<6} {r['targets']:>7} {r['seconds_per_pose']:>7.3f} {stages} "
+                     f"{100 * r['acc_score']:>8.1f}% {r['auc_score']:>9.3f} {100 * r['acc_latent']:>9.1f}% "
+                     f"{r['auc_latent']:>10.3f} {100 * r['acc_oracle']:>6.1f}% {r['encodes_per_pose']:>7.1f}")
     return "\n".join(lines)
 
 
@@ -235,7 +251,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"{report['machine']}; preset {args.preset}; {args.particles} particles × {args.steps} steps, bf16 {args.bf16}, "
           f"compile {args.compile}, threads {args.threads or 'default'}", flush=True)
     report["modes"] = accuracy_rows(args) if args.modes else []
-    by_mode = {r["mode"]: r for r in report["modes"]}
+    by_mode = {r["mode"]: r for r in report["modes"] if r["preset"] == args.preset}
     if "k1" in by_mode and "cache" in by_mode:
         report["cache_speedup_vs_k1"] = by_mode["k1"]["seconds_per_pose"] / by_mode["cache"]["seconds_per_pose"]
         report["cache_acc_minus_k1"] = by_mode["cache"]["acc_score"] - by_mode["k1"]["acc_score"]

@@ -1,4 +1,4 @@
-"""tools/memory_estimate.py, whose table the README's GPU memory figures come from: it must count
+"""tools/memory_estimate.py, whose table deploy/README.md's GPU memory figures come from: it must count
 real allocations, and see at least the tensors that are certainly alive at once."""
 from __future__ import annotations
 

@@ -64,3 +64,30 @@ def test_refined_hypotheses_fit_the_depth_better_and_are_ranked_where_they_end(t
     assert scores == sorted(scores)
     for h in refined.hypotheses:
         np.testing.assert_allclose(h.R @ h.R.T, np.eye(3), atol=1e-5)
+
+
+def test_icp_of_several_objects_in_one_padded_batch_equals_icp_of_each_alone():
+    """The engine refines every particle of a device batch in one call, each against its own
+    object cloud padded to the batch's largest: the same poses as one call per object."""
+    from model.engine import padded_clouds
+
+    gen = torch.Generator().manual_seed(4)
+    clouds = [ellipsoid(900, gen), ellipsoid(400, gen)]
+    clouds[1] = (clouds[1][0] * 0.7, clouds[1][1])  # a smaller second object with fewer points
+    camera = torch.zeros(6, 3)
+    poses, scenes = [], []
+    for points, normals in clouds:
+        R_true, t_true = random_rotation(1, gen), torch.tensor([[0.01, 0.02, 0.7]])
+        posed, cos = facing_cosine(points, normals, R_true, t_true, camera[:1])
+        observed = posed[0][cos[0] < 0][:150]
+        scenes.append(observed[None].expand(3, -1, -1))
+        poses.append((R_true @ so3_exp(0.1 * torch.randn(3, 3, generator=gen)), t_true + 0.01 * torch.randn(3, 3, generator=gen)))
+    config = RefineConfig(scene_points=150)
+    alone = [icp(sc, p, n, R, t, camera[:3], config) for sc, (p, n), (R, t) in zip(scenes, clouds, poses)]
+    points, normals, valid = padded_clouds(clouds)
+    assert points.shape == (2, 900, 3) and valid.sum(1).tolist() == [900, 400]
+    groups = torch.tensor([0, 0, 0, 1, 1, 1])
+    R_b, t_b = icp(torch.cat(scenes), points[groups], normals[groups], torch.cat([R for R, _ in poses]),
+                   torch.cat([t for _, t in poses]), camera, config)
+    torch.testing.assert_close(R_b, torch.cat([R for R, _ in alone]), atol=1e-5, rtol=0)
+    torch.testing.assert_close(t_b, torch.cat([t for _, t in alone]), atol=1e-6, rtol=0)

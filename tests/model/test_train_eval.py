@@ -169,8 +169,16 @@ def test_bench_compares_modes_and_drives_the_server(dataset, tmp_path):
                 "--limit", "2", "--particles", "3", "--steps", "12", "--clients", "1", "3", "--requests", "2",
                 "--cache-directions", "16", "--cache-dir", str(tmp_path / "cache"), "--threads", "1"]) == 0
     report = json.loads((out / "bench.json").read_text())
-    modes = {r["mode"]: r for r in report["modes"]}
+    modes = {r["mode"]: r for r in report["modes"] if r["preset"] == "default"}
     assert set(modes) == {"k1", "k10", "cache"}
+    # The paper's pipeline beside it, with the cache: no ICP, so no time in it.
+    (paper,) = [r for r in report["modes"] if r["preset"] == "paper"]
+    assert paper["mode"] == "cache" and paper["stage_seconds_per_pose"]["icp"] == 0.0
+    for r in report["modes"]:
+        stages = r["stage_seconds_per_pose"]
+        assert set(stages) == {"encode", "steps", "icp", "ranking", "check"} and stages["steps"] > 0
+        assert sum(stages.values()) <= r["seconds_per_pose"]
+    assert modes["cache"]["stage_seconds_per_pose"]["icp"] > 0
     # Object encodes per pose: ⌊L/k⌋ + 1 when rendering, the refined poses once more, and at k = 1
     # the ranking's 12 draws; none with the cache.
     assert modes["k1"]["encodes_per_pose"] == 13 + 1 + 12 and modes["k10"]["encodes_per_pose"] == 2 + 1

@@ -88,3 +88,26 @@ def test_the_engine_ranks_by_the_verified_key_when_the_request_has_its_depth(tin
     assert {h.particle: h.score_key for h in checked.hypotheses} == {h.particle: h.score_key for h in plain.hypotheses}
     assert all(h.free_space_violation is None for h in plain.hypotheses)
     assert [h.score_key for h in plain.hypotheses] == sorted(h.score_key for h in plain.hypotheses)
+
+
+def test_the_check_of_several_objects_in_one_padded_batch_equals_each_alone(box, scene):
+    """The objects of one frame are checked in one call, each particle against its own cloud
+    padded to the largest with its padding marked invalid: the same fractions as one call each."""
+    from model.engine import padded_clouds
+
+    _, points, normals = box
+    depth, _ = scene
+    clouds = [(points, normals), (points[:700] * 1.3, normals[:700])]
+    R = torch.as_tensor(R0, dtype=torch.float32).expand(4, 3, 3)
+    t = torch.tensor([[0.0, 0.0, 0.7], [0.03, 0.0, 0.65], [0.0, 0.02, 0.8], [-0.02, 0.0, 0.75]])
+    d = torch.as_tensor(depth)
+    alone = torch.cat([free_space_violation(p, n, R[2 * i:2 * i + 2], t[2 * i:2 * i + 2], d, K, 0.01)
+                       for i, (p, n) in enumerate(clouds)])
+    padded, padded_normals, valid = padded_clouds(clouds)
+    groups = torch.tensor([0, 0, 1, 1])
+    batched = free_space_violation(padded[groups], padded_normals[groups], R, t, d, K, 0.01, valid=valid[groups])
+    torch.testing.assert_close(batched, alone)
+    assert alone.max() > 0  # the check sees something to count
+    # Without the mask, the second object's repeated points would count twice.
+    unmasked = free_space_violation(padded[groups], padded_normals[groups], R, t, d, K, 0.01)
+    assert torch.equal(unmasked[:2], alone[:2])

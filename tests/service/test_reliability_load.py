@@ -2,6 +2,9 @@
 DEADLINE_EXCEEDED), results under load equal those without, and memory stays bounded."""
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
+import gc
 import os
 
 import numpy as np
@@ -15,6 +18,19 @@ from service_helpers import BOX, INTRINSICS, render
 from test_service_batching import scrape
 
 MIB = 1024
+
+
+def settled_rss_kib() -> int:
+    """This process's RSS once garbage is collected and glibc has handed its free heap pages back
+    (malloc_trim), so that it counts live memory, not the allocator's high-water mark: the 8
+    client threads' and the server's transient buffers otherwise leave tens of MiB resident."""
+    gc.collect()
+    libc = ctypes.util.find_library("c")
+    if libc:
+        trim = getattr(ctypes.CDLL(libc), "malloc_trim", None)
+        if trim is not None:
+            trim(0)
+    return rss_kib()
 
 
 def vga_template(server) -> pb.EstimatePoseRequest:
@@ -42,7 +58,7 @@ def test_under_load_every_request_gets_exactly_one_answer_equal_to_its_unloaded_
     # The same shape of load first: per-thread allocator arenas and gRPC buffers grow once.
     run_load(target, template, clients=8, requests=4, stream_clients=2)
     report = run_load(target, template, clients=8, requests=12, stream_clients=2, short_deadline_every=4,
-                      rss=rss_kib)
+                      rss=settled_rss_kib)
     assert report.lost == [] and report.duplicated == [] and report.unexpected == []
     assert report.mismatched == []
     assert sum(report.answers.values()) == report.tried == 96
