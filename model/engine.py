@@ -31,7 +31,7 @@ from .latent_cache import (
     with_shipped_tables,
 )
 from .network import ScoreModel
-from .pipeline import Pipeline
+from .pipeline import PRESETS, Pipeline
 from .render import partial_render
 from .refine import RefineConfig, icp
 from .sampler import SamplerConfig, clock, initial_particles, langevin, step_noise
@@ -42,7 +42,7 @@ from .verify import DepthView, VerifyConfig, free_space_violation
 @dataclass(frozen=True)
 class InferenceParams:
     particles: int = 20
-    steps: int = 100
+    steps: int = PRESETS["default"].steps
     render_interval: int = 1
     selection: str = "score"
     num_hypotheses: int = 0  # 0 returns every particle

@@ -269,7 +269,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--selection", choices=("score", "latent"), default="score")
     p.add_argument("--render-interval", type=int, default=1)
     p.add_argument("--particles", type=int, default=20)
-    p.add_argument("--steps", type=int, default=100)
+    p.add_argument("--steps", type=int, default=None, help="Langevin steps of a full search (default: the preset's, "
+                   "50 for default and 100 for paper)")
     p.add_argument("--seed", type=int, default=0)
     add_pipeline_arguments(p)
     p.add_argument("--mask-noise", type=mask_noise, default=None, metavar="KIND=PX",
@@ -350,7 +351,7 @@ def run(args: argparse.Namespace) -> int:
     estimator = PoseEstimator.from_checkpoint(args.checkpoint, device=args.device, bf16=args.bf16, compile=args.compile,
                                               latent_cache=cache_config(args) if args.latent_cache else None,
                                               sampler=pipe.sampler, refine=refine, verify=verify)
-    params = InferenceParams(particles=args.particles, steps=args.steps, render_interval=args.render_interval,
+    params = InferenceParams(particles=args.particles, steps=args.steps or pipe.steps, render_interval=args.render_interval,
                              selection=args.selection, seed=args.seed)
     clean = CleanConfig() if args.clean else None
     results = run_evaluation(estimator, args.data, args.split, params, limit=args.limit, mask_noise=args.mask_noise,

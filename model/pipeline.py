@@ -1,10 +1,11 @@
 """Named pipelines: the sampler, the ICP refinement and the depth check, chosen together.
 
-``default`` is the service's pipeline: the sampler of :class:`~model.sampler.SamplerConfig`'s
-defaults (η = 1, ranked by the denoising error), ICP onto the depth before the ranking
-(:mod:`model.refine`) and the depth check weighing it (:mod:`model.verify`). ``paper`` is the
-paper's method: its sampler (:data:`~model.sampler.PAPER`), no ICP and no depth check. Settings
-given beside a preset override it: ``--preset paper --refine`` is the paper's sampler with ICP.
+``default`` is the service's pipeline: 50 Langevin steps of the sampler of
+:class:`~model.sampler.SamplerConfig`'s defaults (η = 1, ranked by the denoising error), ICP onto
+the depth before the ranking (:mod:`model.refine`) and the depth check weighing it
+(:mod:`model.verify`). ``paper`` is the paper's method: 100 steps of its sampler
+(:data:`~model.sampler.PAPER`), no ICP and no depth check. Settings given beside a preset override
+it: ``--preset paper --refine`` is the paper's sampler with ICP.
 
 Example:
     >>> p = pipeline("paper")
@@ -28,11 +29,15 @@ class Pipeline:
     sampler: SamplerConfig
     refine: RefineConfig | None  # None: the sampler's poses are returned as they are
     verify: VerifyConfig | None  # None: the model's key alone ranks
+    # Langevin steps of a full search where a request does not say. 50 for the default: on the
+    # validation splits eval_hemi and val_occ (2026-12-17, ACC-0.1 by score) 50 steps gave 97.8 and
+    # 96.2% against 97.8 and 96.0% at 100, for half the steps' time; 30 steps gave 97.5 and 94.3%.
+    steps: int = 50
 
 
 PRESETS: dict[str, Pipeline] = {
-    "default": Pipeline(SamplerConfig(), RefineConfig(), VerifyConfig()),
-    "paper": Pipeline(PAPER, None, None),
+    "default": Pipeline(SamplerConfig(), RefineConfig(), VerifyConfig(), steps=50),
+    "paper": Pipeline(PAPER, None, None, steps=100),  # the paper's standard configuration
 }
 
 
@@ -48,4 +53,5 @@ def pipeline(preset: str = "default", sampler: str = "", refine: bool | None = N
         sampler=from_settings(SamplerConfig, sampler, base=base.sampler),
         refine=base.refine if refine is None else (RefineConfig() if refine else None),
         verify=base.verify if verify is None else (VerifyConfig() if verify else None),
+        steps=base.steps,
     )

@@ -31,10 +31,16 @@ class RefineConfig:
     model_points: int = 1024  # object cloud points matched against (the first of its shuffled cloud)
     max_turn: float = 0.2  # radians per iteration
     max_shift: float = 0.05  # network units (2.5 cm) per iteration
+    # Particles per nearest-point search. A search holds particles × scene_points × model_points
+    # floats (1 MiB a particle at the defaults): on 2 CPU cores beside another job, chunks of 20
+    # took 332 ms per 20 particles, one chunk of 80 took 534 ms (2026-12-17). A GPU wants it large.
+    batch_particles: int = 20
 
     def __post_init__(self):
         if self.iterations < 1:
             raise ValueError(f"refine iterations must be ≥ 1, got {self.iterations}")
+        if self.batch_particles < 1:
+            raise ValueError(f"refine batch_particles must be ≥ 1, got {self.batch_particles}")
         if self.scene_points < 3 or self.model_points < 3:
             raise ValueError(f"refine scene_points and model_points must be ≥ 3, got {self.scene_points}, "
                              f"{self.model_points}")
@@ -60,6 +66,12 @@ def icp(
     batch (a cloud padded with repeats of its own points matches as it would unpadded). Returns
     refined ``R, t``.
     """
+    if len(R) > config.batch_particles:
+        per_pose = points.dim() == 3
+        chunks = [icp(scene[i:j], points[i:j] if per_pose else points, normals[i:j] if per_pose else normals,
+                      R[i:j], t[i:j], camera[i:j], config)
+                  for i, j in ((i, i + config.batch_particles) for i in range(0, len(R), config.batch_particles))]
+        return torch.cat([r for r, _ in chunks]), torch.cat([t for _, t in chunks])
     scene = scene[:, : config.scene_points]
     points, normals = points[..., : config.model_points, :], normals[..., : config.model_points, :]
     centre = scene.mean(1, keepdim=True)

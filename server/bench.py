@@ -53,7 +53,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--limit", type=int, default=40, help="test targets per mode")
     p.add_argument("--modes", nargs="*", choices=tuple(MODES), default=list(MODES), help="(none: skip part 1)")
     p.add_argument("--particles", type=int, default=20)
-    p.add_argument("--steps", type=int, default=100)
+    p.add_argument("--steps", type=int, default=None, help="Langevin steps (default: each preset's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--clients", type=int, nargs="*", default=[1, 4, 16], help="concurrent clients (none: skip)")
     p.add_argument("--requests", type=int, default=8, help="requests per client")
@@ -105,7 +105,8 @@ def accuracy_rows(args: argparse.Namespace) -> list[dict]:
             for m in models.values():
                 estimator.prepare(ObjectCloud.of(m, estimator.config.cloud.object_points))
             build_s = (time.perf_counter() - start) / len(models)
-        params = InferenceParams(particles=args.particles, steps=args.steps, render_interval=k or 1, seed=args.seed)
+        steps = args.steps or pipeline(preset).steps
+        params = InferenceParams(particles=args.particles, steps=steps, render_interval=k or 1, seed=args.seed)
         encodes_before = estimator.object_encodes
         with torch.inference_mode():
             results = run_evaluation(estimator, args.data, args.split, params, limit=args.limit, per_target=True)
@@ -148,7 +149,7 @@ def server_rows(args: argparse.Namespace) -> list[dict]:
         latent_cache=True, latent_cache_directions=args.cache_directions,
         latent_cache_dir=str(cache_config(args).cache_dir), workers=most + 2, max_queue_size=2 * most,
         max_batch_particles=most * args.particles, max_particles=args.particles,
-        max_steps=max(args.steps, ServerConfig.max_steps),
+        max_steps=max(args.steps or 0, ServerConfig.max_steps),
         default_particles=args.particles, default_steps=args.steps, preset=args.preset, sampler=args.sampler,
         refine=args.refine, verify=args.verify,
     )

@@ -16,6 +16,7 @@ import numpy as np
 from client import FrameResult, InferenceParams, TrackingOptions
 from model.data.objects import ObjectModel
 from model.data.pointcloud import CameraIntrinsics
+from model.pipeline import PRESETS
 
 from . import logs
 from .app import PoseServer, serving
@@ -31,7 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--speed-mm", type=float, default=5.0, help="translation per frame")
     parser.add_argument("--spin-deg", type=float, default=3.0, help="rotation per frame")
     parser.add_argument("--particles", type=int, default=20)
-    parser.add_argument("--steps", type=int, default=100, help="steps of a full search")
+    parser.add_argument("--steps", type=int, default=PRESETS["default"].steps, help="steps of a full search")
     parser.add_argument("--render-interval", type=int, default=1)
     parser.add_argument("--start-time", type=float, default=0.15, help="warm start's diffusion time")
     parser.add_argument("--tracking-steps", type=int, default=0, help="warm start's steps (0: start time × steps)")

@@ -82,7 +82,8 @@ class ServerConfig:
     max_objects_per_request: int = _opt(16, "most object queries in one frame")
     min_scene_points: int = _opt(16, "fewer valid depth pixels under a mask fail that object")
     default_particles: int = _opt(20, "particles when a request leaves it unset")
-    default_steps: int = _opt(100, "Langevin steps when a request leaves it unset")
+    default_steps: int | None = _opt(None, "Langevin steps when a request leaves it unset (unset: the preset's, "
+                                           "50 for default and 100 for paper)")
     default_render_interval: int = _opt(1, "rendering interval k when a request leaves it unset")
     default_selection: str = _opt("score", "selection rule when a request leaves it unset: score or latent")
     default_num_hypotheses: int = _opt(0, "hypotheses returned when a request leaves it unset (0: all)")
@@ -109,7 +110,7 @@ class ServerConfig:
     def __post_init__(self) -> None:
         problems = []
         for name in ("workers", "max_batch_particles", "max_queue_size", "max_particles", "max_steps",
-                     "max_objects_per_request", "min_scene_points", "default_particles", "default_steps",
+                     "max_objects_per_request", "min_scene_points", "default_particles",
                      "default_render_interval", "max_receive_message_bytes", "max_send_message_bytes"):
             if getattr(self, name) < 1:
                 problems.append(f"{name} must be ≥ 1, got {getattr(self, name)}")
@@ -132,9 +133,15 @@ class ServerConfig:
             problems.append(f"default_num_hypotheses must be ≥ 0, got {self.default_num_hypotheses}")
         if self.default_selection not in RULES:
             problems.append(f"default_selection must be one of {RULES}, got {self.default_selection!r}")
-        for name, limit in (("default_particles", "max_particles"), ("default_steps", "max_steps")):
-            if getattr(self, name) > getattr(self, limit):
-                problems.append(f"{name} {getattr(self, name)} exceeds {limit} {getattr(self, limit)}")
+        if self.default_steps is not None and self.default_steps < 1:
+            problems.append(f"default_steps must be ≥ 1, got {self.default_steps}")
+        if self.default_particles > self.max_particles:
+            problems.append(f"default_particles {self.default_particles} exceeds max_particles {self.max_particles}")
+        try:
+            if self.full_search_steps > self.max_steps:
+                problems.append(f"default_steps {self.full_search_steps} exceeds max_steps {self.max_steps}")
+        except ValueError:
+            pass  # an unknown preset, named above
         if self.max_particles > self.max_batch_particles:
             problems.append(f"max_particles {self.max_particles} exceeds max_batch_particles {self.max_batch_particles}: "
                             "such a request could never be batched")
@@ -152,6 +159,11 @@ class ServerConfig:
             problems.append(f"log_level must be DEBUG, INFO, WARNING or ERROR, got {self.log_level!r}")
         if problems:
             raise ConfigError("server config: " + "; ".join(problems))
+
+    @property
+    def full_search_steps(self) -> int:
+        """``default_steps``, else the preset's steps."""
+        return self.default_steps if self.default_steps is not None else pipeline(self.preset).steps
 
     @property
     def tls(self) -> bool:

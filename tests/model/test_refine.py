@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -35,7 +37,7 @@ def test_icp_pulls_perturbed_poses_onto_the_observed_surface_despite_an_occluder
     assert float((t_fit - t_true).norm(dim=1).max()) < 2e-3
 
 
-@pytest.mark.parametrize("bad", [dict(iterations=0), dict(trim=1.0), dict(scene_points=2)])
+@pytest.mark.parametrize("bad", [dict(iterations=0), dict(trim=1.0), dict(scene_points=2), dict(batch_particles=0)])
 def test_bad_refine_settings_are_refused(bad):
     with pytest.raises(ValueError, match="refine"):
         RefineConfig(**bad)
@@ -91,3 +93,8 @@ def test_icp_of_several_objects_in_one_padded_batch_equals_icp_of_each_alone():
                    torch.cat([t for _, t in poses]), camera, config)
     torch.testing.assert_close(R_b, torch.cat([R for R, _ in alone]), atol=1e-5, rtol=0)
     torch.testing.assert_close(t_b, torch.cat([t for _, t in alone]), atol=1e-6, rtol=0)
+    # In searches of 4 particles (the second one spanning both objects): the same poses.
+    R_c, t_c = icp(torch.cat(scenes), points[groups], normals[groups], torch.cat([R for R, _ in poses]),
+                   torch.cat([t for _, t in poses]), camera, dataclasses.replace(config, batch_particles=4))
+    torch.testing.assert_close(R_c, R_b, atol=1e-5, rtol=0)
+    torch.testing.assert_close(t_c, t_b, atol=1e-6, rtol=0)

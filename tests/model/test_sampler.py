@@ -222,3 +222,11 @@ def test_at_k_above_one_the_refined_poses_are_rendered_again():
     assert out.encodes == 4 // 3 + 1 + 1 == len(rendered)
     torch.testing.assert_close(rendered[-1], moved_to)
     torch.testing.assert_close(out.z_o, latent_fn(out.R, moved_to))
+
+
+def test_presets_set_their_full_search_steps():
+    from model.pipeline import pipeline
+
+    assert pipeline("default").steps == InferenceParams().steps == 50
+    assert pipeline("paper").steps == 100  # the paper's standard inference configuration
+    assert pipeline("paper", sampler="noise_scale=0.1").steps == 100

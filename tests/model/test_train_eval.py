@@ -107,6 +107,7 @@ def test_evaluate_with_the_paper_preset_runs_the_papers_method(dataset, tmp_path
                 "--cache-dir", str(tmp_path / "cache"), "--preset", "paper"]) == 0
     settings = json.loads((out / "summary.json").read_text())["settings"]
     assert settings["preset"] == "paper" and settings["refine"] is None and settings["verify"] is None
+    assert settings["steps"] == 3  # given; unset, the preset's (100 for paper)
     sampler = settings["sampler"]
     assert (sampler["step_rule"], sampler["step_scale"], sampler["noise_scale"]) == ("particle_norm", 2.0, 0.01)
     assert (sampler["init_rotation"], sampler["rank_units"]) == ("wrapped_normal", "score")

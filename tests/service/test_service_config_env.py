@@ -65,3 +65,14 @@ def test_refine_and_verify_are_the_presets_unless_set_by_flag_file_or_environmen
     (tmp_path / "c.toml").write_text('preset = "paper"\nrefine = false\n')
     filed = config_from_args(parse(["--config", str(tmp_path / "c.toml")]), {})
     assert (filed.preset, filed.refine) == ("paper", False)
+
+
+def test_unset_default_steps_are_the_presets_and_bounded_by_max_steps():
+    from server.config import ServerConfig
+
+    assert ServerConfig().full_search_steps == 50 and ServerConfig(preset="paper").full_search_steps == 100
+    assert ServerConfig(preset="paper", default_steps=7).full_search_steps == 7
+    with pytest.raises(ConfigError, match="default_steps 100 exceeds max_steps 60"):
+        ServerConfig(preset="paper", max_steps=60)
+    with pytest.raises(ConfigError, match="default_steps must be ≥ 1, got 0"):
+        ServerConfig(default_steps=0)
