@@ -26,6 +26,7 @@ from .engine import EstimationRequest, InferenceParams, ObjectCloud, PoseEstimat
 from .latent_cache import LatentCacheConfig, default_cache_dir
 from .metrics import ACC_THRESHOLD, AUC_THRESHOLDS, auc, pose_error, rank_correlation, recall, recall_curve
 from .pipeline import PRESETS, Pipeline, pipeline
+from .refine import RefineConfig
 from .sampler import SamplerConfig
 from .selection import rank_key
 from .verify import DepthView
@@ -294,13 +295,18 @@ def mask_noise(text: str) -> MaskNoise:
         raise argparse.ArgumentTypeError(str(e)) from None
 
 
-def sampler_settings(text: str) -> str:
-    """``text`` once it parses as sampler settings; a bad one is an argparse error naming it."""
-    try:
-        from_settings(SamplerConfig, text)
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
-    return text
+def settings_of(config: type):
+    """An argparse type for ``FIELD=VALUE,...`` settings of the dataclass ``config``: the text, once
+    it parses; a bad one is an argparse error naming it."""
+    def check(text: str) -> str:
+        try:
+            from_settings(config, text)
+        except ValueError as e:
+            raise argparse.ArgumentTypeError(str(e)) from None
+        return text
+
+    check.__name__ = f"{config.__name__} settings"  # what argparse names in its error
+    return check
 
 
 def add_pipeline_arguments(p: argparse.ArgumentParser) -> None:
@@ -309,18 +315,20 @@ def add_pipeline_arguments(p: argparse.ArgumentParser) -> None:
                    help="the pipeline: 'default' (ICP, depth check, ranked by the denoising error) or 'paper' "
                         "(the paper's sampler, step 2/|s|^2, noise 0.01, wrapped-normal start, ranked by the "
                         "final score norm, no ICP, no depth check); the flags below override it")
-    p.add_argument("--sampler", type=sampler_settings, default="", metavar="FIELD=VALUE,...",
+    p.add_argument("--sampler", type=settings_of(SamplerConfig), default="", metavar="FIELD=VALUE,...",
                    help="sampler settings over the preset's, e.g. 'noise_scale=0.5,rank_units=score'")
     p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=None,
                    help="ICP every final particle onto the observed depth before ranking (on in the default "
                         "preset; not the paper's method)")
+    p.add_argument("--icp", type=settings_of(RefineConfig), default="", metavar="FIELD=VALUE,...",
+                   help="ICP settings over the defaults, e.g. 'iterations=5,model_points=512' (model.refine)")
     p.add_argument("--verify", action=argparse.BooleanOptionalAction, default=None,
                    help="weigh the ranking by how much of each pose the depth image contradicts (on in the "
                         "default preset; not the paper's method, model.verify)")
 
 
 def pipeline_of(args: argparse.Namespace) -> Pipeline:
-    return pipeline(args.preset, args.sampler, args.refine, args.verify)
+    return pipeline(args.preset, args.sampler, args.refine, args.verify, args.icp)
 
 
 def add_cache_arguments(p: argparse.ArgumentParser, switch: bool = True) -> None:

@@ -42,16 +42,18 @@ PRESETS: dict[str, Pipeline] = {
 
 
 def pipeline(preset: str = "default", sampler: str = "", refine: bool | None = None,
-             verify: bool | None = None) -> Pipeline:
-    """The preset with overrides: ``sampler`` settings (``FIELD=VALUE,...``) over its sampler, and
-    ICP and the depth check turned on or off where ``refine`` or ``verify`` is not ``None``.
+             verify: bool | None = None, icp: str = "") -> Pipeline:
+    """The preset with overrides: ``sampler`` settings (``FIELD=VALUE,...``) over its sampler, ICP
+    and the depth check turned on or off where ``refine`` or ``verify`` is not ``None``, and
+    ``icp`` settings over its ICP (``iterations=5``; they apply where ICP is on).
     Raises ``ValueError`` naming an unknown preset or setting."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset '{preset}': expected one of {', '.join(PRESETS)}")
     base = PRESETS[preset]
+    icp_config = from_settings(RefineConfig, icp, base=base.refine or RefineConfig())
     return Pipeline(
         sampler=from_settings(SamplerConfig, sampler, base=base.sampler),
-        refine=base.refine if refine is None else (RefineConfig() if refine else None),
+        refine=(base.refine and icp_config) if refine is None else (icp_config if refine else None),
         verify=base.verify if verify is None else (VerifyConfig() if verify else None),
         steps=base.steps,
     )

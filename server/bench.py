@@ -150,7 +150,7 @@ def server_rows(args: argparse.Namespace) -> list[dict]:
         latent_cache_dir=str(cache_config(args).cache_dir), workers=most + 2, max_queue_size=2 * most,
         max_batch_particles=most * args.particles, max_particles=args.particles,
         max_steps=max(args.steps or 0, ServerConfig.max_steps),
-        default_particles=args.particles, default_steps=args.steps, preset=args.preset, sampler=args.sampler,
+        default_particles=args.particles, default_steps=args.steps, preset=args.preset, sampler=args.sampler, icp=args.icp,
         refine=args.refine, verify=args.verify,
     )
     server = PoseServer(config)

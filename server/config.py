@@ -21,7 +21,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
+from model.config import from_settings
 from model.pipeline import pipeline
+from model.refine import RefineConfig
+from model.sampler import SamplerConfig
 from model.selection import RULES
 
 REPO = Path(__file__).resolve().parents[1]
@@ -68,6 +71,7 @@ class ServerConfig:
                                    "object's diameter (model.data.clean); a mask left empty fails that object "
                                    "with FAILED_PRECONDITION")
     sampler: str = _opt("", "sampler settings over the preset's, FIELD=VALUE,... (e.g. noise_scale=0.5)")
+    icp: str = _opt("", "ICP settings over the defaults, FIELD=VALUE,... (e.g. iterations=5; model.refine)")
     latent_cache_dir: str = _opt("", "where tables persist, keyed by encoder and mesh hashes "
                                      "(empty: $PARTICLEPOSE_CACHE_DIR or ~/.cache/particlepose/latents)")
     torch_threads: int = _opt(0, "CPU threads of torch's operators (0: torch's default); 1 avoids "
@@ -123,10 +127,13 @@ class ServerConfig:
                 problems.append(f"{name} must be ≥ 0, got {getattr(self, name)}")
         if self.latent_cache_directions < 4:
             problems.append(f"latent_cache_directions must be ≥ 4, got {self.latent_cache_directions}")
-        try:
-            pipeline(self.preset, self.sampler)
-        except ValueError as e:
-            problems.append(f"preset or sampler: {e}")
+        for name, check in (("preset", lambda: pipeline(self.preset)),
+                            ("sampler", lambda: from_settings(SamplerConfig, self.sampler)),
+                            ("icp", lambda: from_settings(RefineConfig, self.icp))):
+            try:
+                check()
+            except ValueError as e:
+                problems.append(f"{name}: {e}")
         if self.torch_threads < 0:
             problems.append(f"torch_threads must be ≥ 0, got {self.torch_threads}")
         if self.default_num_hypotheses < 0:

@@ -230,3 +230,13 @@ def test_presets_set_their_full_search_steps():
     assert pipeline("default").steps == InferenceParams().steps == 50
     assert pipeline("paper").steps == 100  # the paper's standard inference configuration
     assert pipeline("paper", sampler="noise_scale=0.1").steps == 100
+
+
+def test_icp_settings_apply_where_icp_is_on():
+    from model.pipeline import pipeline
+
+    assert pipeline("default", icp="iterations=5").refine.iterations == 5
+    assert pipeline("paper", icp="iterations=5").refine is None  # the paper's method has no ICP
+    assert pipeline("paper", refine=True, icp="iterations=5").refine.iterations == 5
+    with pytest.raises(ValueError, match="iteratons"):
+        pipeline(icp="iteratons=5")

@@ -244,3 +244,11 @@ def test_a_target_whose_mask_the_cleaning_empties_counts_as_failed(dataset, tmp_
     assert len(results) == 3 and np.isinf(results[0].errors).all()
     summary = summarise(results)
     assert summary["targets"] == 3
+
+
+def test_evaluate_refuses_a_bad_icp_setting_naming_it(dataset, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        cli(["evaluate", "--data", str(dataset), "--out", str(tmp_path / "eval"), "--icp", "iterations=zero"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "--icp" in err and "iterations" in err

@@ -76,3 +76,8 @@ def test_unset_default_steps_are_the_presets_and_bounded_by_max_steps():
         ServerConfig(preset="paper", max_steps=60)
     with pytest.raises(ConfigError, match="default_steps must be ≥ 1, got 0"):
         ServerConfig(default_steps=0)
+
+
+def test_a_bad_icp_setting_is_refused_naming_it():
+    with pytest.raises(ConfigError, match="icp: .*iterations must be ≥ 1"):
+        config_from_args(parse(["--icp", "iterations=0"]), {})
