@@ -28,11 +28,14 @@ class RefineConfig:
     iterations: int = 10
     trim: float = 2.5  # pairs farther than trim × the median pair distance are dropped
     scene_points: int = 256  # observed points matched (the first of the request's random sample)
-    model_points: int = 1024  # object cloud points matched against (the first of its shuffled cloud)
+    # Object cloud points matched against (the first of its shuffled cloud). 512 since 2026-12-17:
+    # at 50 steps, ACC-0.1 by score on eval_hemi / val_occ 97.8 / 95.9% against 97.8 / 96.2% with
+    # 1,024, for 0.23 against 0.41 s per target (docs/evaluation.md, Steps and particles).
+    model_points: int = 512
     max_turn: float = 0.2  # radians per iteration
     max_shift: float = 0.05  # network units (2.5 cm) per iteration
     # Particles per nearest-point search. A search holds particles × scene_points × model_points
-    # floats (1 MiB a particle at the defaults): on 2 CPU cores beside another job, chunks of 20
+    # floats (1 MiB a particle at 1,024 model points): on 2 CPU cores beside another job, chunks of 20
     # took 332 ms per 20 particles, one chunk of 80 took 534 ms (2026-12-17). A GPU wants it large.
     batch_particles: int = 20
 
