@@ -144,14 +144,12 @@ class Hypothesis:
 
 @dataclass
 class EstimationResult:
-    """``render_interval`` is the k the sampler ran with: 0 when the latent cache supplied every
-    object latent (no renders), whatever the request asked. ``object_encodes`` counts the
-    render-and-encode passes over the request's particles that it ran."""
+    """``object_encodes`` counts the render-and-encode passes over the request's particles that it
+    ran: 0 when the latent cache supplied every object latent, whatever k the request asked."""
 
     hypotheses: list[Hypothesis]  # best first
     selection: str
     score_key_kind: str  # 'denoising_error', 'score_norm' or 'noise_norm' (SCORE_KEY_KINDS)
-    render_interval: int
     object_encodes: int
     seconds: float
     # Wall time of the batch's stages ('encode' the scenes, 'steps', 'icp', 'ranking', 'check'),
@@ -346,7 +344,8 @@ class PoseEstimator:
         groups_t = torch.cat(groups).to(dev)
         centroid_t = torch.stack(centroids).to(dev)
         start = clock(dev)
-        z_s = self.encode(torch.stack(scenes).to(dev))[groups_t]  # (P, D, 3)
+        scene_batch = torch.stack(scenes).to(dev)  # (G, N, 3)
+        z_s = self.encode(scene_batch)[groups_t]  # (P, D, 3)
         encode_s = clock(dev) - start
         cameras = [-c for c in centroid_t]  # the camera centre in each scene-centred frame
 
@@ -355,7 +354,7 @@ class PoseEstimator:
         particle_cameras = -centroid_t[groups_t]
         # Every particle's own object cloud, padded to one size, so that ICP and the depth check
         # run once for the whole batch instead of once per request.
-        model_points, model_normals, model_valid = padded_clouds(objects)
+        clouds = padded_clouds(objects) if self.refine is not None or self.verify is not None else None
 
         def latent_fn(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
             if tables is not None:
@@ -371,8 +370,8 @@ class PoseEstimator:
             return self.model.score(z_s, z_o, R, t, time)
 
         def refine_fn(R: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-            return icp(torch.stack(scenes).to(dev)[groups_t], model_points[groups_t], model_normals[groups_t], R, t,
-                       particle_cameras, self.refine)
+            points, normals, _ = clouds
+            return icp(scene_batch[groups_t], points[groups_t], normals[groups_t], R, t, particle_cameras, self.refine)
 
         out = langevin(
             score_fn, latent_fn, torch.cat(R0).to(dev), torch.cat(t0).to(dev),
@@ -383,8 +382,7 @@ class PoseEstimator:
         t_cam = (out.t + centroid_t[groups_t]) * unit
         weight = self.verify.weight if self.verify else 0.0
         start = clock(dev)
-        violations = self._violations(requests, groups_t, counts, (model_points, model_normals, model_valid),
-                                      out.R, t_cam)
+        violations = self._violations(requests, groups_t, counts, clouds, out.R, t_cam)
         stages = {"encode": encode_s, "steps": out.seconds["steps"], "icp": out.seconds["refine"],
                   "ranking": out.seconds["ranking"], "check": clock(dev) - start}
         results = []
@@ -405,21 +403,19 @@ class PoseEstimator:
                 )
                 for r, i in enumerate(keep.tolist())
             ]
-            cached = tables is not None
             results.append(EstimationResult(hyps, rule, SCORE_KEY_KINDS[sampler.rank_units],
-                                            0 if cached else sampler.render_interval, 0 if cached else out.encodes, 0.0,
-                                            stages))
+                                            0 if tables is not None else out.encodes, 0.0, stages))
         return results
 
     def _violations(self, requests: list[EstimationRequest], groups: torch.Tensor, counts: list[int],
-                    clouds: tuple[torch.Tensor, torch.Tensor, torch.Tensor], R: torch.Tensor,
+                    clouds: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None, R: torch.Tensor,
                     t: torch.Tensor) -> list[torch.Tensor | None]:
         """Each request's free-space violation ``(P_g,)`` at the poses ``R (P, 3, 3), t (P, 3)``
         (camera frame, metres), or ``None`` when not verifying or the request has no depth image.
         The requests that share a depth image (the objects of one frame) are checked in one call.
-        ``clouds``: :func:`padded_clouds` of the requests' objects."""
+        ``clouds``: :func:`padded_clouds` of the requests' objects (``None`` when not verifying)."""
         out: list[torch.Tensor | None] = [None] * len(requests)
-        if self.verify is None:
+        if self.verify is None or clouds is None:
             return out
         points, normals, valid = clouds
         starts = [sum(counts[:g]) for g in range(len(requests))]
