@@ -43,7 +43,7 @@ from .logs import event
 from .metrics import Metrics
 from .objects import load_objects
 from .servicer import PoseEstimatorServicer, TrackingDefaults
-from .validation import Defaults, Limits
+from .validation import Defaults, Limits, echoed_render_interval
 
 log = logging.getLogger(__name__)
 SERVICE = pb.DESCRIPTOR.services_by_name["PoseEstimator"].full_name
@@ -161,7 +161,7 @@ class PoseServer:
                 max_send_message_bytes=c.max_send_message_bytes, min_scene_points=limits.min_scene_points,
             ),
             defaults=pb.InferenceParams(
-                particles=d.particles, steps=d.steps, render_interval=0 if d.latent_cache else d.render_interval,
+                particles=d.particles, steps=d.steps, render_interval=echoed_render_interval(d.render_interval, d.latent_cache),
                 selection=SELECTIONS[d.selection],
                 num_hypotheses=d.num_hypotheses,
             ),

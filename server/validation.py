@@ -150,11 +150,16 @@ def resolve_params(msg: pb.InferenceParams, defaults: Defaults, limits: Limits) 
                            num_hypotheses=hypotheses, seed=seed)
 
 
+def echoed_render_interval(k: int, latent_cache: bool) -> int:
+    """The k a response (or GetServerInfo.defaults) reports: 0 when the latent cache supplies the
+    object latents, so that nothing is rendered and k does not apply."""
+    return 0 if latent_cache else k
+
+
 def params_to_proto(params: InferenceParams, latent_cache: bool) -> pb.InferenceParams:
-    """The parameters a frame ran with, as its response echoes them: ``render_interval`` is 0 when
-    the ``latent_cache`` supplied the object latents (nothing was rendered)."""
+    """The parameters a frame ran with, as its response echoes them (see :func:`echoed_render_interval`)."""
     return pb.InferenceParams(particles=params.particles, steps=params.steps,
-                              render_interval=0 if latent_cache else params.render_interval,
+                              render_interval=echoed_render_interval(params.render_interval, latent_cache),
                               selection=SELECTIONS[params.selection], num_hypotheses=params.num_hypotheses, seed=params.seed)
 
 
