@@ -367,7 +367,8 @@ class PoseEstimator:
             return self.encode(torch.cat(renders))
 
         def score_fn(z_o, R, t, time):
-            return self.model.score(z_s, z_o, R, t, time)
+            scene = z_s if len(R) == len(z_s) else z_s.repeat(len(R) // len(z_s), 1, 1)
+            return self.model.score(scene, z_o, R, t, time)
 
         def refine_fn(R: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
             points, normals, _ = clouds

@@ -3,7 +3,8 @@
 Writes ``results.csv`` (BOP results format: ``scene_id,im_id,obj_id,score,R,t,time``, R row-major,
 t in mm, one row per target for the hypothesis chosen by ``--selection``), ``summary.json``
 (ACC-0.1 and AUC per object and on average, for four selection rules: score, latent, single
-particle, oracle; plus each rule's rank correlation with the true ranking of the particles), and
+particle, oracle; plus each rule's rank correlation with the true ranking of the particles, and its
+ACC-0.1 up to the symmetries of each object's shape, :mod:`model.shape_symmetry`), and
 ``recall.png`` (recall against threshold).
 """
 from __future__ import annotations
@@ -29,6 +30,7 @@ from .pipeline import PRESETS, Pipeline, pipeline
 from .refine import RefineConfig
 from .sampler import SamplerConfig
 from .selection import rank_key
+from .shape_symmetry import errors_up_to, shape_symmetries
 from .verify import DepthView
 
 RULES = ("score", "latent", "single", "oracle")
@@ -54,6 +56,9 @@ class TargetResult:
     violation: np.ndarray | None = None  # (P,) free-space violation, when the ranking was verified
     verify_weight: float = 0.0
     stages: dict[str, float] = field(default_factory=dict)  # the image's wall time by stage (EstimationResult)
+    # (P,) the errors up to the shape's own symmetries (model.shape_symmetry): a box turned by 180°
+    # casts the same depth, which ADD counts as a miss where the object is not declared symmetric
+    shape_errors: np.ndarray | None = None
 
     def pick(self, rule: str) -> int:
         """Particle chosen by ``rule``, as the engine ranks it."""
@@ -64,6 +69,12 @@ class TargetResult:
         if rule == "oracle":
             return int(np.argmin(self.errors))
         raise ValueError(f"unknown rule {rule}")
+
+    def shape_error(self, rule: str) -> float:
+        """The error up to the shape's symmetries of the particle ``rule`` picks (the oracle picks
+        by that error)."""
+        shape = self.errors if self.shape_errors is None else self.shape_errors
+        return float(shape.min() if rule == "oracle" else shape[self.pick(rule)])
 
     def ranking_key(self, rule: str) -> np.ndarray:
         if rule in ("score", "latent"):
@@ -94,6 +105,7 @@ def run_evaluation(
     models = load_models(data / "models")
     clouds = {k: ObjectCloud.of(m, estimator.config.cloud.object_points) for k, m in models.items()}
     points = {k: metric_points(m.vertices) for k, m in models.items()}
+    symmetries: dict[int, np.ndarray] = {}  # shape symmetries of the asymmetric objects met so far
     targets = iter_targets(data / split, min_visib_fract=min_visib_fract)
     results: list[TargetResult] = []
     bar = None
@@ -143,11 +155,16 @@ def run_evaluation(
             errors = np.array([pose_error(R[i], t[i], g.R, g.t, points[g.obj_id], model.symmetric)
                                for i in range(len(hyps))]) / model.diameter
             checked = hyps[0].free_space_violation is not None  # what the engine did, not what it was told
+            shape = errors
+            if not model.symmetric:
+                if g.obj_id not in symmetries:
+                    symmetries[g.obj_id] = shape_symmetries(model)
+                shape = errors_up_to(R, t, g.R, g.t, points[g.obj_id], symmetries[g.obj_id]) / model.diameter
             results.append(TargetResult(
                 scene_id, im_id, g.obj_id, model.symmetric, errors,
                 np.array([h.score_key for h in hyps]), np.array([h.latent_distance for h in hyps]), R, t, seconds,
                 np.array([h.free_space_violation for h in hyps]) if checked else None,
-                estimator.verify.weight if checked else 0.0, stages,
+                estimator.verify.weight if checked else 0.0, stages, shape,
             ))
         if bar is not None:
             bar.update(len(group))
@@ -188,6 +205,7 @@ def summarise(results: list[TargetResult]) -> dict:
                      "auc": auc(chosen[ids == o])}
             for o in obj_ids
         }
+        shape = np.array([r.shape_error(rule) for r in results])
         corr = np.array([rank_correlation(r.ranking_key(rule), r.errors) for r in results])
         summary["rules"][rule] = {
             "mean": {"acc": float(np.mean([v["acc"] for v in per_object.values()])),
@@ -196,6 +214,8 @@ def summarise(results: list[TargetResult]) -> dict:
             "spearman": float(np.nanmean(corr[:, 0])) if np.isfinite(corr[:, 0]).any() else float("nan"),
             "kendall": float(np.nanmean(corr[:, 1])) if np.isfinite(corr[:, 1]).any() else float("nan"),
             "per_object": per_object,
+            "shape": {"mean": {"acc": float(np.mean([recall(shape[ids == o], ACC_THRESHOLD) for o in obj_ids]))},
+                      "per_object": {str(o): recall(shape[ids == o], ACC_THRESHOLD) for o in obj_ids}},
         }
     return summary
 
@@ -248,10 +268,10 @@ def plot_recall(path: Path, results: list[TargetResult]) -> None:
 
 
 def format_table(summary: dict) -> str:
-    lines = [f"{'rule':<8} {'ACC-0.1':>8} {'AUC':>7} {'spearman':>9} {'kendall':>8}"]
+    lines = [f"{'rule':<8} {'ACC-0.1':>8} {'AUC':>7} {'spearman':>9} {'kendall':>8} {'up to shape':>12}"]
     for rule, v in summary["rules"].items():
         lines.append(f"{rule:<8} {100 * v['mean']['acc']:>7.1f}% {v['mean']['auc']:>7.3f} "
-                     f"{v['spearman']:>9.3f} {v['kendall']:>8.3f}")
+                     f"{v['spearman']:>9.3f} {v['kendall']:>8.3f} {100 * v['shape']['mean']['acc']:>11.1f}%")
     lines.append(f"{summary['targets']} targets, {summary['seconds_per_target']:.2f} s per target "
                  f"({summary['seconds_per_image']:.2f} s per image)")
     return "\n".join(lines)

@@ -31,6 +31,13 @@ MM = 1000.0
 # steps of 1,024 poses per second on one thread; a GPU takes the head about 10× faster.
 RENDER_S_PER_IMAGE = 0.5
 HEAD_STEPS_PER_S = {"cpu": 5.0, "cuda": 50.0}
+# The ycbv fit of 2026-12-15 (21 objects, 2 CPU cores): tables 798 s (38 s an object), its
+# evaluation 841 s for 885 targets; the encode of the training clouds about 0.05 s each. A GPU is
+# taken as 10× faster for each.
+TABLE_S_PER_OBJECT = 38.0
+EVAL_S_PER_TARGET = 0.95
+TARGETS_PER_IMAGE = 3.1
+ENCODE_S_PER_CLOUD = 0.05
 # Fractions of the budget: rendering, training; the rest is encoding, tables and evaluation.
 RENDER_SHARE, TRAIN_SHARE = 0.5, 0.3
 SPLITS = {  # name: (split, seed offset, images per object or None for the budget's, extra make-dataset flags)
@@ -49,6 +56,45 @@ class FitError(ValueError):
 class Plan:
     images_per_object: int
     steps: int
+
+
+def stage_seconds(schedule: Plan, objects: int, device: str, mask_draws: int = 2) -> dict[str, float]:
+    """What each stage should take, from the rates measured above: ``name -> seconds``."""
+    speed = 10.0 if device.startswith("cuda") else 1.0
+    eval_images = sum(max(2, min(n, schedule.images_per_object // 10)) for _, _, n, _ in SPLITS.values() if n) * objects
+    train_clouds = schedule.images_per_object * objects * TARGETS_PER_IMAGE * mask_draws
+    return {
+        "render": RENDER_S_PER_IMAGE * (schedule.images_per_object * objects + eval_images),
+        "train": schedule.steps / HEAD_STEPS_PER_S["cuda" if device.startswith("cuda") else "cpu"]
+        + ENCODE_S_PER_CLOUD * train_clouds / speed,
+        "tables": TABLE_S_PER_OBJECT * objects / speed,
+        "evaluate": EVAL_S_PER_TARGET * TARGETS_PER_IMAGE * eval_images * 2 / 3 / speed,  # test and held-out
+    }
+
+
+class Progress:
+    """The whole fit's stage count and ETA: the estimates of the stages still to run, scaled by how
+    the finished ones compared with theirs on this machine."""
+
+    def __init__(self, estimates: dict[str, float]):
+        self.estimates = estimates
+        self.spent: dict[str, float] = {}
+
+    def begin(self, name: str) -> str:
+        done = [n for n in self.estimates if n in self.spent]
+        pace = sum(self.spent[n] for n in done) / sum(self.estimates[n] for n in done) if done else 1.0
+        left = pace * sum(v for n, v in self.estimates.items() if n not in self.spent)
+        stage = list(self.estimates).index(name) + 1 if name in self.estimates else len(self.estimates)
+        eta = time.strftime("%H:%M", time.localtime(time.time() + left))
+        return (f"stage {stage}/{len(self.estimates)} {name}: about {_minutes(pace * self.estimates.get(name, 0.0))}; "
+                f"the fit ends in about {_minutes(left)} (ETA {eta})")
+
+    def end(self, name: str, seconds: float) -> None:
+        self.spent[name] = seconds
+
+
+def _minutes(seconds: float) -> str:
+    return f"{seconds / 60:.0f} min" if seconds < 5400 else f"{seconds / 3600:.1f} h"
 
 
 def plan(hours: float, objects: int, device: str, images_per_object: int | None = None,
@@ -143,16 +189,18 @@ def _objects_digest(objects: Path) -> str:
 # ------------------------------------------------------------------------------------- stages
 
 
-def _stage(out: Path, name: str, resume: bool, work) -> None:
+def _stage(out: Path, name: str, resume: bool, work, progress: Progress) -> None:
     marker = out / "work" / f"{name}.done"
     if resume and marker.is_file():
         print(f"fit: {name}: done before, skipped")
+        progress.end(name, progress.estimates.get(name, 0.0))  # its time is not this run's
         return
     start = time.time()
-    print(f"fit: {name} ...")
+    print(f"fit: {progress.begin(name)}")
     work()
     marker.parent.mkdir(parents=True, exist_ok=True)
     marker.write_text(f"{time.time() - start:.0f} s\n")
+    progress.end(name, time.time() - start)
     print(f"fit: {name}: {time.time() - start:.0f} s")
 
 
@@ -205,6 +253,7 @@ def evaluate_bundle(out: Path, device: str, splits: dict[str, Path], limit: int 
     """summary.json of every split (name -> BOP root with a test split), written in OUT/eval/NAME."""
     from model.engine import InferenceParams, PoseEstimator
     from model.evaluate import plot_recall, run_evaluation, summarise
+    from model.metrics import recall_curve
     from model.latent_cache import LatentCacheConfig, default_cache_dir
     from model.refine import RefineConfig
     from model.verify import VerifyConfig
@@ -216,12 +265,46 @@ def evaluate_bundle(out: Path, device: str, splits: dict[str, Path], limit: int 
     for name, root in splits.items():
         results = run_evaluation(estimator, root, "test", InferenceParams(), limit=limit)
         summary = summarise(results)
+        summary["recall_curve"] = recall_curve(np.array([r.errors[r.pick("score")] for r in results])).tolist()
         folder = out / "eval" / name
         folder.mkdir(parents=True, exist_ok=True)
         (folder / "summary.json").write_text(json.dumps(summary, indent=2))
         plot_recall(folder / "recall.png", results)
         summaries[name] = summary
     return summaries
+
+
+def plot_curves(path: Path, history: list[dict], summaries: dict[str, dict]) -> None:
+    """``curves.png``: the held-out loss over the training steps (translation and rotation, as a
+    fraction of predicting zero) and the recall against threshold by score on every evaluated split."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from model.metrics import ACC_THRESHOLD, AUC_THRESHOLDS
+
+    fig, (loss, recall) = plt.subplots(1, 2, figsize=(10, 4))
+    steps = [h["step"] for h in history]
+    for key, label in (("trans_ratio", "translation"), ("rot_ratio", "rotation")):
+        loss.plot(steps, [h[key] for h in history], marker="o", ms=3, label=label)
+    loss.set_xlabel("head step")
+    loss.set_ylabel("held-out DSM loss / predicting zero")
+    loss.set_title("training")
+    loss.legend()
+    for split, s in summaries.items():
+        if "recall_curve" in s:
+            recall.plot(AUC_THRESHOLDS, s["recall_curve"],
+                        label=f"{split} ({100 * s['rules']['score']['mean']['acc']:.1f}%)")
+    recall.axvline(ACC_THRESHOLD, color="grey", lw=0.8, ls="--")
+    recall.set_xlabel("threshold (× diameter)")
+    recall.set_ylabel("recall by score (ADD / ADD-S)")
+    recall.set_ylim(0, 1)
+    recall.set_title("accuracy")
+    recall.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def report(summaries: dict[str, dict], names: dict[int, str]) -> str:
@@ -272,6 +355,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from model.bundle import resolve_bundle
     from model.checkpoint import checkpoint_paths
+    from model.engine import InferenceParams
     from model.data.objects import MODELS_INFO, load_models, read_models_info
 
     try:
@@ -293,10 +377,12 @@ def run(args: argparse.Namespace) -> int:
     print(f"fit: {len(info)} objects, {schedule.images_per_object} training images each, up to {schedule.steps} "
           f"head steps from '{start.name}' on {args.device}")
 
-    _stage(out, "render", args.resume, lambda: _render(out, args.objects, schedule.images_per_object, args.seed))
+    progress = Progress(stage_seconds(schedule, len(info), args.device, args.mask_draws))
+    _stage(out, "render", args.resume, lambda: _render(out, args.objects, schedule.images_per_object, args.seed),
+           progress)
     _stage(out, "train", args.resume,
            lambda: _train(out, start.checkpoint, args.steps, schedule.steps, args.device, args.device == "cpu",
-                          args.compile, args.mask_draws, args.resume))
+                          args.compile, args.mask_draws, args.resume), progress)
 
     def ship() -> None:
         head = out / "work" / "head"
@@ -309,7 +395,7 @@ def run(args: argparse.Namespace) -> int:
 
         ship_tables(out / "model", out / "objects", args.device, compile=args.compile)
 
-    _stage(out, "tables", args.resume, ship)
+    _stage(out, "tables", args.resume, ship, progress)
     splits = {"synthetic test": out / "data" / "test", "held-out sensor and backdrop": out / "data" / "heldout"}
     if args.val_data is not None:
         splits[f"{args.val_data.name}"] = args.val_data
@@ -319,7 +405,7 @@ def run(args: argparse.Namespace) -> int:
         summaries.update(evaluate_bundle(out, args.device, splits, args.eval_limit))
         (out / "work" / "evaluation.json").write_text(json.dumps(summaries))
 
-    _stage(out, "evaluate", args.resume, evaluate)
+    _stage(out, "evaluate", args.resume, evaluate, progress)
     if not summaries:
         summaries.update(json.loads((out / "work" / "evaluation.json").read_text()))
     names = {k: info[k].get("ycb_name", m.name) for k, m in load_models(args.objects).items()}
@@ -335,9 +421,13 @@ def run(args: argparse.Namespace) -> int:
     (out / "report.md").write_text(
         f"# Model bundle `{name}`\n\nMade by `particlepose fit` from `{start.name}` on {len(info)} objects "
         f"({schedule.images_per_object} randomised training images per object, {schedule.steps} head steps, "
-        f"{args.device}). Evaluated with the default pipeline (20 particles, 100 steps, latent cache, ICP, depth "
-        f"check, mask cleaning, fp32). Recall curves: `eval/*/recall.png` beside this file (not shipped).\n\n"
+        f"{args.device}). Evaluated with the default pipeline (20 particles, {InferenceParams().steps} steps, latent cache, ICP, depth "
+        f"check, mask cleaning, fp32). `curves.png` beside this file shows the held-out loss over training and "
+        f"the recall curves.\n\n"
         + report(summaries, names) + "\n")
+    history_path = out / "work" / "head" / "history.jsonl"
+    history = [json.loads(line) for line in history_path.read_text().splitlines()] if history_path.is_file() else []
+    plot_curves(out / "curves.png", history, summaries)
     print(f"fit: bundle '{name}' in {out}")
     print(report(summaries, names))
     return 0

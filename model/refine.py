@@ -34,6 +34,11 @@ class RefineConfig:
     model_points: int = 512
     max_turn: float = 0.2  # radians per iteration
     max_shift: float = 0.05  # network units (2.5 cm) per iteration
+    # A pose whose step turned and shifted it less than this has settled and stops iterating
+    # (radians; network units, 1e-4 = 50 µm): the rest of its steps would move it by less than
+    # any metric can see.
+    settled_turn: float = 1e-4
+    settled_shift: float = 1e-4
     # Particles per nearest-point search. A search holds particles × scene_points × model_points
     # floats (1 MiB a particle at 1,024 model points): on 2 CPU cores beside another job, chunks of 20
     # took 332 ms per 20 particles, one chunk of 80 took 534 ms (2026-12-17). A GPU wants it large.
@@ -77,32 +82,56 @@ def icp(
         return torch.cat([r for r, _ in chunks]), torch.cat([t for _, t in chunks])
     scene = scene[:, : config.scene_points]
     points, normals = points[..., : config.model_points, :], normals[..., : config.model_points, :]
+    if points.dim() == 2:
+        points, normals = points.expand(len(R), -1, -1), normals.expand(len(R), -1, -1)
     centre = scene.mean(1, keepdim=True)
+    R, t = R.clone(), t.clone()
+    # Only the particles still moving iterate: most settle in a few steps, a far-off one may need
+    # all of them, and the nearest-point search costs in proportion to the particles it serves.
+    active = torch.arange(len(R), device=R.device)
     for _ in range(config.iterations):
-        posed, cos = facing_cosine(points, normals, R, t, camera)
-        # Squared distances as ‖q‖² − 2 s·q (+‖s‖², the same for a row), back-facing points pushed
-        # out of reach: one batched matmul, some 2× faster than cdist and a mask.
-        reach = (posed * posed).sum(-1) + (cos > 0).to(posed.dtype) * 1e6
-        partial = torch.baddbmm(reach[:, None, :], scene, posed.transpose(1, 2), alpha=-2.0)
-        nearest, index = partial.min(-1)  # (P, N)
-        nearest = (nearest + (scene * scene).sum(-1)).clamp_min(0.0)
-        weight = (nearest <= config.trim**2 * nearest.median(-1, keepdim=True).values).to(scene.dtype)
-        pick = index[..., None].expand(-1, -1, 3)
-        q = posed.gather(1, pick)
-        m = (normals @ R.transpose(1, 2)).gather(1, pick)
-        residual = ((q - scene) * m).sum(-1)  # (P, N)
-        # The twist turns about the observed centroid c, so that a turn needs no shift to go with
-        # it: d residual / d (ω, v), the normal turning too, is ((s − c)×m, m).
-        J = torch.cat([torch.cross(scene - centre, m, dim=-1), m], dim=-1)
-        A = (J * weight[..., None]).transpose(1, 2) @ J
-        b = (J * (weight * residual)[..., None]).sum(1)
-        # Damping holds still what the visible surface does not constrain (a plane's slide, a
-        # sphere's spin), and a trust region keeps a far-off start from one wild step.
-        diag = A.diagonal(dim1=1, dim2=2)
-        A = A + torch.diag_embed(1e-4 * diag + 1e-6 * diag.mean(-1, keepdim=True))
-        step = -torch.linalg.solve(A.double(), b.double()).to(b.dtype)
-        step = torch.cat([clamp_norm(step[:, :3], config.max_turn), clamp_norm(step[:, 3:], config.max_shift)], dim=-1)
-        turn = so3_exp(step[:, :3])
-        R = turn @ R
-        t = centre[:, 0] + (turn @ (t - centre[:, 0])[..., None]).squeeze(-1) + step[:, 3:]
+        if len(active) == 0:
+            break
+        rows = slice(None) if len(active) == len(R) else active
+        R_a, t_a, step = icp_step(scene[rows], centre[rows], points[rows], normals[rows], R[rows], t[rows],
+                                  camera[rows], config)
+        R[rows], t[rows] = R_a, t_a
+        moving = (step[:, :3].norm(dim=-1) > config.settled_turn) | (step[:, 3:].norm(dim=-1) > config.settled_shift)
+        active = active[moving]
     return R, t
+
+
+def icp_step(
+    scene: torch.Tensor, centre: torch.Tensor, points: torch.Tensor, normals: torch.Tensor, R: torch.Tensor,
+    t: torch.Tensor, camera: torch.Tensor, config: RefineConfig,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One Gauss-Newton step of every pose: ``scene (P, N, 3)`` and its centroid ``centre (P, 1, 3)``,
+    ``points, normals (P, M, 3)``, ``R (P, 3, 3), t (P, 3), camera (P, 3)`` -> the moved ``R, t``
+    and the twist taken ``(P, 6)`` (turn, shift)."""
+    posed, cos = facing_cosine(points, normals, R, t, camera)
+    # Squared distances as ‖q‖² − 2 s·q (+‖s‖², the same for a row), back-facing points pushed
+    # out of reach: one batched matmul, some 2× faster than cdist and a mask.
+    reach = (posed * posed).sum(-1) + (cos > 0).to(posed.dtype) * 1e6
+    partial = torch.baddbmm(reach[:, None, :], scene, posed.transpose(1, 2), alpha=-2.0)
+    nearest, index = partial.min(-1)  # (P, N)
+    nearest = (nearest + (scene * scene).sum(-1)).clamp_min(0.0)
+    weight = (nearest <= config.trim**2 * nearest.median(-1, keepdim=True).values).to(scene.dtype)
+    pick = index[..., None].expand(-1, -1, 3)
+    q = posed.gather(1, pick)
+    m = (normals @ R.transpose(1, 2)).gather(1, pick)
+    residual = ((q - scene) * m).sum(-1)  # (P, N)
+    # The twist turns about the observed centroid c, so that a turn needs no shift to go with
+    # it: d residual / d (ω, v), the normal turning too, is ((s − c)×m, m).
+    J = torch.cat([torch.cross(scene - centre, m, dim=-1), m], dim=-1)
+    A = (J * weight[..., None]).transpose(1, 2) @ J
+    b = (J * (weight * residual)[..., None]).sum(1)
+    # Damping holds still what the visible surface does not constrain (a plane's slide, a
+    # sphere's spin), and a trust region keeps a far-off start from one wild step.
+    diag = A.diagonal(dim1=1, dim2=2)
+    A = A + torch.diag_embed(1e-4 * diag + 1e-6 * diag.mean(-1, keepdim=True))
+    step = -torch.linalg.solve(A.double(), b.double()).to(b.dtype)
+    step = torch.cat([clamp_norm(step[:, :3], config.max_turn), clamp_norm(step[:, 3:], config.max_shift)], dim=-1)
+    turn = so3_exp(step[:, :3])
+    R = turn @ R
+    t = centre[:, 0] + (turn @ (t - centre[:, 0])[..., None]).squeeze(-1) + step[:, 3:]
+    return R, t, step

@@ -37,7 +37,8 @@ from .selection import ranking_norm
 
 # (R (P,3,3), t (P,3)) -> object latent z_o (P, D, 3): render the object at each pose and encode it.
 LatentFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
-# (z_o (P,D,3), R, t, time (P,)) -> score (P, 6)
+# (z_o (P,D,3), R, t, time (P,)) -> score (P, 6); or n·P rows, n copies of the particles one after
+# another (the denoising ranking scores all its draws at once).
 ScoreFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 # (R, t) -> (R, t): final particles moved before ranking.
 RefineFn = Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
@@ -239,18 +240,19 @@ def denoising_error(
     Its expectation bounds the pose's negative log-likelihood up to a constant, so it compares
     modes that the final score (zero at every mode) cannot tell apart."""
     P = t.shape[0]
-    total = torch.zeros(P, dtype=t.dtype, device=t.device)
-    draws = iter(noise)
-    for tau in config.rank_times:
-        time = torch.full((P,), tau, dtype=t.dtype, device=t.device)
-        std = noise_scales(time, diffusion).to(t.dtype)
-        for _ in range(config.rank_draws):
-            z = next(draws)
-            eps = std * z
-            R_noisy, t_noisy = R @ so3_exp(eps[:, 3:]), t + eps[:, :3]
-            f = score_fn(latent_fn(R_noisy, t_noisy), R_noisy, t_noisy, time) * std
-            total += (f + z).pow(2).sum(-1)
-    return total / len(noise)
+    taus = torch.tensor(config.rank_times, dtype=t.dtype, device=t.device).repeat_interleave(config.rank_draws)
+    time = taus[:, None].expand(-1, P).reshape(-1)  # (T·K·P,): draw after draw, each over every particle
+    std = noise_scales(time, diffusion).to(t.dtype)
+    z = noise.reshape(-1, 6)
+    eps = std * z
+    R_noisy = R.repeat(len(noise), 1, 1) @ so3_exp(eps[:, 3:])
+    t_noisy = t.repeat(len(noise), 1) + eps[:, :3]
+    # The latents are taken draw by draw (a latent function sees one row per particle), the scores
+    # in one call: the head's weights are then read once for all draws, which on a CPU costs about
+    # as much as one draw.
+    z_o = torch.cat([latent_fn(Rd, td) for Rd, td in zip(R_noisy.split(P), t_noisy.split(P))])
+    f = score_fn(z_o, R_noisy, t_noisy, time) * std
+    return (f + z).pow(2).sum(-1).reshape(len(noise), P).mean(0)
 
 
 def _step_size(

@@ -13,7 +13,7 @@ from model.checkpoint import save_checkpoint
 from model.cli import main as cli
 from model.config import tiny
 from model.data.objects import make_object, save_models
-from model.fit import FitError, check_objects, plan
+from model.fit import FitError, Progress, check_objects, plan, stage_seconds
 from model.network import ScoreModel
 
 
@@ -66,6 +66,16 @@ def test_an_open_mesh_is_a_warning(tmp_path):
     assert any("obj_000001.ply: not watertight" in w for w in warnings)
 
 
+def test_the_fit_eta_scales_the_stages_left_by_the_pace_of_those_done():
+    estimates = stage_seconds(plan(1.0, 21, "cpu"), 21, "cpu")
+    assert list(estimates) == ["render", "train", "tables", "evaluate"] and min(estimates.values()) > 0
+    assert stage_seconds(plan(1.0, 21, "cuda"), 21, "cuda")["tables"] < estimates["tables"]
+    progress = Progress({"render": 100.0, "train": 200.0, "tables": 50.0, "evaluate": 50.0})
+    assert "stage 1/4 render" in progress.begin("render") and "ends in about 7 min" in progress.begin("render")
+    progress.end("render", 200.0)  # twice as slow as estimated: the rest is taken to be too
+    assert "stage 2/4 train: about 7 min; the fit ends in about 10 min" in progress.begin("train")
+
+
 def test_the_budget_sets_images_and_steps():
     small, large = plan(0.5, 21, "cpu"), plan(4.0, 21, "cpu")
     assert small.images_per_object < large.images_per_object and small.steps < large.steps
@@ -93,6 +103,7 @@ def test_a_tiny_fit_writes_a_servable_bundle_and_refuses_to_overwrite_another(ti
     assert bundle.name == "bundle" and bundle.checkpoint == (out / "model").resolve()
     assert (out / "model.latents").is_dir() and len(list((out / "model.latents").glob("*.safetensors"))) == 2
     assert "| synthetic test |" in bundle.report.read_text() and (out / "eval" / "synthetic test" / "recall.png").is_file()
+    assert (out / "curves.png").stat().st_size > 10_000  # the held-out loss and the recall curves
     assert json.loads((out / "work" / "head" / "history.jsonl").read_text().splitlines()[-1])["step"] == 3
     # Resumed, every stage is skipped; a plain rerun is refused, as is another object set.
     assert cli([*args, "--resume"]) == 0

@@ -98,3 +98,30 @@ def test_icp_of_several_objects_in_one_padded_batch_equals_icp_of_each_alone():
                    torch.cat([t for _, t in poses]), camera, dataclasses.replace(config, batch_particles=4))
     torch.testing.assert_close(R_c, R_b, atol=1e-5, rtol=0)
     torch.testing.assert_close(t_c, t_b, atol=1e-6, rtol=0)
+
+
+def test_settled_poses_stop_iterating_and_end_where_every_iteration_would_take_them(monkeypatch):
+    """A pose whose step is below the settling limits drops out of the iterations, so a batch whose
+    poses start near the optimum costs a few searches, not ``iterations``; the poses end within
+    what a metric can see of where running all iterations ends them."""
+    import model.refine as refine
+
+    gen = torch.Generator().manual_seed(2)
+    points, normals = ellipsoid(1500, gen)
+    R_true, t_true = random_rotation(1, gen), torch.tensor([[0.02, -0.01, 1.6]])  # network units
+    camera = torch.zeros(1, 3)
+    posed, cos = facing_cosine(points, normals, R_true, t_true, camera)
+    scene = posed[0][cos[0] < 0][:256][None].expand(6, -1, -1)
+    R = R_true @ so3_exp(torch.cat([0.003 * torch.randn(5, 3, generator=gen), torch.tensor([[0.0, 0.5, 0.0]])]))
+    t = t_true.expand(6, 3).clone()
+    served = []
+    real_step = refine.icp_step
+    monkeypatch.setattr(refine, "icp_step", lambda scene, *a: served.append(len(scene)) or real_step(scene, *a))
+    R_fit, t_fit = icp(scene, points, normals, R, t, camera.expand(6, 3), RefineConfig(iterations=20))
+    R_all, t_all = icp(scene, points, normals, R, t, camera.expand(6, 3),
+                       RefineConfig(iterations=20, settled_turn=0.0, settled_shift=0.0))
+    settling, every = served[: len(served) - 20], served[len(served) - 20:]
+    assert every == [6] * 20
+    assert len(settling) < 20 and sum(settling) < 0.5 * sum(every)
+    assert settling[-1] < 6  # the near ones dropped out while the far one still turned
+    assert float(rotation_angle(R_fit, R_all).max()) < 1e-3 and float((t_fit - t_all).norm(dim=-1).max()) < 1e-4

@@ -83,6 +83,11 @@ def test_evaluate_writes_a_csv_whose_rows_recompute_the_summary(dataset, tmp_pat
     for rule in ("score", "latent", "single"):
         assert summary["rules"][rule]["mean"]["auc"] <= summary["rules"]["oracle"]["mean"]["auc"] + 1e-12
     assert summary["rules"]["oracle"]["spearman"] == pytest.approx(1.0)
+    # Up to the shape's symmetries no pick is worse than as scored (the identity is among them);
+    # the duck has none, so its figure is the same.
+    for rule, v in summary["rules"].items():
+        assert v["shape"]["mean"]["acc"] >= v["mean"]["acc"] - 1e-12
+        assert v["shape"]["per_object"]["1"] == pytest.approx(v["per_object"]["1"]["acc"])
     assert summary["settings"]["latent_cache_directions"] == 64  # the cache is the default
     assert summary["settings"]["verify"] == asdict(VerifyConfig())  # and so is the depth check
 
