@@ -291,7 +291,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--render-interval", type=int, default=1)
     p.add_argument("--particles", type=int, default=20)
     p.add_argument("--steps", type=int, default=None, help="Langevin steps of a full search (default: the preset's, "
-                   "50 for default and 100 for paper)")
+                   "40 for default and 100 for paper)")
     p.add_argument("--seed", type=int, default=0)
     add_pipeline_arguments(p)
     p.add_argument("--mask-noise", type=mask_noise, default=None, metavar="KIND=PX",

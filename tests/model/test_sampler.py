@@ -227,7 +227,7 @@ def test_at_k_above_one_the_refined_poses_are_rendered_again():
 def test_presets_set_their_full_search_steps():
     from model.pipeline import pipeline
 
-    assert pipeline("default").steps == InferenceParams().steps == 50
+    assert pipeline("default").steps == InferenceParams().steps == 40
     assert pipeline("paper").steps == 100  # the paper's standard inference configuration
     assert pipeline("paper", sampler="noise_scale=0.1").steps == 100
 
