@@ -202,6 +202,7 @@ class PoseEstimator:
     ):
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
+        self._paired_heads = self.model.score_net.paired_heads()
         self.sampler = sampler
         self.bf16 = bf16
         self.encoder_batch = encoder_batch
@@ -368,7 +369,7 @@ class PoseEstimator:
 
         def score_fn(z_o, R, t, time):
             scene = z_s if len(R) == len(z_s) else z_s.repeat(len(R) // len(z_s), 1, 1)
-            return self.model.score(scene, z_o, R, t, time)
+            return self.model.score(scene, z_o, R, t, time, self._paired_heads)
 
         def refine_fn(R: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
             points, normals, _ = clouds

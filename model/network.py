@@ -11,7 +11,7 @@ from torch import nn
 from .config import ModelConfig
 from .diffusion import noise_scales
 from .encoder import VNEncoder, equivariant_latent
-from .score_net import ScoreNet
+from .score_net import PairedMLP, ScoreNet
 
 
 class ScoreModel(nn.Module):
@@ -26,14 +26,17 @@ class ScoreModel(nn.Module):
         return equivariant_latent(self.encoder, points)
 
     def raw_score(
-        self, z_s: torch.Tensor, z_o: torch.Tensor, R: torch.Tensor, t: torch.Tensor, time: torch.Tensor
+        self, z_s: torch.Tensor, z_o: torch.Tensor, R: torch.Tensor, t: torch.Tensor, time: torch.Tensor,
+        paired: PairedMLP | None = None,
     ) -> torch.Tensor:
-        """The head's output ``f = std·scale·s (B, 6)``, which DSM trains towards ``−z``."""
-        return self.score_net(z_s, z_o, R, t, time, noise_scales(time, self.config.diffusion).to(z_s.dtype))
+        """The head's output ``f = std·scale·s (B, 6)``, which DSM trains towards ``−z``; ``paired``:
+        the split heads evaluated as one (``score_net.paired_heads()``, inference)."""
+        return self.score_net(z_s, z_o, R, t, time, noise_scales(time, self.config.diffusion).to(z_s.dtype), paired)
 
     def score(
-        self, z_s: torch.Tensor, z_o: torch.Tensor, R: torch.Tensor, t: torch.Tensor, time: torch.Tensor
+        self, z_s: torch.Tensor, z_o: torch.Tensor, R: torch.Tensor, t: torch.Tensor, time: torch.Tensor,
+        paired: PairedMLP | None = None,
     ) -> torch.Tensor:
         """The score ``s (B, 6) = [s_t, s_ω]`` of the noisy pose distribution at ``(R, t)``."""
-        f = self.raw_score(z_s, z_o, R, t, time)
+        f = self.raw_score(z_s, z_o, R, t, time, paired)
         return f / noise_scales(time, self.config.diffusion).to(f.dtype)

@@ -45,6 +45,55 @@ def mlp(d_in: int, config: ScoreNetConfig, d_out: int) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+class PairedMLP:
+    """Two MLPs of one shape (:func:`mlp`), evaluated together: each layer of both is one batched
+    product (``baddbmm`` over a stacked pair of weights) instead of two. On a CPU the split head's
+    cost is small matrix products and the calls around them, and the pair takes about 0.7 of the
+    time of the two alone, with the same result to float rounding. For inference only: it reads
+    the modules' weights, and stacks them again whenever an optimiser has changed them.
+    ``(B, d_in) -> (B, d_out_a + d_out_b)``."""
+
+    def __init__(self, a: nn.Sequential, b: nn.Sequential):
+        if [type(m) for m in a] != [type(m) for m in b]:
+            raise ValueError("paired MLPs must have the same layers")
+        self.pairs = [(la, lb) for la, lb in zip(a, b) if not isinstance(la, nn.Dropout)]
+        # An optimiser updates parameters in place, which bumps their version counters.
+        self._params = [p for la, lb in self.pairs for m in (la, lb) for p in m.parameters()]
+        self._version: tuple[int, ...] | None = None
+        self._stacked: list[tuple[torch.Tensor, ...] | None] = []
+
+    def _stack(self) -> None:
+        version = tuple(p._version for p in self._params)
+        if version == self._version:
+            return
+        self._stacked = []
+        for la, lb in self.pairs:
+            if isinstance(la, nn.Linear):
+                self._stacked.append((torch.stack([la.weight.T, lb.weight.T]).detach().contiguous(),
+                                      torch.stack([la.bias, lb.bias])[:, None].detach()))
+            elif isinstance(la, nn.LayerNorm):
+                self._stacked.append((torch.stack([la.weight, lb.weight])[:, None].detach(),
+                                      torch.stack([la.bias, lb.bias])[:, None].detach()))
+            else:
+                self._stacked.append(None)
+        self._version = version
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        self._stack()
+        h = x.expand(2, *x.shape)
+        for (la, _), stacked in zip(self.pairs, self._stacked):
+            if isinstance(la, nn.Linear):
+                weight, bias = stacked if stacked[0].dtype == h.dtype else (w.to(h.dtype) for w in stacked)
+                h = torch.baddbmm(bias, h, weight)
+            elif isinstance(la, nn.LayerNorm):
+                h = nn.functional.layer_norm(h, la.normalized_shape, eps=la.eps) * stacked[0] + stacked[1]
+            elif isinstance(la, nn.ReLU):
+                h = torch.relu(h)
+            else:
+                raise TypeError(f"PairedMLP: no pairing for {type(la).__name__}")
+        return torch.cat([h[0], h[1]], dim=-1)
+
+
 def to_hypothesis_frame(z: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     """``H̃⁻¹ z`` for latent vectors as points. ``z (B, D, 3)``, ``R (B, 3, 3)``, ``t (B, 3)``."""
     return (z - t[:, None, :]) @ R
@@ -80,12 +129,18 @@ class ScoreNet(nn.Module):
         else:
             self.head = mlp(d_in, config, 6)
 
+    def paired_heads(self) -> PairedMLP | None:
+        """The split heads as one :class:`PairedMLP` for inference (``forward(paired=...)``), or
+        ``None`` for a single head."""
+        return PairedMLP(self.translation_head, self.rotation_head) if self.config.heads == "split" else None
+
     def forward(
         self, z_s: torch.Tensor, z_o: torch.Tensor, R: torch.Tensor, t: torch.Tensor, time: torch.Tensor,
-        noise_std: torch.Tensor,
+        noise_std: torch.Tensor, paired: PairedMLP | None = None,
     ) -> torch.Tensor:
         """``z_s, z_o (B, D, 3)``, ``R (B, 3, 3)``, ``t (B, 3)``, ``time (B,)``, ``noise_std (B, 6)``
-        (the per-dimension noise std at ``time``) -> raw score ``(B, 6)``."""
+        (the per-dimension noise std at ``time``) -> raw score ``(B, 6)``. ``paired``: the split
+        heads of :meth:`paired_heads`, evaluated as one."""
         if self.config.frame == "hypothesis":
             # The latents' shape (centred, unit RMS) goes in apart from their position: the rotation
             # part then sees inputs that a translation error barely changes.
@@ -104,7 +159,9 @@ class ScoreNet(nn.Module):
                 parts.append(alignment_features(z_s, z_o))
         parts.append(self.time_embedding(time))
         features = torch.cat(parts, dim=-1)
-        if self.config.heads == "split":
+        if paired is not None:
+            out = paired(features)
+        elif self.config.heads == "split":
             out = torch.cat([self.translation_head(features), self.rotation_head(features)], dim=-1)
         else:
             out = self.head(features)

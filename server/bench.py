@@ -176,6 +176,7 @@ def drive(target: str, frames: list[Frame], clients: int, requests: int) -> dict
     another. Latency is each call's wall time at the client."""
     latencies: list[float] = []
     batch_sizes: list[int] = []
+    timings: list[tuple[float, float, float, float]] = []  # the server's preprocess, queue, inference, total ms
     errors: list[BaseException] = []
     lock = threading.Lock()
     start_line = threading.Barrier(clients + 1)
@@ -193,6 +194,8 @@ def drive(target: str, frames: list[Frame], clients: int, requests: int) -> dict
                     with lock:
                         latencies.append(elapsed)
                         batch_sizes.append(result.timing.batch_requests)
+                        t = result.timing
+                        timings.append((t.preprocess_ms, t.queue_ms, t.inference_ms, t.total_ms))
         except BaseException as exc:  # reported below: a bench must not hide a failed call
             with lock:
                 errors.append(exc)
@@ -209,9 +212,14 @@ def drive(target: str, frames: list[Frame], clients: int, requests: int) -> dict
     if errors:
         raise RuntimeError(f"bench: {len(errors)} of {clients} clients failed: {errors[0]!r}") from errors[0]
     lat = np.array(latencies)
+    preprocess, queue, inference, total = np.mean(timings, axis=0)
+    # Where a request's time goes: the server's own stages, and the rest of the client's wall time
+    # (gRPC, encoding and decoding the messages, the thread hand-offs).
     return {"clients": clients, "requests": len(lat), "poses_per_s": len(lat) / wall,
             "p50_ms": float(np.percentile(lat, 50) * 1e3), "p99_ms": float(np.percentile(lat, 99) * 1e3),
-            "mean_batch_requests": float(np.mean(batch_sizes))}
+            "mean_batch_requests": float(np.mean(batch_sizes)), "preprocess_ms": float(preprocess),
+            "queue_ms": float(queue), "inference_ms": float(inference),
+            "outside_ms": float(lat.mean() * 1e3 - total)}
 
 
 def format_accuracy(rows: list[dict], header: bool = True) -> str:
@@ -227,10 +235,12 @@ def format_accuracy(rows: list[dict], header: bool = True) -> str:
 
 
 def format_server(rows: list[dict], header: bool = True) -> str:
-    lines = [f"{'clients':>7} {'requests':>8} {'poses/s':>8} {'p50 ms':>8} {'p99 ms':>8} {'batch':>6}"] if header else []
+    lines = [f"{'clients':>7} {'requests':>8} {'poses/s':>8} {'p50 ms':>8} {'p99 ms':>8} {'batch':>6} "
+             f"{'preproc ms':>10} {'queue ms':>9} {'infer ms':>9} {'outside ms':>10}"] if header else []
     for r in rows:
         lines.append(f"{r['clients']:>7} {r['requests']:>8} {r['poses_per_s']:>8.2f} {r['p50_ms']:>8.0f} "
-                     f"{r['p99_ms']:>8.0f} {r['mean_batch_requests']:>6.1f}")
+                     f"{r['p99_ms']:>8.0f} {r['mean_batch_requests']:>6.1f} {r['preprocess_ms']:>10.1f} "
+                     f"{r['queue_ms']:>9.1f} {r['inference_ms']:>9.1f} {r['outside_ms']:>10.1f}")
     return "\n".join(lines)
 
 

@@ -52,3 +52,28 @@ def test_split_heads_separate_translation_and_rotation_parameters():
     assert model.score_net.translation_head is not model.score_net.rotation_head
     joint = ScoreModel(dataclasses.replace(tiny(), score_net=dataclasses.replace(tiny().score_net, heads="joint")))
     assert not hasattr(joint.score_net, "translation_head")
+
+
+def test_the_paired_split_heads_give_the_heads_scores_and_follow_their_training():
+    """The inference pairing of the two heads gives what the heads give, and after an optimiser
+    step it gives the new heads' scores, not those of the weights it first stacked."""
+    torch.manual_seed(0)
+    config = cpu()
+    model = randomised(ScoreModel(config))
+    paired = model.score_net.paired_heads()
+    B, D = 5, config.encoder.latent_vectors
+    z_s, z_o = torch.randn(B, D, 3), torch.randn(B, D, 3)
+    R, t, time = random_rotation(B), torch.randn(B, 3), torch.rand(B)
+    with torch.no_grad():
+        torch.testing.assert_close(model.score(z_s, z_o, R, t, time, paired), model.score(z_s, z_o, R, t, time),
+                                   rtol=1e-4, atol=1e-4)
+    before = model.score(z_s, z_o, R, t, time, paired).detach()
+    optimiser = torch.optim.SGD(model.score_net.parameters(), lr=0.1)
+    model.score(z_s, z_o, R, t, time).pow(2).sum().backward()
+    optimiser.step()
+    with torch.no_grad():
+        after = model.score(z_s, z_o, R, t, time, paired)
+        torch.testing.assert_close(after, model.score(z_s, z_o, R, t, time), rtol=1e-4, atol=1e-4)
+    assert not torch.allclose(after, before, atol=1e-3)
+    assert ScoreModel(dataclasses.replace(config, score_net=dataclasses.replace(config.score_net, heads="joint"))) \
+        .score_net.paired_heads() is None
