@@ -195,6 +195,9 @@ def test_bench_compares_modes_and_drives_the_server(dataset, tmp_path):
     assert [(r["clients"], r["requests"]) for r in report["server"]] == [(1, 2), (3, 6)]
     for r in report["server"]:
         assert 0 < r["p50_ms"] <= r["p99_ms"] and r["poses_per_s"] > 0 and 1 <= r["mean_batch_requests"] <= r["clients"]
+        # The server's own stages are inside what the client waited for.
+        assert r["inference_ms"] > 0 and r["preprocess_ms"] > 0 and r["queue_ms"] >= 0 and r["outside_ms"] >= 0
+        assert r["preprocess_ms"] + r["queue_ms"] + r["inference_ms"] <= r["p99_ms"]
     # One table per object, built in part 1 and loaded by the server in part 2.
     assert len(list((tmp_path / "cache").glob("*.safetensors"))) == len(load_models(dataset / "models"))
 
