@@ -155,11 +155,10 @@ def run_evaluation(
             errors = np.array([pose_error(R[i], t[i], g.R, g.t, points[g.obj_id], model.symmetric)
                                for i in range(len(hyps))]) / model.diameter
             checked = hyps[0].free_space_violation is not None  # what the engine did, not what it was told
-            shape = errors
-            if not model.symmetric:
-                if g.obj_id not in symmetries:
-                    symmetries[g.obj_id] = shape_symmetries(model)
-                shape = errors_up_to(R, t, g.R, g.t, points[g.obj_id], symmetries[g.obj_id]) / model.diameter
+            if not model.symmetric and g.obj_id not in symmetries:
+                symmetries[g.obj_id] = shape_symmetries(model)
+            turns = symmetries.get(g.obj_id, ())  # none kept for a declared-symmetric object (ADD-S)
+            shape = errors_up_to(R, t, g.R, g.t, points[g.obj_id], turns) / model.diameter if len(turns) else errors
             results.append(TargetResult(
                 scene_id, im_id, g.obj_id, model.symmetric, errors,
                 np.array([h.score_key for h in hyps]), np.array([h.latent_distance for h in hyps]), R, t, seconds,
@@ -206,6 +205,7 @@ def summarise(results: list[TargetResult]) -> dict:
             for o in obj_ids
         }
         shape = np.array([r.shape_error(rule) for r in results])
+        shape_per_object = {str(o): recall(shape[ids == o], ACC_THRESHOLD) for o in obj_ids}
         corr = np.array([rank_correlation(r.ranking_key(rule), r.errors) for r in results])
         summary["rules"][rule] = {
             "mean": {"acc": float(np.mean([v["acc"] for v in per_object.values()])),
@@ -214,8 +214,7 @@ def summarise(results: list[TargetResult]) -> dict:
             "spearman": float(np.nanmean(corr[:, 0])) if np.isfinite(corr[:, 0]).any() else float("nan"),
             "kendall": float(np.nanmean(corr[:, 1])) if np.isfinite(corr[:, 1]).any() else float("nan"),
             "per_object": per_object,
-            "shape": {"mean": {"acc": float(np.mean([recall(shape[ids == o], ACC_THRESHOLD) for o in obj_ids]))},
-                      "per_object": {str(o): recall(shape[ids == o], ACC_THRESHOLD) for o in obj_ids}},
+            "shape": {"mean": {"acc": float(np.mean(list(shape_per_object.values())))}, "per_object": shape_per_object},
         }
     return summary
 

@@ -60,13 +60,13 @@ class Plan:
 
 def stage_seconds(schedule: Plan, objects: int, device: str, mask_draws: int = 2) -> dict[str, float]:
     """What each stage should take, from the rates measured above: ``name -> seconds``."""
-    speed = 10.0 if device.startswith("cuda") else 1.0
+    kind = "cuda" if device.startswith("cuda") else "cpu"
+    speed = 10.0 if kind == "cuda" else 1.0
     eval_images = sum(max(2, min(n, schedule.images_per_object // 10)) for _, _, n, _ in SPLITS.values() if n) * objects
     train_clouds = schedule.images_per_object * objects * TARGETS_PER_IMAGE * mask_draws
     return {
         "render": RENDER_S_PER_IMAGE * (schedule.images_per_object * objects + eval_images),
-        "train": schedule.steps / HEAD_STEPS_PER_S["cuda" if device.startswith("cuda") else "cpu"]
-        + ENCODE_S_PER_CLOUD * train_clouds / speed,
+        "train": schedule.steps / HEAD_STEPS_PER_S[kind] + ENCODE_S_PER_CLOUD * train_clouds / speed,
         "tables": TABLE_S_PER_OBJECT * objects / speed,
         "evaluate": EVAL_S_PER_TARGET * TARGETS_PER_IMAGE * eval_images * 2 / 3 / speed,  # test and held-out
     }

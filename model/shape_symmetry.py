@@ -14,8 +14,10 @@ is within ``tolerance`` diameters of the same distance between two independent s
 unturned surface (the sampling's own floor, which an exact symmetry reaches).
 
 Example:
+    >>> import trimesh
     >>> from model.data.objects import make_object
-    >>> box = make_object(1, "box", *box_mesh(0.10, 0.06, 0.03))
+    >>> mesh = trimesh.creation.box((0.10, 0.06, 0.03))
+    >>> box = make_object(1, "box", mesh.vertices, mesh.faces)
     >>> len(shape_symmetries(box))  # the three 180° turns of a cuboid
     3
 """
@@ -27,7 +29,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from model.data.objects import ObjectModel
+from model.data.objects import ObjectModel, surface_samples
 
 ORDERS = (2, 3, 4, 6, 8)
 
@@ -35,22 +37,13 @@ ORDERS = (2, 3, 4, 6, 8)
 @dataclass(frozen=True)
 class SymmetryConfig:
     samples: int = 8000  # surface samples each for the turned and the reference surface
-    # Diameters above the sampling floor. On the 21 YCB-V and the 10 bundled meshes (2026-12-17) the
-    # turns of the cuboids, cans and cylinders sit at most 0.0063 above it, the nearest turn that is
-    # not a symmetry (a can's top and bottom swapped, YCB-V 4 and 9) 0.0088, the rest above 0.01.
+    # Diameters above the sampling floor. Half turns about the principal axes of the 21 YCB-V and
+    # the 10 bundled meshes (2026-12-17, seed 0): the kept ones sit at most 0.0064 above it (YCB-V
+    # 17), the nearest turns that are not kept are YCB-V 9's end-for-end turn (the potted meat can,
+    # a rounded box with one distinguishable end) just above 0.007, then 0.0078 (YCB-V 4) and
+    # 0.0079 (YCB-V 10): 9 is a borderline case of the rule.
     tolerance: float = 0.007
     seed: int = 0
-
-
-def surface_samples(obj: ObjectModel, n: int, rng: np.random.Generator) -> np.ndarray:
-    """``(n, 3)`` points drawn uniformly over the mesh surface, metres, model frame."""
-    areas = obj.face_areas
-    faces = rng.choice(len(obj.faces), n, p=areas / areas.sum())
-    a, b = rng.random((2, n, 1))
-    flip = a + b > 1  # fold the unit square onto the triangle
-    a, b = np.where(flip, 1 - a, a), np.where(flip, 1 - b, b)
-    tri = obj.vertices[obj.faces[faces]]
-    return tri[:, 0] + a * (tri[:, 1] - tri[:, 0]) + b * (tri[:, 2] - tri[:, 0])
 
 
 def discrepancy(reference: cKDTree, points: np.ndarray, T: np.ndarray) -> float:
@@ -136,12 +129,3 @@ def errors_up_to(R_e: np.ndarray, t_e: np.ndarray, R_g: np.ndarray, t_g: np.ndar
         best = np.minimum(best, np.linalg.norm(est - truth, axis=-1).mean(-1))
     return best
 
-
-def box_mesh(x: float, y: float, z: float) -> tuple[np.ndarray, np.ndarray]:
-    """A cuboid's ``vertices (8, 3)`` and outward ``faces (12, 3)``, centred on the origin, from its
-    sides, metres: the shape of YCB-V's boxes, for tests and examples."""
-    corners = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], dtype=float)
-    vertices = corners * np.array([x, y, z]) / 2
-    faces = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
-                      [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
-    return vertices, faces

@@ -28,7 +28,7 @@ import numpy as np
 from client import InferenceParams as WireParams
 from client import PoseClient
 from client.bop import read_scene
-from client.types import Frame
+from client.types import Frame, Timing
 from model.data.objects import load_models
 from model.engine import InferenceParams, ObjectCloud, PoseEstimator
 from model.pipeline import PRESETS, pipeline
@@ -175,8 +175,7 @@ def drive(target: str, frames: list[Frame], clients: int, requests: int) -> dict
     """``clients`` threads, each with its own connection, sending ``requests`` frames one after
     another. Latency is each call's wall time at the client."""
     latencies: list[float] = []
-    batch_sizes: list[int] = []
-    timings: list[tuple[float, float, float, float]] = []  # the server's preprocess, queue, inference, total ms
+    timings: list[Timing] = []  # each response's, the server's account of the request
     errors: list[BaseException] = []
     lock = threading.Lock()
     start_line = threading.Barrier(clients + 1)
@@ -193,9 +192,7 @@ def drive(target: str, frames: list[Frame], clients: int, requests: int) -> dict
                     elapsed = time.perf_counter() - t0
                     with lock:
                         latencies.append(elapsed)
-                        batch_sizes.append(result.timing.batch_requests)
-                        t = result.timing
-                        timings.append((t.preprocess_ms, t.queue_ms, t.inference_ms, t.total_ms))
+                        timings.append(result.timing)
         except BaseException as exc:  # reported below: a bench must not hide a failed call
             with lock:
                 errors.append(exc)
@@ -212,12 +209,13 @@ def drive(target: str, frames: list[Frame], clients: int, requests: int) -> dict
     if errors:
         raise RuntimeError(f"bench: {len(errors)} of {clients} clients failed: {errors[0]!r}") from errors[0]
     lat = np.array(latencies)
-    preprocess, queue, inference, total = np.mean(timings, axis=0)
+    preprocess, queue, inference, total, batch = np.mean(
+        [(t.preprocess_ms, t.queue_ms, t.inference_ms, t.total_ms, t.batch_requests) for t in timings], axis=0)
     # Where a request's time goes: the server's own stages, and the rest of the client's wall time
     # (gRPC, encoding and decoding the messages, the thread hand-offs).
     return {"clients": clients, "requests": len(lat), "poses_per_s": len(lat) / wall,
             "p50_ms": float(np.percentile(lat, 50) * 1e3), "p99_ms": float(np.percentile(lat, 99) * 1e3),
-            "mean_batch_requests": float(np.mean(batch_sizes)), "preprocess_ms": float(preprocess),
+            "mean_batch_requests": float(batch), "preprocess_ms": float(preprocess),
             "queue_ms": float(queue), "inference_ms": float(inference),
             "outside_ms": float(lat.mean() * 1e3 - total)}
 

@@ -24,7 +24,7 @@ from scipy.spatial import cKDTree
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from model.data.depth_render import PosedMesh, render  # noqa: E402
-from model.data.objects import ContinuousSymmetry, ObjectModel, make_object, save_models  # noqa: E402
+from model.data.objects import ContinuousSymmetry, ObjectModel, make_object, save_models, surface_samples  # noqa: E402
 from model.data.pointcloud import CameraIntrinsics  # noqa: E402
 from model.data.scene import look_at  # noqa: E402
 
@@ -159,15 +159,6 @@ def visible_faces(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
         view = render([PosedMesh.from_pose(vertices, faces, R, t)], camera)
         seen[view.face[view.face >= 0]] = True
     return seen
-
-
-def surface_samples(obj: ObjectModel, count: int, rng: np.random.Generator) -> np.ndarray:
-    """(count, 3) points spread uniformly over the surface (area-weighted)."""
-    tri = obj.vertices[obj.faces]
-    face = rng.choice(len(obj.faces), size=count, p=obj.face_areas / obj.face_areas.sum())
-    r1, r2 = rng.random(count), rng.random(count)
-    s = np.sqrt(r1)
-    return (1 - s)[:, None] * tri[face, 0] + (s * (1 - r2))[:, None] * tri[face, 1] + (s * r2)[:, None] * tri[face, 2]
 
 
 def check_symmetries(obj: ObjectModel, rng: np.random.Generator) -> float:

@@ -124,6 +124,15 @@ def object_cloud(
     return obj.face_centroids[chosen], obj.face_normals[chosen]
 
 
+def surface_samples(obj: ObjectModel, count: int, rng: np.random.Generator) -> np.ndarray:
+    """(count, 3) points spread uniformly over the surface (area-weighted), metres, model frame."""
+    tri = obj.vertices[obj.faces]
+    face = rng.choice(len(obj.faces), size=count, p=obj.face_areas / obj.face_areas.sum())
+    r1, r2 = rng.random(count), rng.random(count)
+    s = np.sqrt(r1)
+    return (1 - s)[:, None] * tri[face, 0] + (s * (1 - r2))[:, None] * tri[face, 1] + (s * r2)[:, None] * tri[face, 2]
+
+
 def symmetry_transformations(obj: ObjectModel, max_step: float = 0.01) -> np.ndarray:
     """(S, 4, 4) all symmetry transforms, identity first, t in m.
 

@@ -1,10 +1,17 @@
 import numpy as np
 import pytest
+import trimesh
 from scipy.spatial.transform import Rotation
 
 from model.data.objects import make_object
 from model.metrics import add
-from model.shape_symmetry import box_mesh, closure, errors_up_to, shape_symmetries, turn
+from model.shape_symmetry import closure, errors_up_to, shape_symmetries, turn
+
+
+def box_mesh(x: float, y: float, z: float) -> tuple[np.ndarray, np.ndarray]:
+    """A cuboid's vertices and faces, centred on the origin, sides in metres."""
+    mesh = trimesh.creation.box((x, y, z))
+    return np.asarray(mesh.vertices), np.asarray(mesh.faces)
 
 
 def angles(transforms: np.ndarray) -> list[int]:
