@@ -5,13 +5,16 @@ t in mm, one row per target for the hypothesis chosen by ``--selection``), ``sum
 (ACC-0.1 and AUC per object and on average, for four selection rules: score, latent, single
 particle, oracle; plus each rule's rank correlation with the true ranking of the particles, and its
 ACC-0.1 up to the symmetries of each object's shape, :mod:`model.shape_symmetry`), and
-``recall.png`` (recall against threshold).
+``recall.png`` (recall against threshold). Each finished image's targets are also kept under
+``targets/`` (:func:`save_records`), so ``--resume`` carries an interrupted run on where it stopped.
 """
 from __future__ import annotations
 
 import argparse
 import csv
 import json
+import os
+import sys
 import time
 from dataclasses import asdict, dataclass, field
 from itertools import groupby
@@ -90,7 +93,7 @@ def metric_points(vertices: np.ndarray) -> np.ndarray:
 def run_evaluation(
     estimator: PoseEstimator, data: Path, split: str, params: InferenceParams, limit: int | None = None,
     progress: bool = True, min_visib_fract: float = 0.1, per_target: bool = False,
-    mask_noise: MaskNoise | None = None, clean: CleanConfig | None = CleanConfig(),
+    mask_noise: MaskNoise | None = None, clean: CleanConfig | None = CleanConfig(), records: Path | None = None,
 ) -> list[TargetResult]:
     """Estimate every target and measure every particle. The targets of an image share one batch
     and its wall time, unless ``per_target``: then each is its own request, timed alone.
@@ -98,7 +101,11 @@ def run_evaluation(
     ``mask_noise`` corrupts each target's mask first, drawn from (params.seed, scene, image, gt
     index), so every run of the same split corrupts it alike; ``clean`` cleans it
     (:mod:`model.data.clean`; None passes the mask through). A target left with no point is
-    counted as failed, with every particle's error infinite."""
+    counted as failed, with every particle's error infinite.
+
+    ``records``: a folder where each image's results are saved once it is done, and where the
+    images saved by an earlier run of the same settings are read back instead of estimated again.
+    The per-request seeds make a resumed run's results those of an uninterrupted one."""
     from model.data.bop import iter_targets
     from model.data.objects import load_models
 
@@ -107,6 +114,10 @@ def run_evaluation(
     points = {k: metric_points(m.vertices) for k, m in models.items()}
     symmetries: dict[int, np.ndarray] = {}  # shape symmetries of the asymmetric objects met so far
     targets = iter_targets(data / split, min_visib_fract=min_visib_fract)
+    done = {}
+    if records is not None:
+        records.mkdir(parents=True, exist_ok=True)
+        done = {f.stem: f for f in records.glob("*.npz")}
     results: list[TargetResult] = []
     bar = None
     if progress:
@@ -114,6 +125,16 @@ def run_evaluation(
 
         bar = tqdm(desc="evaluate", unit="target", total=limit)
     for (scene_id, im_id), group in groupby(targets, key=lambda g: (g.scene_id, g.im_id)):
+        image = record_name(scene_id, im_id)
+        if image in done:
+            saved = load_records(done[image])
+            results += saved[: None if limit is None else max(0, limit - len(results))]
+            if bar is not None:
+                bar.update(len(saved))
+            if limit is not None and len(results) >= limit:
+                break
+            continue
+        first = len(results)
         observed = []
         for g in group:
             mask = g.mask
@@ -126,6 +147,7 @@ def run_evaluation(
                 results.append(_failed(g, models[g.obj_id].symmetric, params.particles))
                 continue
             observed.append((g, cloud))
+        truncated = limit is not None and len(observed) > limit - len(results)
         if limit is not None:
             observed = observed[: max(0, limit - len(results))]
         if not observed:
@@ -165,6 +187,8 @@ def run_evaluation(
                 np.array([h.free_space_violation for h in hyps]) if checked else None,
                 estimator.verify.weight if checked else 0.0, stages, shape,
             ))
+        if records is not None and not truncated:  # an image cut short by the limit is not complete
+            save_records(records / f"{image}.npz", results[first:])
         if bar is not None:
             bar.update(len(group))
             sel = np.array([r.errors[r.pick("score")] for r in results])
@@ -176,6 +200,50 @@ def run_evaluation(
     if not results:
         raise ValueError(f"evaluate: no target with visible depth in {data / split}")
     return results
+
+
+def record_name(scene_id: int, im_id: int) -> str:
+    return f"{scene_id:06d}_{im_id:06d}"
+
+
+def save_records(path: Path, results: list[TargetResult]) -> None:
+    """One image's results as an .npz of stacked arrays (no pickles), written whole or not at all.
+    Absent optional fields are stored as NaN rows with a flag."""
+    P = len(results[0].errors)
+    nan = np.full(P, np.nan)
+    arrays = {
+        "ids": np.array([[r.scene_id, r.im_id, r.obj_id] for r in results], dtype=np.int64),
+        "symmetric": np.array([r.symmetric for r in results]),
+        "errors": np.stack([r.errors for r in results]),
+        "score_key": np.stack([r.score_key for r in results]),
+        "latent": np.stack([r.latent for r in results]),
+        "R": np.stack([r.R for r in results]),
+        "t": np.stack([r.t for r in results]),
+        "seconds": np.array([r.seconds for r in results]),
+        "verified": np.array([r.violation is not None for r in results]),
+        "violation": np.stack([nan if r.violation is None else r.violation for r in results]),
+        "verify_weight": np.array([r.verify_weight for r in results]),
+        "shaped": np.array([r.shape_errors is not None for r in results]),
+        "shape_errors": np.stack([nan if r.shape_errors is None else r.shape_errors for r in results]),
+        "stages": np.array([json.dumps(r.stages) for r in results]),
+    }
+    tmp = path.with_name(path.name + ".part")
+    with open(tmp, "wb") as fh:
+        np.savez(fh, **arrays)
+    os.replace(tmp, path)
+
+
+def load_records(path: Path) -> list[TargetResult]:
+    """The results :func:`save_records` wrote."""
+    with np.load(path, allow_pickle=False) as a:
+        a = {k: a[k] for k in a.files}
+    return [
+        TargetResult(int(ids[0]), int(ids[1]), int(ids[2]), bool(a["symmetric"][i]), a["errors"][i],
+                     a["score_key"][i], a["latent"][i], a["R"][i], a["t"][i], float(a["seconds"][i]),
+                     a["violation"][i] if a["verified"][i] else None, float(a["verify_weight"][i]),
+                     json.loads(str(a["stages"][i])), a["shape_errors"][i] if a["shaped"][i] else None)
+        for i, ids in enumerate(a["ids"])
+    ]
 
 
 def _failed(g, symmetric: bool, particles: int) -> TargetResult:
@@ -299,6 +367,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--clean", action=argparse.BooleanOptionalAction, default=True,
                    help="clean each mask against the depth before estimating (the default; model.data.clean)")
     p.add_argument("--limit", type=int, default=None, help="evaluate only the first N targets")
+    p.add_argument("--resume", action="store_true",
+                   help="carry on an interrupted run into the same --out with the same settings: the images it "
+                        "finished (OUT/targets) are read back, not estimated again")
     p.add_argument("--bf16", action="store_true", help="encode under bf16 autocast")
     p.add_argument("--compile", action="store_true", help="torch.compile the encoder")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
@@ -365,6 +436,27 @@ def cache_config(args: argparse.Namespace) -> LatentCacheConfig:
     return LatentCacheConfig(directions=args.cache_directions, cache_dir=args.cache_dir or default_cache_dir())
 
 
+def start_records(out: Path, settings: dict, resume: bool) -> Path:
+    """The records folder of a run into ``out``: emptied for a new run; for a resumed one, kept when
+    the earlier run's settings (``out/settings.json``) are these, else a ValueError naming the
+    settings that differ, since mixing two settings' results would report neither."""
+    records = out / "targets"
+    stored = out / "settings.json"
+    settings = json.loads(json.dumps(settings))  # as it reads back: tuples become lists
+    if resume and stored.exists():
+        before = json.loads(stored.read_text())
+        changed = sorted(k for k in settings.keys() | before.keys() if settings.get(k) != before.get(k))
+        if changed:
+            raise ValueError(f"--resume: {out} holds a run with other settings ({', '.join(changed)}); "
+                             "use another --out or the same settings")
+    else:
+        for f in records.glob("*.npz") if records.exists() else ():
+            f.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+    stored.write_text(json.dumps(settings, indent=2))
+    return records
+
+
 def run(args: argparse.Namespace) -> int:
     from .bundle import checkpoint_of
 
@@ -381,17 +473,22 @@ def run(args: argparse.Namespace) -> int:
     params = InferenceParams(particles=args.particles, steps=args.steps or pipe.steps, render_interval=args.render_interval,
                              selection=args.selection, seed=args.seed)
     clean = CleanConfig() if args.clean else None
+    settings = {**asdict(params), "checkpoint": str(args.checkpoint), "data": str(args.data),
+                "split": args.split, "bf16": args.bf16, "compile": args.compile, "device": args.device,
+                "latent_cache_directions": args.cache_directions if args.latent_cache else None,
+                "preset": args.preset, "sampler": asdict(pipe.sampler), "refine": asdict(refine) if refine else None,
+                "verify": asdict(verify) if verify else None,
+                "mask_noise": asdict(args.mask_noise) if args.mask_noise else None,
+                "clean": asdict(clean) if clean else None}
+    try:
+        records = start_records(args.out, settings, args.resume)
+    except ValueError as e:
+        print(f"evaluate: {e}", file=sys.stderr)
+        return 2
     results = run_evaluation(estimator, args.data, args.split, params, limit=args.limit, mask_noise=args.mask_noise,
-                             clean=clean)
-    args.out.mkdir(parents=True, exist_ok=True)
+                             clean=clean, records=records)
     summary = summarise(results)
-    summary["settings"] = {**asdict(params), "checkpoint": str(args.checkpoint), "data": str(args.data),
-                           "split": args.split, "bf16": args.bf16, "compile": args.compile, "device": args.device,
-                           "latent_cache_directions": args.cache_directions if args.latent_cache else None,
-                           "preset": args.preset, "sampler": asdict(pipe.sampler), "refine": asdict(refine) if refine else None,
-                           "verify": asdict(verify) if verify else None,
-                           "mask_noise": asdict(args.mask_noise) if args.mask_noise else None,
-                           "clean": asdict(clean) if clean else None}
+    summary["settings"] = settings
     write_csv(args.out / "results.csv", results, args.selection)
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
     plot_recall(args.out / "recall.png", results)

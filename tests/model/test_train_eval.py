@@ -16,7 +16,7 @@ from model.cli import main as cli
 from model.config import tiny
 from model.data.bop import iter_targets
 from model.data.objects import load_models
-from model.evaluate import read_csv, summarise
+from model.evaluate import load_records, read_csv, summarise
 from model.metrics import ACC_THRESHOLD, pose_error, recall
 from model.network import ScoreModel
 from model.train import TrainConfig, Trainer, fit, make_batch
@@ -90,6 +90,49 @@ def test_evaluate_writes_a_csv_whose_rows_recompute_the_summary(dataset, tmp_pat
         assert v["shape"]["per_object"]["1"] == pytest.approx(v["per_object"]["1"]["acc"])
     assert summary["settings"]["latent_cache_directions"] == 64  # the cache is the default
     assert summary["settings"]["verify"] == asdict(VerifyConfig())  # and so is the depth check
+
+
+def test_an_interrupted_evaluation_resumes_where_it_stopped_with_the_same_results(dataset, tmp_path, monkeypatch):
+    from model.engine import PoseEstimator
+
+    save_checkpoint(ScoreModel(tiny()), tmp_path / "m")
+    args = ["evaluate", "--data", str(dataset), "--checkpoint", str(tmp_path / "m"), "--particles", "3", "--steps",
+            "3", "--cache-directions", "64"]
+    assert cli([*args, "--out", str(tmp_path / "whole")]) == 0
+    whole = json.loads((tmp_path / "whole" / "summary.json").read_text())
+    assert whole["targets"] >= 3
+    estimated = []
+    real = PoseEstimator.estimate_batch
+
+    def counting(self, requests):
+        estimated.extend(requests)
+        return real(self, requests)
+
+    monkeypatch.setattr(PoseEstimator, "estimate_batch", counting)
+    assert cli([*args, "--out", str(tmp_path / "part"), "--limit", "2"]) == 0  # a run stopped part way
+    kept = sum(len(load_records(f)) for f in (tmp_path / "part" / "targets").glob("*.npz"))
+    assert kept == 2
+    before = len(estimated)
+    assert cli([*args, "--out", str(tmp_path / "part"), "--resume"]) == 0
+    resumed = json.loads((tmp_path / "part" / "summary.json").read_text())
+    assert len(estimated) - before == whole["targets"] - kept  # the kept images were read, not estimated
+    assert resumed["rules"] == whole["rules"] and resumed["targets"] == whole["targets"]
+    poses = [[r[k] for k in ("scene_id", "im_id", "obj_id")] + list(r["R"].ravel()) + list(r["t"]) for r in
+             read_csv(tmp_path / "part" / "results.csv")]
+    assert poses == [[r[k] for k in ("scene_id", "im_id", "obj_id")] + list(r["R"].ravel()) + list(r["t"]) for r in
+                     read_csv(tmp_path / "whole" / "results.csv")]
+
+
+def test_a_resume_with_other_settings_is_refused_naming_them(dataset, tmp_path, capsys):
+    save_checkpoint(ScoreModel(tiny()), tmp_path / "m")
+    args = ["evaluate", "--data", str(dataset), "--checkpoint", str(tmp_path / "m"), "--particles", "2",
+            "--cache-directions", "64", "--limit", "2", "--out", str(tmp_path / "eval")]
+    assert cli([*args, "--steps", "2"]) == 0
+    assert cli([*args, "--steps", "3", "--resume"]) == 2
+    assert "steps" in capsys.readouterr().err
+    # A new run (no --resume) into the same folder starts afresh.
+    assert cli([*args, "--steps", "3"]) == 0
+    assert json.loads((tmp_path / "eval" / "summary.json").read_text())["settings"]["steps"] == 3
 
 
 def test_evaluate_renders_the_object_without_the_cache(dataset, tmp_path):
