@@ -210,7 +210,8 @@ def from_settings(config: type, text: str, base: Any = None):
         default = getattr(config, name)
         try:
             if isinstance(default, tuple):
-                out[name] = tuple(float(x) for x in value.split(":"))
+                item = type(default[0]) if default else float
+                out[name] = tuple(item(x) for x in value.split(":"))
             else:
                 out[name] = value if isinstance(default, str) else type(default)(value)
         except ValueError:

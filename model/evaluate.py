@@ -366,6 +366,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "of up to PX), drawn per target from --seed")
     p.add_argument("--clean", action=argparse.BooleanOptionalAction, default=True,
                    help="clean each mask against the depth before estimating (the default; model.data.clean)")
+    p.add_argument("--clean-settings", type=settings_of(CleanConfig), default="", metavar="FIELD=VALUE,...",
+                   help="mask-cleaning settings over the defaults, e.g. 'rim_ratio=0' (model.data.clean)")
     p.add_argument("--limit", type=int, default=None, help="evaluate only the first N targets")
     p.add_argument("--resume", action="store_true",
                    help="carry on an interrupted run into the same --out with the same settings: the images it "
@@ -472,7 +474,7 @@ def run(args: argparse.Namespace) -> int:
                                               sampler=pipe.sampler, refine=refine, verify=verify)
     params = InferenceParams(particles=args.particles, steps=args.steps or pipe.steps, render_interval=args.render_interval,
                              selection=args.selection, seed=args.seed)
-    clean = CleanConfig() if args.clean else None
+    clean = from_settings(CleanConfig, args.clean_settings) if args.clean else None
     settings = {**asdict(params), "checkpoint": str(args.checkpoint), "data": str(args.data),
                 "split": args.split, "bf16": args.bf16, "compile": args.compile, "device": args.device,
                 "latent_cache_directions": args.cache_directions if args.latent_cache else None,

@@ -89,6 +89,53 @@ def test_an_object_split_by_an_occluder_keeps_both_parts():
     assert (result.mask == mask).all()
 
 
+def square_before_a_wall(part_depth: float | None = None):
+    """A 40 px square at 0.8 m before a wall at 1.0 m, and, with ``part_depth``, a 3 px wide part
+    beside it at that depth (a handle peeking out behind the body)."""
+    depth = np.full((CAM.height, CAM.width), 1.0)
+    depth[40:80, 60:100] = 0.8
+    truth = depth < 1.0
+    if part_depth is not None:
+        depth[50:70, 100:103] = part_depth
+        truth = depth < 1.0
+    return depth, truth
+
+
+NO_PLANE = dict(plane_min_inliers=1.1)  # the wall is a plane: leave it to the rule under test
+
+
+def test_the_background_band_a_grown_mask_sees_past_the_silhouette_is_dropped():
+    depth, truth = square_before_a_wall()
+    grown = grow(truth, 4)
+    # A large object: the wall 20 cm behind is within its diameter, which the diameter rule allows.
+    result = clean_mask(depth, grown, CAM, diameter_m=0.3, config=CleanConfig(**NO_PLANE))
+    assert (result.mask == truth).all()
+    assert result.dropped["rim"] == (grown & ~truth).sum()
+    # The rule is what drops it: without it, the band touching the object stays.
+    kept = clean_mask(depth, grown, CAM, diameter_m=0.3, config=CleanConfig(**NO_PLANE, rim_ratio=0.0)).mask
+    assert (kept & ~truth).sum() == (grown & ~truth).sum()
+
+
+@pytest.mark.parametrize("part_depth", [0.83, 0.9], ids=["nearer_than_the_gap", "beyond_the_gap"])
+def test_a_handle_peeking_out_behind_the_body_stays(part_depth):
+    """3 or 10 cm behind the body, across a depth edge, thin: the background band's look, but the
+    wall beyond it lies deeper still, where background would go on into the rest of the scene."""
+    depth, truth = square_before_a_wall(part_depth)
+    diameter = 0.15  # the part lies within it of the body, so the diameter rule keeps it too
+    for mask in (truth, grow(truth, 2)):
+        result = clean_mask(depth, mask, CAM, diameter_m=diameter, config=CleanConfig(**NO_PLANE))
+        assert (result.mask & truth).sum() == truth.sum()
+
+
+def test_a_thick_surface_behind_the_object_stays():
+    """A cup seen from above: its inside, behind the rim, fills the middle of the mask."""
+    depth, _ = square_before_a_wall()
+    depth[50:70, 70:90] = 0.95  # the inside, 15 cm behind the rim: more than the gap test allows
+    mask = depth < 1.0
+    result = clean_mask(depth, mask, CAM, diameter_m=0.2, config=CleanConfig(**NO_PLANE))
+    assert result.dropped["rim"] == 0 and (result.mask == mask).all()
+
+
 def test_points_beyond_the_diameter_and_specks_are_dropped():
     depth = np.zeros((CAM.height, CAM.width))
     depth[40:80, 40:80] = 0.8  # the object: a 4.3 cm square at 0.8 m
@@ -135,6 +182,8 @@ def test_cleaning_works_on_a_window_but_answers_for_the_image(scene):
 def test_bad_settings_are_refused():
     with pytest.raises(ValueError, match="jump_m"):
         CleanConfig(jump_m=-1)
+    with pytest.raises(ValueError, match="rim_gap"):
+        CleanConfig(rim_gap=-0.1)
     with pytest.raises(ValueError, match="plane_ring_px"):
         CleanConfig(plane_ring_px=(5, 2))
 

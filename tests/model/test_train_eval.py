@@ -303,3 +303,18 @@ def test_evaluate_refuses_a_bad_icp_setting_naming_it(dataset, tmp_path, capsys)
     assert exit_info.value.code == 2
     err = capsys.readouterr().err
     assert "--icp" in err and "iterations" in err
+
+
+def test_evaluate_takes_mask_cleaning_settings_and_refuses_a_bad_one(dataset, tmp_path, capsys):
+    save_checkpoint(ScoreModel(tiny()), tmp_path / "m")
+    args = ["evaluate", "--data", str(dataset), "--checkpoint", str(tmp_path / "m"), "--particles", "2", "--steps",
+            "2", "--cache-directions", "64", "--limit", "1", "--out", str(tmp_path / "eval")]
+    assert cli([*args, "--clean-settings", "rim_ratio=0,plane_ring_px=2:9"]) == 0
+    clean = json.loads((tmp_path / "eval" / "summary.json").read_text())["settings"]["clean"]
+    assert clean["rim_ratio"] == 0.0 and clean["plane_ring_px"] == [2, 9]
+    assert all(type(px) is int for px in clean["plane_ring_px"])  # typed as the default's items
+    with pytest.raises(SystemExit) as exit_info:
+        cli([*args, "--clean-settings", "rim_ratio=-1"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "--clean-settings" in err and "rim_ratio" in err
