@@ -469,9 +469,6 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     pipe = pipeline_of(args)
     refine, verify = pipe.refine, pipe.verify
-    estimator = PoseEstimator.from_checkpoint(args.checkpoint, device=args.device, bf16=args.bf16, compile=args.compile,
-                                              latent_cache=cache_config(args) if args.latent_cache else None,
-                                              sampler=pipe.sampler, refine=refine, verify=verify)
     params = InferenceParams(particles=args.particles, steps=args.steps or pipe.steps, render_interval=args.render_interval,
                              selection=args.selection, seed=args.seed)
     clean = from_settings(CleanConfig, args.clean_settings) if args.clean else None
@@ -487,6 +484,10 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"evaluate: {e}", file=sys.stderr)
         return 2
+    # After the records: a refused resume loads no model and builds no table.
+    estimator = PoseEstimator.from_checkpoint(args.checkpoint, device=args.device, bf16=args.bf16, compile=args.compile,
+                                              latent_cache=cache_config(args) if args.latent_cache else None,
+                                              sampler=pipe.sampler, refine=refine, verify=verify)
     results = run_evaluation(estimator, args.data, args.split, params, limit=args.limit, mask_noise=args.mask_noise,
                              clean=clean, records=records)
     summary = summarise(results)

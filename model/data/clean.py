@@ -146,13 +146,16 @@ def _clean_window(depth_m: np.ndarray, mask: np.ndarray, intrinsics: CameraIntri
     if main >= 0:
         # Surfaces touching the main one, or within ``attached_m`` of it in space, are the object's
         # own parts (a mug's handle) as often as not: they stay.
-        attached = _neighbours_of(labels, main) | _close_to(points, labels, main, config.attached_m)
+        # 4-neighbour pairs of a main-surface pixel and another surface's (across a depth edge)
+        at_main, at_other = _neighbour_pairs(labels == main, (labels >= 0) & (labels != main))
+        touching = set(np.unique(labels.ravel()[at_other]).tolist())
+        attached = touching | _close_to(points, labels, main, config.attached_m)
         apart = _beyond_background(depth_m, labels, main, plane, attached, config)
         drop = np.isin(labels, list(apart)) & kept
         result.dropped["discontinuity"] = int(drop.sum())
         kept &= ~drop
         known_background = (~mask | on_plane) & (depth_m > 0)
-        rims = _rims(depth_m, labels, main, mask, known_background, config, config.rim_gap * diameter_m)
+        rims = _rims(depth_m, labels, main, (at_main, at_other), mask, known_background, diameter_m, config)
         rim = np.isin(labels, list(rims)) & kept
         result.dropped["rim"] = int(rim.sum())
         kept &= ~rim
@@ -181,6 +184,11 @@ def _jump(z: np.ndarray, config: CleanConfig) -> np.ndarray:
     return config.jump_m + config.jump_per_m2 * z ** 2
 
 
+def _smooth(za: np.ndarray, zb: np.ndarray, config: CleanConfig) -> np.ndarray:
+    """Whether neighbouring depths ``za, zb`` lie on one surface: no jump between them."""
+    return np.abs(za - zb) <= _jump(np.minimum(za, zb), config)
+
+
 def _surfaces(depth_m: np.ndarray, keep: np.ndarray, config: CleanConfig) -> tuple[np.ndarray, int]:
     """(H, W) int surface labels (-1 off ``keep``) and the largest surface's label (-1 if none)."""
     index = np.full(keep.shape, -1, dtype=np.int64)
@@ -191,7 +199,7 @@ def _surfaces(depth_m: np.ndarray, keep: np.ndarray, config: CleanConfig) -> tup
     rows, cols = [], []
     for a, b, za, zb in ((index[:, :-1], index[:, 1:], depth_m[:, :-1], depth_m[:, 1:]),
                          (index[:-1, :], index[1:, :], depth_m[:-1, :], depth_m[1:, :])):
-        joined = (a >= 0) & (b >= 0) & (np.abs(za - zb) <= _jump(np.minimum(za, zb), config))
+        joined = (a >= 0) & (b >= 0) & _smooth(za, zb, config)
         rows.append(a[joined])
         cols.append(b[joined])
     r, c = np.concatenate(rows), np.concatenate(cols)
@@ -228,33 +236,29 @@ def _neighbour_pairs(first: np.ndarray, second: np.ndarray) -> tuple[np.ndarray,
     return np.concatenate(a), np.concatenate(b)
 
 
-def _neighbours_of(labels: np.ndarray, main: int) -> set[int]:
-    """Labels of the surfaces that touch surface ``main`` (4-neighbours across a depth edge)."""
-    _, other = _neighbour_pairs(labels == main, (labels >= 0) & (labels != main))
-    return set(np.unique(labels.ravel()[other]).tolist())
-
-
-def _rims(depth_m: np.ndarray, labels: np.ndarray, main: int, mask: np.ndarray, outside: np.ndarray,
-          config: CleanConfig, gap_m: float) -> set[int]:
+def _rims(depth_m: np.ndarray, labels: np.ndarray, main: int, edges: tuple[np.ndarray, np.ndarray],
+          mask: np.ndarray, outside: np.ndarray, diameter_m: float, config: CleanConfig) -> set[int]:
     """Labels of the surfaces that touch the main one and are thin, behind it where they touch,
-    more than ``gap_m`` behind it by their median depth, and go on without a depth edge into
-    ``outside`` (H, W) bool, what is known not to be the object (the ``rim`` rule)."""
+    more than ``rim_gap`` diameters behind it by their median depth, and go on without a depth
+    edge into ``outside`` (H, W) bool, what is known not to be the object (the ``rim`` rule).
+    ``edges``: :func:`_neighbour_pairs` of the main surface and the others."""
     from scipy.ndimage import distance_transform_edt
 
     z, size = depth_m.ravel(), labels.max() + 1
-    at_main, at_other = _neighbour_pairs(labels == main, (labels >= 0) & (labels != main))
+    at_main, at_other = edges
     others = labels.ravel()[at_other]
     farther = np.bincount(others, weights=z[at_other] > z[at_main], minlength=size)
     behind = farther > 0.5 * np.bincount(others, minlength=size)
     at_surface, at_outside = _neighbour_pairs(labels >= 0, outside)
-    smooth = np.abs(z[at_surface] - z[at_outside]) <= _jump(np.minimum(z[at_surface], z[at_outside]), config)
+    smooth = _smooth(z[at_surface], z[at_outside], config)
     surface = labels.ravel()[at_surface]
     goes_on = np.bincount(surface, weights=smooth, minlength=size) > 0.5 * np.bincount(surface, minlength=size)
     inside = distance_transform_edt(mask)  # pixels to the nearest pixel off the mask
     thin = config.rim_ratio * inside[labels == main].max()
     main_depth = np.median(depth_m[labels == main])
     return {label for label in np.flatnonzero(behind & goes_on).tolist()
-            if inside[labels == label].max() <= thin and np.median(depth_m[labels == label]) > main_depth + gap_m}
+            if inside[labels == label].max() <= thin
+            and np.median(depth_m[labels == label]) > main_depth + config.rim_gap * diameter_m}
 
 
 def _close_to(points: np.ndarray, labels: np.ndarray, main: int, distance_m: float, sample: int = 2000) -> set[int]:
