@@ -166,6 +166,19 @@ class EstimationResult:
         return self.hypotheses[0]
 
 
+def bf16_is_fast(device: str | torch.device) -> bool:
+    """Whether bf16 autocast speeds the encoder up on ``device``: on a GPU, and on a CPU with AMX or
+    AVX-512 bf16 instructions. Elsewhere it is emulated; measured on 2 cores of an AMD EPYC without
+    AVX-512 (2026-12-17), a latent table took 2.7× as long under bf16 as in fp32."""
+    if torch.device(device).type != "cpu":
+        return True
+    try:
+        flags = {f for line in open("/proc/cpuinfo") if line.startswith("flags") for f in line.split(":", 1)[1].split()}
+    except OSError:
+        return False
+    return bool(flags & {"amx_bf16", "avx512_bf16"})
+
+
 class PoseEstimator:
     """Runs batched particle inference with a trained :class:`ScoreModel`.
 
@@ -269,14 +282,21 @@ class PoseEstimator:
             raise RuntimeError("prepare: this estimator has no latent cache configured")
         memo = points.cpu().numpy().tobytes() + normals.cpu().numpy().tobytes()
         if memo not in self._tables:
-            if self._encoder_hash is None:
-                self._encoder_hash = encoder_digest(self.model)
-            key = table_key(self._encoder_hash, points, normals, self.latent_cache, self.bf16, source)
+            key = self._table_key(points, normals, source)
             self._tables[memo] = load_or_build(
                 key, lambda: build_table(points, normals, self.encode, self.config.cloud.points,
                                          self.config.cloud.unit_m, self.latent_cache), self.latent_cache,
                 points.device)  # the tensors' own device ('cuda:0', not 'cuda'): one grid per device
         return self._tables[memo]
+
+    def table_key(self, obj: ObjectCloud) -> str:
+        """The cache key of the object's table under this estimator's weights and cache settings."""
+        return self._table_key(*self._object_tensors(obj), obj.source)
+
+    def _table_key(self, points: torch.Tensor, normals: torch.Tensor, source: str) -> str:
+        if self._encoder_hash is None:
+            self._encoder_hash = encoder_digest(self.model)
+        return table_key(self._encoder_hash, points, normals, self.latent_cache, self.bf16, source)
 
     @torch.inference_mode()
     def warm_up_encoder(self) -> None:

@@ -9,8 +9,12 @@ checkpoint):
    held-out split whose sensor (time of flight) and backdrop (bin) training never sees.
 3. ``train``: the score head on the frozen encoder of the starting bundle (``--from``), on
    segmenter-like corrupted and then cleaned masks, with checkpoints every few minutes.
-4. ``tables``: the fp32 latent tables of the objects, shipped in the bundle.
-5. ``evaluate``: the test and held-out splits, and ``--val-data`` if given.
+4. ``tables``: the fp32 latent tables of the bundle's objects, shipped in the bundle.
+5. ``evaluate``: the test and held-out splits, and every ``--val-data``.
+
+The bundle serves the objects it was fitted on, or, with ``--bundle-objects``, another set: a
+generalist is fitted on many training shapes and ships with objects it never saw. Its synthetic
+test splits (of the training shapes) are then neither rendered nor evaluated.
 6. ``bundle``: ``bundle.json``, ``report.md`` and the recall curves.
 
 The budget (``--hours``) sets the images per object and the training steps; either can be set.
@@ -58,8 +62,10 @@ class Plan:
     steps: int
 
 
-def stage_seconds(schedule: Plan, objects: int, device: str, mask_draws: int = 2) -> dict[str, float]:
-    """What each stage should take, from the rates measured above: ``name -> seconds``."""
+def stage_seconds(schedule: Plan, objects: int, device: str, mask_draws: int = 2,
+                  served: int | None = None) -> dict[str, float]:
+    """What each stage should take, from the rates measured above: ``name -> seconds``. ``served``:
+    the bundle's objects when they are not the ``objects`` trained on (their tables only)."""
     kind = "cuda" if device.startswith("cuda") else "cpu"
     speed = 10.0 if kind == "cuda" else 1.0
     eval_images = sum(max(2, min(n, schedule.images_per_object // 10)) for _, _, n, _ in SPLITS.values() if n) * objects
@@ -67,7 +73,7 @@ def stage_seconds(schedule: Plan, objects: int, device: str, mask_draws: int = 2
     return {
         "render": RENDER_S_PER_IMAGE * (schedule.images_per_object * objects + eval_images),
         "train": schedule.steps / HEAD_STEPS_PER_S[kind] + ENCODE_S_PER_CLOUD * train_clouds / speed,
-        "tables": TABLE_S_PER_OBJECT * objects / speed,
+        "tables": TABLE_S_PER_OBJECT * (objects if served is None else served) / speed,
         "evaluate": EVAL_S_PER_TARGET * TARGETS_PER_IMAGE * eval_images * 2 / 3 / speed,  # test and held-out
     }
 
@@ -204,10 +210,12 @@ def _stage(out: Path, name: str, resume: bool, work, progress: Progress) -> None
     print(f"fit: {name}: {time.time() - start:.0f} s")
 
 
-def _render(out: Path, objects: Path, images: int, seed: int) -> None:
+def _render(out: Path, objects: Path, images: int, seed: int, splits: tuple[str, ...]) -> None:
     from model.cli import main as cli
 
     for name, (split, offset, per_object, extra) in SPLITS.items():
+        if name not in splits:
+            continue
         root = out / "data" / name
         if (root / f"{name}.done").is_file():
             continue
@@ -220,8 +228,9 @@ def _render(out: Path, objects: Path, images: int, seed: int) -> None:
 
 
 def _train(out: Path, start: Path, steps: int | None, budget_steps: int, device: str, bf16: bool, compile: bool,
-           mask_draws: int, resume: bool) -> None:
-    """Train the head; ``steps`` None: half the number of training clouds, at most ``budget_steps``."""
+           mask_draws: int, resume: bool, table_directions: int) -> None:
+    """Train the head; ``steps`` None: half the number of training clouds, at most ``budget_steps``.
+    ``table_directions``: size of the training objects' latent tables (only training uses them)."""
     from model.checkpoint import load_checkpoint
     from model.data.clean import CleanConfig
     from model.head_train import HeadTrainConfig, fit_head
@@ -245,7 +254,7 @@ def _train(out: Path, start: Path, steps: int | None, budget_steps: int, device:
     model, _ = load_checkpoint(head / "last" if resuming else start)
     config = HeadTrainConfig(steps=steps, samples_per_target=1, lr=3e-4, val_every=max(100, steps // 12))
     fit_head(model.to(device), source.scenes, val.scenes, source.objects, config, head, resume=resuming, bf16=bf16,
-             compile=compile, cache=LatentCacheConfig(cache_dir=out / "work" / "tables"),
+             compile=compile, cache=LatentCacheConfig(cache_dir=out / "work" / "tables", directions=table_directions),
              latents_dir=out / "work" / "latents")
 
 
@@ -340,7 +349,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
                    help="torch.compile the encoder for encoding scenes and tables (a minute to compile, then ~2× faster)")
-    p.add_argument("--val-data", type=Path, default=None, help="a BOP dataset (test split) to evaluate on too")
+    p.add_argument("--val-data", type=Path, action="append", default=[],
+                   help="a BOP dataset (test split) to evaluate on too; repeat for several")
+    p.add_argument("--bundle-objects", type=Path, default=None,
+                   help="the BOP models folder the bundle serves (default: --objects); for a generalist fitted on "
+                        "training shapes")
+    p.add_argument("--table-directions", type=int, default=None,
+                   help="directions of the training objects' latent tables (default: as many as the shipped "
+                        "tables; fewer are faster to build for many training shapes)")
+    p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None,
+                   help="encode the training clouds and tables under bf16 (default: where it is fast, a GPU or a "
+                        "CPU with AMX or AVX-512 bf16)")
     p.add_argument("--resume", action="store_true", help="continue a fit in --out")
     p.add_argument("--images-per-object", type=int, default=None, help="override the budget's training images")
     p.add_argument("--steps", type=int, default=None, help="override the budget's head steps")
@@ -358,13 +377,25 @@ def run(args: argparse.Namespace) -> int:
     from model.engine import InferenceParams
     from model.data.objects import MODELS_INFO, load_models, read_models_info
 
+    from model.engine import bf16_is_fast
+    from model.latent_cache import LatentCacheConfig
+
+    served = args.bundle_objects or args.objects
     try:
         for warning in check_objects(args.objects, args.write_models_info):
             print(f"fit: warning: {warning}")
+        if args.bundle_objects is not None:
+            for warning in check_objects(args.bundle_objects):
+                print(f"fit: warning: {warning}")
         _check_out(args.out, args.objects, args.resume)
     except FitError as e:
         print(f"fit: {e}")
         return 2
+    # The bundle's own objects get synthetic test splits; a generalist's training shapes do not.
+    generalist = served.resolve() != args.objects.resolve()
+    rendered = ("train", "val") if generalist else tuple(SPLITS)
+    bf16 = bf16_is_fast(args.device) if args.bf16 is None else args.bf16
+    table_directions = args.table_directions or LatentCacheConfig().directions
     out = args.out
     info = read_models_info(args.objects / MODELS_INFO)
     schedule = plan(args.hours, len(info), args.device, args.images_per_object, args.steps)
@@ -372,33 +403,37 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     (out / "fit.json").write_text(json.dumps({
         "objects": str(args.objects), "objects_digest": _objects_digest(args.objects), "from": start.name,
+        "bundle_objects": str(served), "table_directions": table_directions, "bf16": bf16,
         "hours": args.hours, "images_per_object": schedule.images_per_object, "steps": schedule.steps,
         "device": args.device, "seed": args.seed}, indent=2))
     print(f"fit: {len(info)} objects, {schedule.images_per_object} training images each, up to {schedule.steps} "
           f"head steps from '{start.name}' on {args.device}")
 
-    progress = Progress(stage_seconds(schedule, len(info), args.device, args.mask_draws))
-    _stage(out, "render", args.resume, lambda: _render(out, args.objects, schedule.images_per_object, args.seed),
-           progress)
+    served_count = len(read_models_info(served / MODELS_INFO)) if generalist else None
+    progress = Progress(stage_seconds(schedule, len(info), args.device, args.mask_draws, served_count))
+    _stage(out, "render", args.resume,
+           lambda: _render(out, args.objects, schedule.images_per_object, args.seed, rendered), progress)
     _stage(out, "train", args.resume,
-           lambda: _train(out, start.checkpoint, args.steps, schedule.steps, args.device, args.device == "cpu",
-                          args.compile, args.mask_draws, args.resume), progress)
+           lambda: _train(out, start.checkpoint, args.steps, schedule.steps, args.device, bf16, args.compile,
+                          args.mask_draws, args.resume, table_directions), progress)
 
     def ship() -> None:
         head = out / "work" / "head"
         best = head / "best" if checkpoint_paths(head / "best")[0].is_file() else head / "last"
         for src, dst in zip(checkpoint_paths(best), checkpoint_paths(out / "model")):
             shutil.copyfile(src, dst)
-        if (out / "objects").resolve() != args.objects.resolve():
-            shutil.copytree(args.objects, out / "objects", dirs_exist_ok=True)
+        if (out / "objects").resolve() != served.resolve():
+            shutil.copytree(served, out / "objects", dirs_exist_ok=True)
         from model.head_train import ship_tables
+        from model.latent_cache import tables_beside
 
-        ship_tables(out / "model", out / "objects", args.device, compile=args.compile)
+        ship_tables(out / "model", out / "objects", args.device, compile=args.compile,
+                    sources=(out / "work" / "tables", tables_beside(start.checkpoint)))
 
     _stage(out, "tables", args.resume, ship, progress)
-    splits = {"synthetic test": out / "data" / "test", "held-out sensor and backdrop": out / "data" / "heldout"}
-    if args.val_data is not None:
-        splits[f"{args.val_data.name}"] = args.val_data
+    splits = {} if generalist else {"synthetic test": out / "data" / "test",
+                                    "held-out sensor and backdrop": out / "data" / "heldout"}
+    splits.update({root.name: root for root in args.val_data})
     summaries: dict[str, dict] = {}
 
     def evaluate() -> None:
@@ -408,18 +443,21 @@ def run(args: argparse.Namespace) -> int:
     _stage(out, "evaluate", args.resume, evaluate, progress)
     if not summaries:
         summaries.update(json.loads((out / "work" / "evaluation.json").read_text()))
-    names = {k: info[k].get("ycb_name", m.name) for k, m in load_models(args.objects).items()}
+    # A generalist's evaluation sets hold objects of their own, so its training shapes name none of them.
+    names = {} if generalist else {k: info[k].get("ycb_name", m.name) for k, m in load_models(args.objects).items()}
     name = args.name or out.name
+    trained_on = (f"{len(info)} training shapes of {args.objects.name}, serving {served.name}" if generalist
+                  else f"{len(info)} objects of {args.objects.name}")
     figures = {f"{split}, ACC-0.1 by score": f"{100 * s['rules']['score']['mean']['acc']:.1f}%"
                for split, s in summaries.items()}
     (out / "bundle.json").write_text(json.dumps({
-        "name": name, "description": f"{len(info)} objects of {args.objects.name}, fitted from '{start.name}'",
+        "name": name, "description": f"{trained_on}, fitted from '{start.name}'",
         "checkpoint": "model", "objects": "objects",
         "training_data": f"make-dataset --randomize, {schedule.images_per_object} images per object "
                          f"(structured light and stereo; table, wall, none), corrupted and cleaned masks",
         "figures": figures}, indent=2))
     (out / "report.md").write_text(
-        f"# Model bundle `{name}`\n\nMade by `particlepose fit` from `{start.name}` on {len(info)} objects "
+        f"# Model bundle `{name}`\n\nMade by `particlepose fit` from `{start.name}` on {trained_on} "
         f"({schedule.images_per_object} randomised training images per object, {schedule.steps} head steps, "
         f"{args.device}). Evaluated with the default pipeline (20 particles, {InferenceParams().steps} steps, latent cache, ICP, depth "
         f"check, mask cleaning, fp32). `curves.png` beside this file shows the held-out loss over training and "

@@ -16,6 +16,7 @@ import argparse
 import hashlib
 import json
 import math
+import shutil
 import time
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -27,7 +28,7 @@ from safetensors.torch import load_file, save_file
 from .checkpoint import load_checkpoint
 from .diffusion import dsm_loss, perturb, sample_times
 from .engine import ObjectCloud, PoseEstimator
-from .latent_cache import LatentCacheConfig, LatentTable, encoder_digest, posed_latents, tables_beside
+from .latent_cache import LatentCacheConfig, LatentTable, encoder_digest, posed_latents, table_file, tables_beside
 from .network import ScoreModel
 from .train import band_summary, cosine_lr, has_checkpoint, load_training_state, make_batch, save_training_state
 from .train_data import TrainScene
@@ -210,17 +211,26 @@ def object_tables(estimator: PoseEstimator, models: dict) -> tuple[list[int], li
 
 
 def ship_tables(checkpoint: Path, objects: Path, device: str = "cpu", bf16: bool = False,
-                compile: bool = True) -> tuple[list[int], Path]:
+                compile: bool = True, sources: tuple[Path, ...] = ()) -> tuple[list[int], Path]:
     """Build the latent tables of every object in the BOP models folder ``objects`` into
     ``CHECKPOINT.latents/``, where any later use of the checkpoint reads them (read-only); returns
-    the object ids and the folder."""
+    the object ids and the folder. A table already in one of the cache folders ``sources`` (the
+    training tables, the starting bundle's) is copied, not built again: the encoder is frozen, so
+    a table with the same key is the same table."""
     from model.data.objects import load_models
 
     out = tables_beside(checkpoint)
     model, _ = load_checkpoint(checkpoint)
     estimator = PoseEstimator(model, device=device, bf16=bf16, compile=compile, encoder_batch=64,
                               latent_cache=LatentCacheConfig(cache_dir=out))
-    ids, _ = object_tables(estimator, load_models(objects))
+    models = load_models(objects)
+    for obj in models.values():
+        key = estimator.table_key(ObjectCloud.of(obj, estimator.config.cloud.object_points))
+        found = [table_file(src, key) for src in sources if table_file(src, key).is_file()]
+        if found and not table_file(out, key).is_file():
+            out.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(found[0], table_file(out, key))
+    ids, _ = object_tables(estimator, models)
     return ids, out
 
 

@@ -219,13 +219,17 @@ def table_key(encoder_hash: str, points: torch.Tensor, normals: torch.Tensor, co
     return h.hexdigest()
 
 
+def table_file(folder: str | Path, key: str) -> Path:
+    """Where the table of ``key`` (:func:`table_key`) lies in a cache folder."""
+    return Path(folder) / f"{key[:40]}.safetensors"
+
+
 def load_or_build(key: str, build: Callable[[], LatentTable], config: LatentCacheConfig,
                   device: torch.device) -> LatentTable:
     """The table for ``key`` from ``config.cache_dir`` or a read-only folder (onto ``device``) if
     present there, else built (and saved in ``cache_dir``)."""
-    name = f"{key[:40]}.safetensors"
     folders = ([Path(config.cache_dir)] if config.cache_dir is not None else []) + [Path(d) for d in config.read_only_dirs]
-    for path in (folder / name for folder in folders):
+    for path in (table_file(folder, key) for folder in folders):
         if not path.exists():
             continue
         try:
@@ -238,7 +242,7 @@ def load_or_build(key: str, build: Callable[[], LatentTable], config: LatentCach
             log.warning("latent cache %s is unreadable (%s); rebuilding it", path, exc)
     table = build()
     if config.cache_dir is not None:
-        path = Path(config.cache_dir) / name
+        path = table_file(config.cache_dir, key)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp")
         key_bytes = torch.frombuffer(bytearray(key.encode()), dtype=torch.uint8)

@@ -147,14 +147,15 @@ def fibonacci_directions(n: int) -> np.ndarray:
     return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
 
 
-def visible_faces(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(F,) bool: faces that are the nearest surface at some pixel of VISIBILITY_VIEWS views."""
+def visible_faces(vertices: np.ndarray, faces: np.ndarray, views: int = VISIBILITY_VIEWS,
+                  size: int = VISIBILITY_SIZE) -> np.ndarray:
+    """(F,) bool: faces that are the nearest surface at some pixel of ``views`` views of ``size`` px."""
     radius = np.linalg.norm(vertices, axis=1).max()
     distance = 4.0 * radius
-    focal = 0.45 * VISIBILITY_SIZE * distance / radius
-    camera = CameraIntrinsics(focal, focal, VISIBILITY_SIZE / 2, VISIBILITY_SIZE / 2, VISIBILITY_SIZE, VISIBILITY_SIZE)
+    focal = 0.45 * size * distance / radius
+    camera = CameraIntrinsics(focal, focal, size / 2, size / 2, size, size)
     seen = np.zeros(len(faces), dtype=bool)
-    for direction in fibonacci_directions(VISIBILITY_VIEWS):
+    for direction in fibonacci_directions(views):
         R, t = look_at(distance * direction, np.zeros(3))
         view = render([PosedMesh.from_pose(vertices, faces, R, t)], camera)
         seen[view.face[view.face >= 0]] = True

@@ -7,13 +7,17 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+from safetensors.torch import load_file
 
 from model.bundle import BundleError, load_bundle, resolve_bundle
 from model.checkpoint import save_checkpoint
+from model import engine
 from model.cli import main as cli
 from model.config import tiny
 from model.data.objects import make_object, save_models
 from model.fit import FitError, Progress, check_objects, plan, stage_seconds
+from model.head_train import ship_tables
+from model.latent_cache import build_table
 from model.network import ScoreModel
 
 
@@ -110,6 +114,33 @@ def test_a_tiny_fit_writes_a_servable_bundle_and_refuses_to_overwrite_another(ti
     assert cli(args) == 2
     other = write_objects(tmp_path / "other", scale=1.5)
     assert cli(["fit", "--objects", str(other), "--out", str(out), "--from", str(tiny_bundle), "--resume"]) == 2
+
+
+def test_a_generalist_fit_serves_objects_it_never_trained_on(tiny_bundle, tmp_path, monkeypatch):
+    shapes = write_objects(tmp_path / "shapes", scale=1.4)
+    served = write_objects(tmp_path / "served")
+    start = tmp_path / "start"
+    shutil.copytree(tiny_bundle, start)
+    ship_tables(start / "model", start / "objects", compile=False)  # the starting bundle's tables
+    built = []
+    monkeypatch.setattr(engine, "build_table", lambda *a, **k: built.append(1) or build_table(*a, **k))
+    val = tmp_path / "val"
+    assert cli(["make-dataset", "--objects", str(served), "--out", str(val), "--split", "test",
+                "--images-per-object", "1", "--seed", "3"]) == 0
+    out = tmp_path / "generalist"
+    assert cli(["fit", "--objects", str(shapes), "--bundle-objects", str(served), "--out", str(out),
+                "--from", str(start), "--images-per-object", "2", "--steps", "2", "--eval-limit", "2",
+                "--table-directions", "64", "--val-data", str(val), "--no-compile"]) == 0
+    bundle = load_bundle(out)
+    assert json.loads((bundle.objects / "models_info.json").read_text()) == json.loads(
+        (served / "models_info.json").read_text())
+    # Only what training needs is rendered, and the training shapes' tables are the small ones.
+    assert sorted(p.name for p in (out / "data").iterdir()) == ["train", "val"]
+    assert {load_file(p)["latents"].shape[0] for p in (out / "work" / "tables").glob("*.safetensors")} == {64}
+    # The served objects' tables were copied from the starting bundle: only the shapes' were built.
+    assert len(list((out / "model.latents").glob("*.safetensors"))) == 2 and len(built) == 2
+    report = bundle.report.read_text()
+    assert "| val |" in report and "synthetic test" not in report and "training shapes" in report
 
 
 def test_bundles_resolve_by_name_or_folder_and_bad_ones_name_the_file(tmp_path, tiny_bundle):
