@@ -446,8 +446,10 @@ def run(args: argparse.Namespace) -> int:
     # A generalist's evaluation sets hold objects of their own, so its training shapes name none of them.
     names = {} if generalist else {k: info[k].get("ycb_name", m.name) for k, m in load_models(args.objects).items()}
     name = args.name or out.name
-    trained_on = (f"{len(info)} training shapes of {args.objects.name}, serving {served.name}" if generalist
-                  else f"{len(info)} objects of {args.objects.name}")
+    trained_on = (f"{len(info)} training shapes ({args.objects.name}), serving {served_count} other objects"
+                  if generalist else f"{len(info)} objects of {args.objects.name}")
+    head_config = out / "work" / "head" / "train_config.json"
+    steps = json.loads(head_config.read_text())["steps"] if head_config.is_file() else schedule.steps
     figures = {f"{split}, ACC-0.1 by score": f"{100 * s['rules']['score']['mean']['acc']:.1f}%"
                for split, s in summaries.items()}
     (out / "bundle.json").write_text(json.dumps({
@@ -458,7 +460,7 @@ def run(args: argparse.Namespace) -> int:
         "figures": figures}, indent=2))
     (out / "report.md").write_text(
         f"# Model bundle `{name}`\n\nMade by `particlepose fit` from `{start.name}` on {trained_on} "
-        f"({schedule.images_per_object} randomised training images per object, {schedule.steps} head steps, "
+        f"({schedule.images_per_object} randomised training images per object, {steps} head steps, "
         f"{args.device}). Evaluated with the default pipeline (20 particles, {InferenceParams().steps} steps, latent cache, ICP, depth "
         f"check, mask cleaning, fp32). `curves.png` beside this file shows the held-out loss over training and "
         f"the recall curves.\n\n"

@@ -180,20 +180,27 @@ def check_symmetries(obj: ObjectModel, rng: np.random.Generator) -> float:
     return worst
 
 
-def build(spec: Spec, data_root: Path, rng: np.random.Generator) -> ObjectModel:
-    vertices, faces = load_source(data_root / spec.source)
-    vertices = vertices @ spec.to_z_up.T
-    vertices *= spec.size_m / np.ptp(vertices, axis=0).max()
-    vertices -= (vertices.min(axis=0) + vertices.max(axis=0)) / 2.0
+def prepare_mesh(vertices: np.ndarray, faces: np.ndarray, size_m: float, remove_hidden: bool,
+                 views: int = VISIBILITY_VIEWS, size: int = VISIBILITY_SIZE) -> tuple[np.ndarray, np.ndarray]:
+    """Scale to a longest side of ``size_m``, centre the bounding box, split long edges and, for
+    unions of overlapping parts, drop the faces no view of ``views`` at ``size`` px sees."""
+    vertices = vertices * (size_m / np.ptp(vertices, axis=0).max())
+    vertices = vertices - (vertices.min(axis=0) + vertices.max(axis=0)) / 2.0
     vertices, faces = split_long_edges(vertices, faces, MAX_EDGE_M)
-    if spec.remove_hidden:
-        faces = faces[visible_faces(vertices, faces)]
+    if remove_hidden:
+        faces = faces[visible_faces(vertices, faces, views, size)]
         used = np.unique(faces)
         remap = np.full(len(vertices), -1)
         remap[used] = np.arange(len(used))
         vertices, faces = vertices[used], remap[faces]
         # The bounding box can shrink when hidden parts go, so centre it again.
-        vertices -= (vertices.min(axis=0) + vertices.max(axis=0)) / 2.0
+        vertices = vertices - (vertices.min(axis=0) + vertices.max(axis=0)) / 2.0
+    return vertices, faces
+
+
+def build(spec: Spec, data_root: Path, rng: np.random.Generator) -> ObjectModel:
+    vertices, faces = load_source(data_root / spec.source)
+    vertices, faces = prepare_mesh(vertices @ spec.to_z_up.T, faces, spec.size_m, spec.remove_hidden)
     continuous = (ContinuousSymmetry(axis=np.array([0.0, 0.0, 1.0]), offset=np.zeros(3)),) if spec.continuous_z else ()
     discrete = np.stack(spec.discrete) if spec.discrete else None
     obj = make_object(spec.obj_id, spec.name, vertices, faces, discrete, continuous)

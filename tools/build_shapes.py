@@ -27,11 +27,10 @@ import trimesh
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from build_objects import check_symmetries, load_source, rotation, split_long_edges, visible_faces  # noqa: E402
+from build_objects import check_symmetries, load_source, prepare_mesh, rotation  # noqa: E402
 
 from model.data.objects import ContinuousSymmetry, ObjectModel, make_object, save_models  # noqa: E402
 
-MAX_EDGE_M = 0.005
 # Fewer and smaller views than the bundled objects' hidden-face test: training shapes need no
 # face in a deep crevice, and 400 views of 768 px took minutes a shape.
 VISIBILITY_VIEWS, VISIBILITY_SIZE = 120, 384
@@ -95,17 +94,7 @@ def primitive(kind: str, rng: np.random.Generator) -> tuple[trimesh.Trimesh, np.
 
 def prepare(obj_id: int, name: str, vertices: np.ndarray, faces: np.ndarray, size_m: float,
             discrete: np.ndarray | None, continuous: tuple, remove_hidden: bool) -> ObjectModel:
-    """Scale to ``size_m`` (longest side), centre, split long edges, drop hidden faces."""
-    vertices = vertices * (size_m / np.ptp(vertices, axis=0).max())
-    vertices = vertices - (vertices.min(axis=0) + vertices.max(axis=0)) / 2.0
-    vertices, faces = split_long_edges(vertices, faces, MAX_EDGE_M)
-    if remove_hidden:
-        faces = faces[visible_faces(vertices, faces, VISIBILITY_VIEWS, VISIBILITY_SIZE)]
-        used = np.unique(faces)
-        remap = np.full(len(vertices), -1)
-        remap[used] = np.arange(len(used))
-        vertices, faces = vertices[used], remap[faces]
-        vertices = vertices - (vertices.min(axis=0) + vertices.max(axis=0)) / 2.0
+    vertices, faces = prepare_mesh(vertices, faces, size_m, remove_hidden, VISIBILITY_VIEWS, VISIBILITY_SIZE)
     return make_object(obj_id, name, vertices, faces, discrete, continuous)
 
 

@@ -17,9 +17,10 @@ from model.verify import VerifyConfig
 # Half-resolution Linemod camera: rendering stays cheap, the objects keep 1-4 thousand pixels.
 CAMERA = ["--fx", "286.2057", "--fy", "286.785215", "--cx", "162.63055", "--cy", "121.024495",
           "--width", "320", "--height", "240"]
-# ACC-0.1 by score on the set below, measured on 2026-12-15 (default: 95%, ycbv: 75%), less a margin
-# of 3 of the 20 targets: an untrained or mismatched model scores near 0.
-FLOORS = {"default": 0.75, "ycbv": 0.6}
+# ACC-0.1 by score on the set below, measured on 2026-12-15 (default: 95%, ycbv: 75%) and on
+# 2026-12-17 (generalist: 95%; default 90% and ycbv 70% that day), less a margin of 3 of the 20
+# targets: an untrained or mismatched model scores near 0.
+FLOORS = {"default": 0.75, "generalist": 0.8, "ycbv": 0.6}
 TARGETS = 20
 
 
