@@ -78,7 +78,7 @@ def bundled() -> list[Bundle]:
 
 
 def resolve_bundle(name_or_dir: str | Path) -> Bundle:
-    """A bundled name (``default``, ``ycbv``) or a bundle folder."""
+    """A bundled name (``default``, ``generalist``, ``ycbv``) or a bundle folder."""
     path = Path(name_or_dir)
     if (path / MANIFEST).is_file():
         return load_bundle(path)

@@ -36,7 +36,7 @@ from model.pipeline import pipeline
 
 from . import auth, logs
 from .batcher import Batcher, BatcherConfig
-from .config import ConfigError, ServerConfig, add_arguments as add_config_arguments, config_from_args
+from .config import DEFAULT_OBJECTS, ConfigError, ServerConfig, add_arguments as add_config_arguments, config_from_args
 from .inference import Job, latent_cache_config, load_estimator, resolve_device, run_jobs, warmup_job
 from .limits import InFlightLimitInterceptor
 from .logs import event
@@ -92,7 +92,9 @@ class PoseServer:
                 bundle = resolve_bundle(config.model)
             except BundleError as e:
                 raise ConfigError(str(e)) from None
-            config = dataclasses.replace(config, checkpoint=str(bundle.checkpoint), objects=str(bundle.objects))
+            # Objects given alongside a bundle are served instead of its own (the generalist's use).
+            objects = config.objects if Path(config.objects) != DEFAULT_OBJECTS else str(bundle.objects)
+            config = dataclasses.replace(config, checkpoint=str(bundle.checkpoint), objects=objects)
         self.config = config
         if config.torch_threads:
             torch.set_num_threads(config.torch_threads)

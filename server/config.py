@@ -45,8 +45,8 @@ def _opt(default: Any, help: str) -> Any:
 class ServerConfig:
     host: str = _opt("127.0.0.1", "address to listen on")
     port: int = _opt(50051, "gRPC port (0: any free port)")
-    model: str = _opt("", "a model bundle, a bundled name (particlepose models: default, ycbv) or a bundle folder; "
-                          "sets checkpoint and objects to the bundle's")
+    model: str = _opt("", "a model bundle, a bundled name (particlepose models: default, generalist, ycbv) or a bundle folder; "
+                          "sets the checkpoint, and the objects unless --objects names others")
     objects: str = _opt(str(DEFAULT_OBJECTS), "BOP models folder of the objects to serve")
     checkpoint: str = _opt(str(DEFAULT_CHECKPOINT), "model checkpoint (.safetensors with its .json)")
     device: str = _opt("auto", "auto, cpu, cuda or cuda:N")

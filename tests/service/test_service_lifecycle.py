@@ -59,6 +59,14 @@ def test_the_defaults_serve_the_bundled_objects_and_model():
     assert (config.host, config.port, config.device) == ("127.0.0.1", 50051, "auto")
 
 
+def test_a_bundle_serves_its_own_objects_unless_objects_are_given(objects_dir):
+    bundled = app.PoseServer(ServerConfig(model="generalist", port=0, metrics_port=-1))
+    assert sorted(bundled.objects) == list(range(1, 11))
+    mine = app.PoseServer(ServerConfig(model="generalist", objects=str(objects_dir), port=0, metrics_port=-1))
+    assert Path(mine.config.objects) == objects_dir and sorted(mine.objects) != list(range(1, 11))
+    assert Path(mine.config.checkpoint).parent.name == "generalist"
+
+
 def test_a_missing_checkpoint_fails_at_once_with_a_clear_message(tmp_path, objects_dir, capsys):
     code = app.run(parse(["--checkpoint", str(tmp_path / "none.safetensors"), "--objects", str(objects_dir)]))
     assert code == 2
