@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import time
 from dataclasses import dataclass
@@ -41,6 +42,7 @@ HEAD_STEPS_PER_S = {"cpu": 5.0, "cuda": 50.0}
 TABLE_S_PER_OBJECT = 38.0
 EVAL_S_PER_TARGET = 0.95
 TARGETS_PER_IMAGE = 3.1
+PARALLEL_RENDER_IMAGES = 100
 ENCODE_S_PER_CLOUD = 0.05
 # Fractions of the budget: rendering, training; the rest is encoding, tables and evaluation.
 RENDER_SHARE, TRAIN_SHARE = 0.5, 0.3
@@ -210,9 +212,10 @@ def _stage(out: Path, name: str, resume: bool, work, progress: Progress) -> None
     print(f"fit: {name}: {time.time() - start:.0f} s")
 
 
-def _render(out: Path, objects: Path, images: int, seed: int, splits: tuple[str, ...]) -> None:
+def _render(out: Path, objects: Path, images: int, seed: int, splits: tuple[str, ...], count_objects: int) -> None:
     from model.cli import main as cli
 
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     for name, (split, offset, per_object, extra) in SPLITS.items():
         if name not in splits:
             continue
@@ -223,7 +226,9 @@ def _render(out: Path, objects: Path, images: int, seed: int, splits: tuple[str,
         # Evaluation splits shrink with a small budget, never below 2 images per object.
         count = images if per_object is None else max(2, min(per_object, images // 10))
         cli(["make-dataset", "--out", str(root), "--split", split, "--images-per-object", str(count),
-             "--seed", str(seed + offset), "--randomize", "--objects", str(objects), *extra])
+             "--seed", str(seed + offset), "--randomize", "--objects", str(objects), *extra,
+             # A worker process takes seconds to start: worth it for a real split, not a tiny one.
+             "--workers", str(cpus if count * count_objects >= PARALLEL_RENDER_IMAGES else 1)])
         (root / f"{name}.done").write_text("")
 
 
@@ -412,7 +417,7 @@ def run(args: argparse.Namespace) -> int:
     served_count = len(read_models_info(served / MODELS_INFO)) if generalist else None
     progress = Progress(stage_seconds(schedule, len(info), args.device, args.mask_draws, served_count))
     _stage(out, "render", args.resume,
-           lambda: _render(out, args.objects, schedule.images_per_object, args.seed, rendered), progress)
+           lambda: _render(out, args.objects, schedule.images_per_object, args.seed, rendered, len(info)), progress)
     _stage(out, "train", args.resume,
            lambda: _train(out, start.checkpoint, args.steps, schedule.steps, args.device, bf16, args.compile,
                           args.mask_draws, args.resume, table_directions), progress)

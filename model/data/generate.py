@@ -6,7 +6,8 @@ as the target, plus clutter (other bundled objects, annotated when visible) and 
 dataset is self-contained, and DATASET/camera.json is written.
 
 Every image has its own random generator seeded by (seed, split, obj_id, im_id), so an image
-does not change when other objects or more images are added.
+does not change when other objects or more images are added, and ``--workers`` processes, each
+writing whole scenes, write the same files as one.
 
 ``--randomize`` draws per image what a deployment varies (:class:`Randomization`): the sensor
 family and its noise level, the intrinsics and resolution, the distance, the backdrop, the
@@ -17,7 +18,9 @@ which training never sees).
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import shutil
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -82,6 +85,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--obj-ids", type=int, nargs="+", metavar="ID", help="targets (default: all objects)")
     parser.add_argument("--overwrite", action="store_true", help="replace existing scenes of this split")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="processes rendering scenes at once (the files are the same for any number)")
 
     views = parser.add_argument_group("scene")
     views.add_argument("--views", choices=VIEWS, default=default_scene.views,
@@ -130,9 +135,54 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     camera.add_argument("--depth-scale", type=float, default=1.0, help="mm per depth PNG unit (Linemod: 1.0)")
 
 
+@dataclass(frozen=True)
+class _Job:
+    """What every scene of one ``make-dataset`` run shares."""
+
+    root: Path
+    split: str
+    images_per_object: int
+    seed: int
+    depth_scale: float
+    min_target_visib: float
+    models: dict[int, ObjectModel]
+    config: SceneConfig
+    noise: SensorNoise | None
+    intrinsics: CameraIntrinsics
+    randomization: Randomization | None
+
+    def write_scene(self, obj_id: int, progress: tqdm | None = None) -> int:
+        """Render scene ``obj_id`` (its target's images) and return how many were written."""
+        writer = bop.SceneWriter(bop.scene_dir(self.root, self.split, obj_id))
+        others = [m for i, m in self.models.items() if i != obj_id]
+        for im_id in range(self.images_per_object):
+            rng = np.random.default_rng([self.seed, SPLITS.index(self.split), obj_id, im_id])
+            scene_config, sensor, camera = (self.config, self.noise, self.intrinsics) if self.randomization is None \
+                else self.randomization.draw(rng)
+            write_image(writer, im_id, self.models[obj_id], others, scene_config, sensor, camera,
+                        self.depth_scale, self.min_target_visib, rng)
+            if progress is not None:
+                progress.update()
+        writer.close()
+        return self.images_per_object
+
+
+_WORKER_JOB: list[_Job] = []
+
+
+def _start_worker(job: _Job) -> None:
+    _WORKER_JOB.append(job)
+
+
+def _worker_scene(obj_id: int) -> int:
+    return _WORKER_JOB[0].write_scene(obj_id)
+
+
 def run(args: argparse.Namespace) -> int:
     if args.images_per_object <= 0:
         raise ValueError(f"--images-per-object must be > 0, got {args.images_per_object}")
+    if args.workers < 1:
+        raise ValueError(f"--workers must be ≥ 1, got {args.workers}")
     intrinsics = CameraIntrinsics(args.fx, args.fy, args.cx, args.cy, args.width, args.height)
     config = SceneConfig(
         views=args.views, distance_m=tuple(args.distance), elevation_deg=tuple(args.elevation),
@@ -160,20 +210,20 @@ def run(args: argparse.Namespace) -> int:
                 raise ValueError(f"{scene} exists; pass --overwrite to replace it")
             shutil.rmtree(scene)
 
-    split_code = SPLITS.index(args.split)
+    job = _Job(root, args.split, args.images_per_object, args.seed, args.depth_scale, args.min_target_visib, models,
+               config, noise, intrinsics, randomization)
     total = len(target_ids) * args.images_per_object
+    workers = min(args.workers, len(target_ids))
     with tqdm(total=total, desc=f"make-dataset {args.split}", unit="img") as progress:
-        for obj_id in target_ids:
-            writer = bop.SceneWriter(bop.scene_dir(root, args.split, obj_id))
-            others = [m for i, m in models.items() if i != obj_id]
-            for im_id in range(args.images_per_object):
-                rng = np.random.default_rng([args.seed, split_code, obj_id, im_id])
-                scene_config, sensor, camera = (config, noise, intrinsics) if randomization is None \
-                    else randomization.draw(rng)
-                write_image(writer, im_id, models[obj_id], others, scene_config, sensor, camera,
-                            args.depth_scale, args.min_target_visib, rng)
-                progress.update()
-            writer.close()
+        if workers == 1:
+            for obj_id in target_ids:
+                job.write_scene(obj_id, progress)
+        else:
+            # Spawned, not forked: the parent may hold torch's thread pools.
+            with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                                     initializer=_start_worker, initargs=(job,)) as pool:
+                for done in as_completed([pool.submit(_worker_scene, obj_id) for obj_id in target_ids]):
+                    progress.update(done.result())
     print(f"wrote {total} images of {len(target_ids)} objects to {root / args.split}")
     return 0
 

@@ -132,6 +132,16 @@ def test_same_seed_same_images(tmp_path, monkeypatch):
     assert (scene_a / "depth" / "000000.png").read_bytes() == (scene_b / "depth" / "000000.png").read_bytes()
 
 
+def test_worker_processes_write_the_same_files_as_one(tmp_path, monkeypatch):
+    for name, workers in (("one", "1"), ("two", "2")):
+        make_dataset(monkeypatch, "--out", str(tmp_path / name), "--split", "test", "--images-per-object", "2",
+                     "--obj-ids", "2", "6", "--seed", "8", "--workers", workers, *SMALL_CAMERA)
+    files = sorted(p.relative_to(tmp_path / "one") for p in (tmp_path / "one" / "test").rglob("*") if p.is_file())
+    assert len(files) >= 2 * (3 + 2 * 3)  # per scene: 3 json files; per image: depth, mask, mask_visib
+    for rel in files:
+        assert (tmp_path / "one" / rel).read_bytes() == (tmp_path / "two" / rel).read_bytes(), rel
+
+
 def test_refuses_to_overwrite_and_checks_arguments(noisy_dataset, monkeypatch):
     with pytest.raises(ValueError, match="--overwrite"):
         make_dataset(monkeypatch, "--out", str(noisy_dataset), "--split", "test", "--images-per-object", "1",
@@ -142,6 +152,9 @@ def test_refuses_to_overwrite_and_checks_arguments(noisy_dataset, monkeypatch):
     with pytest.raises(ValueError, match="obj-ids"):
         make_dataset(monkeypatch, "--out", str(Path(noisy_dataset) / "x"), "--split", "test",
                      "--images-per-object", "1", "--obj-ids", "99")
+    with pytest.raises(ValueError, match="--workers must be ≥ 1"):
+        make_dataset(monkeypatch, "--out", str(Path(noisy_dataset) / "y"), "--split", "test",
+                     "--images-per-object", "1", "--workers", "0")
 
 
 def test_randomize_draws_camera_sensor_and_backdrop_per_image(monkeypatch, tmp_path):
