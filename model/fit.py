@@ -11,11 +11,11 @@ checkpoint):
    segmenter-like corrupted and then cleaned masks, with checkpoints every few minutes.
 4. ``tables``: the fp32 latent tables of the bundle's objects, shipped in the bundle.
 5. ``evaluate``: the test and held-out splits, and every ``--val-data``.
+6. ``bundle``: ``bundle.json``, ``report.md`` and the recall curves.
 
 The bundle serves the objects it was fitted on, or, with ``--bundle-objects``, another set: a
 generalist is fitted on many training shapes and ships with objects it never saw. Its synthetic
 test splits (of the training shapes) are then neither rendered nor evaluated.
-6. ``bundle``: ``bundle.json``, ``report.md`` and the recall curves.
 
 The budget (``--hours``) sets the images per object and the training steps; either can be set.
 """
@@ -379,11 +379,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from model.bundle import resolve_bundle
     from model.checkpoint import checkpoint_paths
-    from model.engine import InferenceParams
     from model.data.objects import MODELS_INFO, load_models, read_models_info
-
-    from model.engine import bf16_is_fast
-    from model.latent_cache import LatentCacheConfig
+    from model.engine import InferenceParams, bf16_is_fast
+    from model.head_train import ship_tables
+    from model.latent_cache import LatentCacheConfig, tables_beside
 
     served = args.bundle_objects or args.objects
     try:
@@ -429,9 +428,6 @@ def run(args: argparse.Namespace) -> int:
             shutil.copyfile(src, dst)
         if (out / "objects").resolve() != served.resolve():
             shutil.copytree(served, out / "objects", dirs_exist_ok=True)
-        from model.head_train import ship_tables
-        from model.latent_cache import tables_beside
-
         ship_tables(out / "model", out / "objects", args.device, compile=args.compile,
                     sources=(out / "work" / "tables", tables_beside(start.checkpoint)))
 

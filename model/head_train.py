@@ -226,10 +226,10 @@ def ship_tables(checkpoint: Path, objects: Path, device: str = "cpu", bf16: bool
     models = load_models(objects)
     for obj in models.values():
         key = estimator.table_key(ObjectCloud.of(obj, estimator.config.cloud.object_points))
-        found = [table_file(src, key) for src in sources if table_file(src, key).is_file()]
-        if found and not table_file(out, key).is_file():
+        found = next((path for path in (table_file(src, key) for src in sources) if path.is_file()), None)
+        if found is not None and not table_file(out, key).is_file():
             out.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(found[0], table_file(out, key))
+            shutil.copyfile(found, table_file(out, key))
     ids, _ = object_tables(estimator, models)
     return ids, out
 
