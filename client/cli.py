@@ -18,7 +18,7 @@ import numpy as np
 
 from .api import PoseClient, PoseServiceError, TlsConfig
 from .bop import SceneFrame, csv_rows, read_png, read_scene, write_csv
-from .convert import result_to_dict
+from .convert import SELECTIONS, result_to_dict
 from .overlay import draw_overlay
 from .types import Frame, InferenceParams, Intrinsics, ObjectQuery, TrackingOptions
 
@@ -30,7 +30,7 @@ def _add_params(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--particles", type=int, default=0)
     group.add_argument("--steps", type=int, default=0)
     group.add_argument("--render-interval", type=int, default=0, help="re-render every k-th step")
-    group.add_argument("--selection", choices=("score", "latent"))
+    group.add_argument("--selection", choices=tuple(SELECTIONS))
     group.add_argument("--hypotheses", type=int, help="hypotheses per object (0: all particles)")
     group.add_argument("--seed", type=int)
 

@@ -31,11 +31,13 @@ from .types import (
 MaskEncoding = Literal["png", "raw"]
 
 # The protocol revision this package speaks (ServerInfo.protocol_revision; the .proto's notes).
-PROTOCOL_REVISION = 2
-SELECTIONS: dict[str, int] = {"score": pb.SELECTION_RULE_SCORE, "latent": pb.SELECTION_RULE_LATENT}
+PROTOCOL_REVISION = 3
+SELECTIONS: dict[str, int] = {"score": pb.SELECTION_RULE_SCORE, "latent": pb.SELECTION_RULE_LATENT,
+                              "joint": pb.SELECTION_RULE_JOINT}
 RANK_KEY_KINDS: dict[str, int] = {
     "denoising_error": pb.RANK_KEY_KIND_DENOISING_ERROR, "score_norm": pb.RANK_KEY_KIND_SCORE_NORM,
     "noise_norm": pb.RANK_KEY_KIND_NOISE_NORM, "latent_distance": pb.RANK_KEY_KIND_LATENT_DISTANCE,
+    "joint": pb.RANK_KEY_KIND_JOINT,
 }
 _RANK_KEY_NAMES = {v: k for k, v in RANK_KEY_KINDS.items()}
 DEPTH_UNITS: dict[str, int] = {"m": pb.DEPTH_UNIT_METRE, "mm": pb.DEPTH_UNIT_MILLIMETRE}
@@ -159,7 +161,8 @@ def _hypothesis(msg: pb.Hypothesis) -> Hypothesis:
     return Hypothesis(R=R, t=t, score_norm=msg.score_norm, latent_distance=msg.latent_distance, rank=msg.rank,
                       free_space_violation=msg.free_space_violation if msg.HasField("free_space_violation") else None,
                       rank_key=msg.rank_key, rank_key_kind=_RANK_KEY_NAMES.get(msg.rank_key_kind, ""),  # type: ignore[arg-type]
-                      denoising_error=msg.denoising_error if msg.HasField("denoising_error") else None)
+                      denoising_error=msg.denoising_error if msg.HasField("denoising_error") else None,
+                      fit_residual=msg.fit_residual)
 
 
 def object_result_from_proto(msg: pb.ObjectResult) -> ObjectResult:
@@ -228,7 +231,7 @@ def result_to_dict(result: FrameResult) -> dict:
         return {"rank": h.rank, "R": h.R.reshape(9).tolist(), "t": h.t.tolist(),
                 "rank_key": h.rank_key, "rank_key_kind": h.rank_key_kind, "score_norm": h.score_norm,
                 "denoising_error": h.denoising_error, "latent_distance": h.latent_distance,
-                "free_space_violation": h.free_space_violation}
+                "free_space_violation": h.free_space_violation, "fit_residual": h.fit_residual}
 
     def obj(o: ObjectResult) -> dict:
         return {

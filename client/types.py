@@ -14,11 +14,11 @@ import grpc
 import numpy as np
 
 DepthUnit = Literal["m", "mm"]
-Selection = Literal["score", "latent"]
+Selection = Literal["score", "latent", "joint"]
 # "" when the frame was not tracked (EstimatePose, or a stream without warm start).
 TrackingState = Literal["", "initialised", "tracked", "recovered"]
 # What Hypothesis.rank_key is (the proto's RankKeyKind).
-RankKeyKind = Literal["", "denoising_error", "score_norm", "noise_norm", "latent_distance"]
+RankKeyKind = Literal["", "denoising_error", "score_norm", "noise_norm", "latent_distance", "joint"]
 
 
 @dataclass(frozen=True)
@@ -114,6 +114,7 @@ class Hypothesis:
     rank_key: float = 0.0  # what the hypotheses were sorted by, smaller first (rank_key_kind, weighed by the check)
     rank_key_kind: RankKeyKind = ""
     denoising_error: float | None = None  # when the score rule ranks by it (the default pipeline)
+    fit_residual: float = 0.0  # mean distance of the observed points to the posed surface, capped, metres
 
     @property
     def matrix(self) -> np.ndarray:

@@ -33,6 +33,7 @@ from .latent_cache import (
 from .network import ScoreModel
 from .pipeline import PRESETS, Pipeline
 from .render import partial_render
+from .residual import DistanceField, distance_field, residual
 from .refine import RefineConfig, icp
 from .sampler import SamplerConfig, clock, initial_particles, langevin, step_noise
 from .selection import RULES, latent_distance, rank_key
@@ -44,7 +45,7 @@ class InferenceParams:
     particles: int = 20
     steps: int = PRESETS["default"].steps
     render_interval: int = 1
-    selection: str = "score"
+    selection: str = "joint"
     num_hypotheses: int = 0  # 0 returns every particle
     seed: int = 0
 
@@ -140,6 +141,7 @@ class Hypothesis:
     rank: int  # 1 is best under the request's selection rule
     particle: int  # index of the particle in the request's draw (rank-independent)
     free_space_violation: float | None = None  # fraction of the posed surface the depth contradicts (model.verify)
+    fit_residual: float = 0.0  # observed points to the posed model, capped mean, metres (model.residual)
 
 
 @dataclass
@@ -158,8 +160,8 @@ class EstimationResult:
 
     @property
     def rank_key_kind(self) -> str:
-        """What ``Hypothesis.rank_key`` weighs: the score rule's key or the latent distance."""
-        return "latent_distance" if self.selection == "latent" else self.score_key_kind
+        """What ``Hypothesis.rank_key`` weighs: the score rule's key, the latent distance, or both."""
+        return {"latent": "latent_distance", "joint": "joint"}.get(self.selection, self.score_key_kind)
 
     @property
     def best(self) -> Hypothesis:
@@ -226,6 +228,7 @@ class PoseEstimator:
         self.refine = refine
         self.verify = verify
         self._tables: dict[bytes, LatentTable] = {}  # object cloud bytes -> its table
+        self._fields: dict[bytes, DistanceField] = {}  # object cloud bytes -> its distance field
         self._encoder_hash: str | None = None
 
     @property
@@ -273,8 +276,18 @@ class PoseEstimator:
     @torch.inference_mode()
     def prepare(self, obj: ObjectCloud) -> LatentTable:
         """The object's latent table: from memory, from the disk cache, or encoded now (about
-        ``directions`` encoder passes). A no-op cost after the first call per object."""
-        return self._table(*self._object_tensors(obj), obj.source)
+        ``directions`` encoder passes), and its distance field. A no-op cost after the first call
+        per object."""
+        points, normals = self._object_tensors(obj)
+        self._field(points)
+        return self._table(points, normals, obj.source)
+
+    def _field(self, points: torch.Tensor) -> DistanceField:
+        """The distance field of a network-unit object cloud (:mod:`model.residual`), built once."""
+        memo = points.cpu().numpy().tobytes()
+        if memo not in self._fields:
+            self._fields[memo] = distance_field(points.cpu()).to(points.device)
+        return self._fields[memo]
 
     def _table(self, points: torch.Tensor, normals: torch.Tensor, source: str = "") -> LatentTable:
         """:meth:`prepare` for the network-unit cloud of :meth:`_object_tensors`."""
@@ -405,6 +418,8 @@ class PoseEstimator:
         weight = self.verify.weight if self.verify else 0.0
         start = clock(dev)
         violations = self._violations(requests, groups_t, counts, clouds, out.R, t_cam)
+        residuals = [residual(self._field(points), scene_batch[g], R, t) * unit for g, ((points, _), R, t)
+                     in enumerate(zip(objects, out.R.split(counts), out.t.split(counts)))]
         stages = {"encode": encode_s, "steps": out.seconds["steps"], "icp": out.seconds["refine"],
                   "ranking": out.seconds["ranking"], "check": clock(dev) - start}
         results = []
@@ -412,7 +427,7 @@ class PoseEstimator:
             sl = slice(sum(counts[:g]), sum(counts[: g + 1]))
             violation = violations[g]
             rule = req.params.selection
-            key = rank_key(rule, out.rank_key[sl], latent_dist[sl], violation, weight)
+            key = rank_key(rule, out.rank_key[sl], latent_dist[sl], violation, weight, residuals[g])
             order = torch.sort(key, stable=True).indices
             keep = order[: req.params.num_hypotheses or len(order)]
             R_g, t_g = out.R[sl].cpu().numpy(), t_cam[sl].cpu().numpy()
@@ -422,6 +437,7 @@ class PoseEstimator:
                     score_norm=float(out.score_norm[sl][i]), latent_distance=float(latent_dist[sl][i]),
                     rank_key=float(key[i]), rank=r + 1, particle=i,
                     free_space_violation=None if violation is None else float(violation[i]),
+                    fit_residual=float(residuals[g][i]),
                 )
                 for r, i in enumerate(keep.tolist())
             ]

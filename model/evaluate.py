@@ -2,7 +2,7 @@
 
 Writes ``results.csv`` (BOP results format: ``scene_id,im_id,obj_id,score,R,t,time``, R row-major,
 t in mm, one row per target for the hypothesis chosen by ``--selection``), ``summary.json``
-(ACC-0.1 and AUC per object and on average, for four selection rules: score, latent, single
+(ACC-0.1 and AUC per object and on average, for five selection rules: score, latent, joint, single
 particle, oracle; plus each rule's rank correlation with the true ranking of the particles, and its
 ACC-0.1 up to the symmetries of each object's shape, :mod:`model.shape_symmetry`), and
 ``recall.png`` (recall against threshold). Each finished image's targets are also kept under
@@ -32,11 +32,12 @@ from .metrics import ACC_THRESHOLD, AUC_THRESHOLDS, auc, pose_error, rank_correl
 from .pipeline import PRESETS, Pipeline, pipeline
 from .refine import RefineConfig
 from .sampler import SamplerConfig
+from .selection import RULES as SELECTION_RULES
 from .selection import rank_key
 from .shape_symmetry import errors_up_to, shape_symmetries
 from .verify import DepthView
 
-RULES = ("score", "latent", "single", "oracle")
+RULES = (*SELECTION_RULES, "single", "oracle")
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "assets" / "model" / "default"
 MM = 1000.0
 # ADD over at most this many mesh vertices (evenly subsampled): the error is a mean, so a few
@@ -62,10 +63,13 @@ class TargetResult:
     # (P,) the errors up to the shape's own symmetries (model.shape_symmetry): a box turned by 180°
     # casts the same depth, which ADD counts as a miss where the object is not declared symmetric
     shape_errors: np.ndarray | None = None
+    # (P,) the fit residual (model.residual), metres; records written before 2026-12-17 have none,
+    # and the joint rule then ranks them by the model's two keys
+    residual: np.ndarray | None = None
 
     def pick(self, rule: str) -> int:
         """Particle chosen by ``rule``, as the engine ranks it."""
-        if rule in ("score", "latent"):
+        if rule in SELECTION_RULES:
             return int(np.argmin(self.ranking_key(rule)))
         if rule == "single":
             return 0  # particles are i.i.d., so the first is a random one
@@ -80,8 +84,8 @@ class TargetResult:
         return float(shape.min() if rule == "oracle" else shape[self.pick(rule)])
 
     def ranking_key(self, rule: str) -> np.ndarray:
-        if rule in ("score", "latent"):
-            return rank_key(rule, self.score_key, self.latent, self.violation, self.verify_weight)
+        if rule in SELECTION_RULES:
+            return rank_key(rule, self.score_key, self.latent, self.violation, self.verify_weight, self.residual)
         return {"single": np.arange(len(self.errors)), "oracle": self.errors}[rule]
 
 
@@ -186,13 +190,14 @@ def run_evaluation(
                 np.array([h.score_key for h in hyps]), np.array([h.latent_distance for h in hyps]), R, t, seconds,
                 np.array([h.free_space_violation for h in hyps]) if checked else None,
                 estimator.verify.weight if checked else 0.0, stages, shape,
+                np.array([h.fit_residual for h in hyps]),
             ))
         if records is not None and not truncated:  # an image cut short by the limit is not complete
             save_records(records / f"{image}.npz", results[first:])
         if bar is not None:
             bar.update(len(group))
-            sel = np.array([r.errors[r.pick("score")] for r in results])
-            bar.set_postfix(acc_score=f"{recall(sel, ACC_THRESHOLD):.3f}")
+            sel = np.array([r.errors[r.pick(params.selection)] for r in results])
+            bar.set_postfix({f"acc_{params.selection}": f"{recall(sel, ACC_THRESHOLD):.3f}"})
         if limit is not None and len(results) >= limit:
             break
     if bar is not None:
@@ -226,6 +231,8 @@ def save_records(path: Path, results: list[TargetResult]) -> None:
         "shaped": np.array([r.shape_errors is not None for r in results]),
         "shape_errors": np.stack([nan if r.shape_errors is None else r.shape_errors for r in results]),
         "stages": np.array([json.dumps(r.stages) for r in results]),
+        "has_residual": np.array([r.residual is not None for r in results]),
+        "residual": np.stack([nan if r.residual is None else r.residual for r in results]),
     }
     tmp = path.with_name(path.name + ".part")
     with open(tmp, "wb") as fh:
@@ -241,7 +248,8 @@ def load_records(path: Path) -> list[TargetResult]:
         TargetResult(int(ids[0]), int(ids[1]), int(ids[2]), bool(a["symmetric"][i]), a["errors"][i],
                      a["score_key"][i], a["latent"][i], a["R"][i], a["t"][i], float(a["seconds"][i]),
                      a["violation"][i] if a["verified"][i] else None, float(a["verify_weight"][i]),
-                     json.loads(str(a["stages"][i])), a["shape_errors"][i] if a["shaped"][i] else None)
+                     json.loads(str(a["stages"][i])), a["shape_errors"][i] if a["shaped"][i] else None,
+                     a["residual"][i] if "residual" in a and a["has_residual"][i] else None)
         for i, ids in enumerate(a["ids"])
     ]
 
@@ -295,7 +303,7 @@ def write_csv(path: Path, results: list[TargetResult], rule: str) -> None:
         for r in results:
             i = r.pick(rule)
             key = 0.0
-            if rule in ("score", "latent"):
+            if rule in SELECTION_RULES:
                 key = r.ranking_key(rule)[i] * (MM if rule == "latent" else 1.0)
             w.writerow([r.scene_id, r.im_id, r.obj_id, f"{1.0 / (1.0 + float(key)):.6g}",
                         " ".join(f"{v:.8f}" for v in r.R[i].reshape(-1)),
@@ -354,7 +362,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", default=None, metavar="NAME|DIR",
                    help="a model bundle (particlepose models lists the bundled ones); sets --checkpoint")
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--selection", choices=("score", "latent"), default="score")
+    p.add_argument("--selection", choices=SELECTION_RULES, default=None,
+                   help="the rule whose pick results.csv holds (default: the preset's; summary.json has every rule)")
     p.add_argument("--render-interval", type=int, default=1)
     p.add_argument("--particles", type=int, default=20)
     p.add_argument("--steps", type=int, default=None, help="Langevin steps of a full search (default: the preset's, "
@@ -470,7 +479,7 @@ def run(args: argparse.Namespace) -> int:
     pipe = pipeline_of(args)
     refine, verify = pipe.refine, pipe.verify
     params = InferenceParams(particles=args.particles, steps=args.steps or pipe.steps, render_interval=args.render_interval,
-                             selection=args.selection, seed=args.seed)
+                             selection=args.selection or pipe.selection, seed=args.seed)
     clean = from_settings(CleanConfig, args.clean_settings) if args.clean else None
     settings = {**asdict(params), "checkpoint": str(args.checkpoint), "data": str(args.data),
                 "split": args.split, "bf16": args.bf16, "compile": args.compile, "device": args.device,
@@ -492,7 +501,7 @@ def run(args: argparse.Namespace) -> int:
                              clean=clean, records=records)
     summary = summarise(results)
     summary["settings"] = settings
-    write_csv(args.out / "results.csv", results, args.selection)
+    write_csv(args.out / "results.csv", results, params.selection)
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
     plot_recall(args.out / "recall.png", results)
     print(format_table(summary))

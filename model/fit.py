@@ -43,6 +43,8 @@ TABLE_S_PER_OBJECT = 38.0
 EVAL_S_PER_TARGET = 0.95
 TARGETS_PER_IMAGE = 3.1
 PARALLEL_RENDER_IMAGES = 100
+# The rule the bundle is served with (model.pipeline's default preset); the report leads with it.
+SERVED_RULE = "joint"
 ENCODE_S_PER_CLOUD = 0.05
 # Fractions of the budget: rendering, training; the rest is encoding, tables and evaluation.
 RENDER_SHARE, TRAIN_SHARE = 0.5, 0.3
@@ -266,7 +268,7 @@ def _train(out: Path, start: Path, steps: int | None, budget_steps: int, device:
 def evaluate_bundle(out: Path, device: str, splits: dict[str, Path], limit: int | None = None) -> dict[str, dict]:
     """summary.json of every split (name -> BOP root with a test split), written in OUT/eval/NAME."""
     from model.engine import InferenceParams, PoseEstimator
-    from model.evaluate import plot_recall, run_evaluation, summarise
+    from model.evaluate import plot_recall, run_evaluation, save_records, summarise
     from model.metrics import recall_curve
     from model.latent_cache import LatentCacheConfig, default_cache_dir
     from model.refine import RefineConfig
@@ -279,9 +281,10 @@ def evaluate_bundle(out: Path, device: str, splits: dict[str, Path], limit: int 
     for name, root in splits.items():
         results = run_evaluation(estimator, root, "test", InferenceParams(), limit=limit)
         summary = summarise(results)
-        summary["recall_curve"] = recall_curve(np.array([r.errors[r.pick("score")] for r in results])).tolist()
+        summary["recall_curve"] = recall_curve(np.array([r.errors[r.pick(SERVED_RULE)] for r in results])).tolist()
         folder = out / "eval" / name
         folder.mkdir(parents=True, exist_ok=True)
+        save_records(folder / "targets.npz", results)  # every particle's keys and errors, for re-ranking
         (folder / "summary.json").write_text(json.dumps(summary, indent=2))
         plot_recall(folder / "recall.png", results)
         summaries[name] = summary
@@ -290,7 +293,8 @@ def evaluate_bundle(out: Path, device: str, splits: dict[str, Path], limit: int 
 
 def plot_curves(path: Path, history: list[dict], summaries: dict[str, dict]) -> None:
     """``curves.png``: the held-out loss over the training steps (translation and rotation, as a
-    fraction of predicting zero) and the recall against threshold by score on every evaluated split."""
+    fraction of predicting zero) and the recall against threshold under the served rule on every
+    evaluated split."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -309,10 +313,10 @@ def plot_curves(path: Path, history: list[dict], summaries: dict[str, dict]) -> 
     for split, s in summaries.items():
         if "recall_curve" in s:
             recall.plot(AUC_THRESHOLDS, s["recall_curve"],
-                        label=f"{split} ({100 * s['rules']['score']['mean']['acc']:.1f}%)")
+                        label=f"{split} ({100 * s['rules'][SERVED_RULE]['mean']['acc']:.1f}%)")
     recall.axvline(ACC_THRESHOLD, color="grey", lw=0.8, ls="--")
     recall.set_xlabel("threshold (× diameter)")
-    recall.set_ylabel("recall by score (ADD / ADD-S)")
+    recall.set_ylabel(f"recall by {SERVED_RULE} (ADD / ADD-S)")
     recall.set_ylim(0, 1)
     recall.set_title("accuracy")
     recall.legend(fontsize=8)
@@ -322,20 +326,22 @@ def plot_curves(path: Path, history: list[dict], summaries: dict[str, dict]) -> 
 
 
 def report(summaries: dict[str, dict], names: dict[int, str]) -> str:
-    """report.md's table: one row per split, then per-object ACC-0.1 by score."""
-    lines = ["| split | targets | ACC-0.1 score | latent | oracle | AUC score | s/target |", "|---|---|---|---|---|---|---|"]
+    """report.md's table: one row per split, then per-object ACC-0.1 under the served rule."""
+    lines = ["| split | targets | ACC-0.1 score | latent | joint | oracle | AUC score | s/target |",
+             "|---|---|---|---|---|---|---|---|"]
     for split, s in summaries.items():
         r = s["rules"]
         lines.append(f"| {split} | {s['targets']} | {100 * r['score']['mean']['acc']:.1f}% | "
-                     f"{100 * r['latent']['mean']['acc']:.1f}% | {100 * r['oracle']['mean']['acc']:.1f}% | "
+                     f"{100 * r['latent']['mean']['acc']:.1f}% | {100 * r['joint']['mean']['acc']:.1f}% | "
+                     f"{100 * r['oracle']['mean']['acc']:.1f}% | "
                      f"{r['score']['mean']['auc']:.3f} | {s['seconds_per_target']:.2f} |")
-    lines += ["", "Per object, ACC-0.1 by score:", "", "| object | " + " | ".join(summaries) + " |",
+    lines += ["", f"Per object, ACC-0.1 by {SERVED_RULE}:", "", "| object | " + " | ".join(summaries) + " |",
               "|---|" + "---|" * len(summaries)]
-    ids = sorted({int(o) for s in summaries.values() for o in s["rules"]["score"]["per_object"]})
+    ids = sorted({int(o) for s in summaries.values() for o in s["rules"][SERVED_RULE]["per_object"]})
     for obj_id in ids:
         cells = []
         for s in summaries.values():
-            entry = s["rules"]["score"]["per_object"].get(str(obj_id))
+            entry = s["rules"][SERVED_RULE]["per_object"].get(str(obj_id))
             cells.append(f"{100 * entry['acc']:.0f}% ({entry['targets']})" if entry else "")
         lines.append(f"| {obj_id} {names.get(obj_id, '')} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -451,8 +457,8 @@ def run(args: argparse.Namespace) -> int:
                   if generalist else f"{len(info)} objects of {args.objects.name}")
     head_config = out / "work" / "head" / "train_config.json"
     steps = json.loads(head_config.read_text())["steps"] if head_config.is_file() else schedule.steps
-    figures = {f"{split}, ACC-0.1 by score": f"{100 * s['rules']['score']['mean']['acc']:.1f}%"
-               for split, s in summaries.items()}
+    figures = {f"{split}, ACC-0.1 by {rule}": f"{100 * s['rules'][rule]['mean']['acc']:.1f}%"
+               for split, s in summaries.items() for rule in ("score", SERVED_RULE)}
     (out / "bundle.json").write_text(json.dumps({
         "name": name, "description": f"{trained_on}, fitted from '{start.name}'",
         "checkpoint": "model", "objects": "objects",

@@ -1,16 +1,18 @@
 """Named pipelines: the sampler, the ICP refinement and the depth check, chosen together.
 
 ``default`` is the service's pipeline: 40 Langevin steps of the sampler of
-:class:`~model.sampler.SamplerConfig`'s defaults (η = 1, ranked by the denoising error), ICP onto
-the depth before the ranking (:mod:`model.refine`) and the depth check weighing it
-(:mod:`model.verify`). ``paper`` is the paper's method: 100 steps of its sampler
-(:data:`~model.sampler.PAPER`), no ICP and no depth check. Settings given beside a preset override
-it: ``--preset paper --refine`` is the paper's sampler with ICP.
+:class:`~model.sampler.SamplerConfig`'s defaults (η = 1, its score key the denoising error), ICP
+onto the depth before the ranking (:mod:`model.refine`), the depth check weighing it
+(:mod:`model.verify`), and the ranking by both the score key and the latent distance (the
+``joint`` rule of :mod:`model.selection`). ``paper`` is the paper's method: 100 steps of its
+sampler (:data:`~model.sampler.PAPER`), no ICP and no depth check, ranked by the final score norm.
+Settings given beside a preset override it: ``--preset paper --refine`` is the paper's sampler
+with ICP.
 
 Example:
     >>> p = pipeline("paper")
-    >>> p.sampler.step_rule, p.refine, p.verify
-    ('particle_norm', None, None)
+    >>> p.sampler.step_rule, p.refine, p.verify, p.selection
+    ('particle_norm', None, None, 'score')
     >>> pipeline("paper", sampler="noise_scale=0.1", refine=True).refine is not None
     True
 """
@@ -34,11 +36,16 @@ class Pipeline:
     # 95.4% against 97.8 and 95.9% at 50 and 97.8 and 96.0% at 100, for 0.8 of the steps' time at 50;
     # 30 steps gave 97.5 and 94.3%.
     steps: int = 40
+    # The selection rule where a request does not say (model.selection). joint for the default: on
+    # the validation and held-out splits of 2026-12-17 it ranked as well as the score rule on the
+    # training generator's own images and up to 5 points better on every other sensor, backdrop,
+    # mask corruption and the real frames (docs/evaluation.md, "Ranking by both keys").
+    selection: str = "joint"
 
 
 PRESETS: dict[str, Pipeline] = {
     "default": Pipeline(SamplerConfig(), RefineConfig(), VerifyConfig(), steps=40),
-    "paper": Pipeline(PAPER, None, None, steps=100),  # the paper's standard configuration
+    "paper": Pipeline(PAPER, None, None, steps=100, selection="score"),  # the paper's standard configuration
 }
 
 
@@ -57,4 +64,5 @@ def pipeline(preset: str = "default", sampler: str = "", refine: bool | None = N
         refine=(base.refine and icp_config) if refine is None else (icp_config if refine else None),
         verify=base.verify if verify is None else (VerifyConfig() if verify else None),
         steps=base.steps,
+        selection=base.selection,
     )

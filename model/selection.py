@@ -1,9 +1,12 @@
-"""Ranking particles: by score and by latent proximity (paper §Particle selection).
+"""Ranking particles: by score and by latent proximity (paper §Particle selection), and by both.
 
-Both rules rank ascending: a small final score norm (the paper's key) or denoising error means a
+Every rule ranks ascending: a small final score norm (the paper's key) or denoising error means a
 particle at a mode of the learned density; a small latent distance means its rendered object
-latent sits on the scene latent.
-Either key can be weighed by the depth check of :mod:`model.verify` (not the paper's method).
+latent sits on the scene latent. The ``joint`` rule (not the paper's) adds the two keys and the
+fit residual of :mod:`model.residual` (how far the observed points lie from the posed model),
+each divided by its best value among the request's particles, so that no key's units weigh more:
+a particle has to be good by all three. Any key can be weighed by the depth check of
+:mod:`model.verify` (not the paper's method either).
 
 Example:
     >>> score = torch.tensor([[3.0, 0, 0, 0, 0, 0], [1.0, 0, 0, 0, 0, 0]])
@@ -11,6 +14,11 @@ Example:
     [1, 0]
     >>> rank_order("latent", score.norm(dim=-1), torch.tensor([0.1, 0.2])).tolist()
     [0, 1]
+    >>> rank_order("joint", torch.tensor([1.0, 1.1, 4.0]), torch.tensor([0.3, 0.11, 0.1])).tolist()
+    [1, 0, 2]
+    >>> rank_order("joint", torch.tensor([1.0, 1.1, 4.0]), torch.tensor([0.3, 0.11, 0.1]),
+    ...            residual=torch.tensor([0.002, 0.02, 0.002])).tolist()
+    [0, 2, 1]
 """
 from __future__ import annotations
 
@@ -18,8 +26,8 @@ from typing import Literal
 
 import torch
 
-SelectionRule = Literal["score", "latent"]
-RULES: tuple[str, ...] = ("score", "latent")
+SelectionRule = Literal["score", "latent", "joint"]
+RULES: tuple[str, ...] = ("score", "latent", "joint")
 
 
 def ranking_norm(score: torch.Tensor, std: torch.Tensor, units: str = "score") -> torch.Tensor:
@@ -38,6 +46,15 @@ def latent_distance(z_s: torch.Tensor, z_o: torch.Tensor) -> torch.Tensor:
     return (z_s - z_o).norm(dim=-1).mean(dim=-1)
 
 
+def joint_key(score_key: torch.Tensor, latent_dist: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
+    """``score_key / min(score_key) + latent_dist / min(latent_dist) [+ residual / min(residual)]``
+    over one request's particles: 2 (3 with the residual) for a particle best by every key, and the
+    same whatever units each key is in. ``(P,), (P,), (P,) -> (P,)``; tensors or numpy arrays alike."""
+    keys = (score_key, latent_dist) if residual is None else (score_key, latent_dist, residual)
+    # Every key is positive; the tiny floor only keeps a degenerate zero from dividing by zero.
+    return sum(k / (k.min() + 1e-12) for k in keys)
+
+
 def verified(key: torch.Tensor, violation: torch.Tensor | None, weight: float) -> torch.Tensor:
     """A ranking key weighed by the depth check (:mod:`model.verify`): ``key × (1 + weight × violation)``,
     so that a pose the depth contradicts needs a proportionally better key to win. ``(P,), (P,) -> (P,)``;
@@ -46,21 +63,27 @@ def verified(key: torch.Tensor, violation: torch.Tensor | None, weight: float) -
 
 
 def rank_key(rule: str, score_key: torch.Tensor, latent_dist: torch.Tensor,
-             violation: torch.Tensor | None = None, weight: float = 0.0) -> torch.Tensor:
+             violation: torch.Tensor | None = None, weight: float = 0.0,
+             residual: torch.Tensor | None = None) -> torch.Tensor:
     """What particles are sorted by under ``rule``, smaller first: the score rule's key (the final
-    score norm or the denoising error, :class:`~model.sampler.SamplerConfig` ``rank_units``) or the
-    latent distance, weighed by ``violation`` (see :func:`verified`). ``(P,), (P,), (P,) -> (P,)``."""
+    score norm or the denoising error, :class:`~model.sampler.SamplerConfig` ``rank_units``), the
+    latent distance, or both with the fit residual where given (:func:`joint_key`), weighed by
+    ``violation`` (see :func:`verified`). ``(P,), (P,), (P,), (P,) -> (P,)``, the particles of one
+    request."""
     if rule == "score":
         key = score_key
     elif rule == "latent":
         key = latent_dist
+    elif rule == "joint":
+        key = joint_key(score_key, latent_dist, residual)
     else:
         raise ValueError(f"selection: unknown rule '{rule}', expected one of {RULES}")
     return verified(key, violation, weight)
 
 
 def rank_order(rule: str, score_key: torch.Tensor, latent_dist: torch.Tensor,
-               violation: torch.Tensor | None = None, weight: float = 0.0) -> torch.Tensor:
+               violation: torch.Tensor | None = None, weight: float = 0.0,
+               residual: torch.Tensor | None = None) -> torch.Tensor:
     """Particle indices, best first, by :func:`rank_key`; ties keep particle order.
     ``(P,), (P,), (P,) -> (P,)``."""
-    return torch.sort(rank_key(rule, score_key, latent_dist, violation, weight), stable=True).indices
+    return torch.sort(rank_key(rule, score_key, latent_dist, violation, weight, residual), stable=True).indices

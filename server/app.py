@@ -118,7 +118,7 @@ class PoseServer:
             experimental_non_blocking=True, experimental_thread_pool=futures.ThreadPoolExecutor(max_workers=1)
         )
         self._defaults = Defaults(config.default_particles, config.full_search_steps, config.default_render_interval,
-                                  config.default_selection, config.default_num_hypotheses,
+                                  config.selection, config.default_num_hypotheses,
                                   latent_cache=self.estimator.latent_cache is not None)
         limits = Limits(config.max_particles, config.max_steps, config.max_objects_per_request,
                         config.max_batch_particles, config.min_scene_points,

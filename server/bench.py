@@ -106,7 +106,8 @@ def accuracy_rows(args: argparse.Namespace) -> list[dict]:
                 estimator.prepare(ObjectCloud.of(m, estimator.config.cloud.object_points))
             build_s = (time.perf_counter() - start) / len(models)
         steps = args.steps or pipeline(preset).steps
-        params = InferenceParams(particles=args.particles, steps=steps, render_interval=k or 1, seed=args.seed)
+        params = InferenceParams(particles=args.particles, steps=steps, render_interval=k or 1,
+                                 selection=pipeline(preset).selection, seed=args.seed)
         encodes_before = estimator.object_encodes
         with torch.inference_mode():
             results = run_evaluation(estimator, args.data, args.split, params, limit=args.limit, per_target=True)
@@ -117,6 +118,7 @@ def accuracy_rows(args: argparse.Namespace) -> list[dict]:
             "stage_seconds_per_pose": {name: s["stage_seconds_per_target"].get(name, 0.0) for name in STAGES},
             "acc_score": s["rules"]["score"]["mean"]["acc"], "auc_score": s["rules"]["score"]["mean"]["auc"],
             "acc_latent": s["rules"]["latent"]["mean"]["acc"], "auc_latent": s["rules"]["latent"]["mean"]["auc"],
+            "acc_joint": s["rules"]["joint"]["mean"]["acc"],
             "acc_oracle": s["rules"]["oracle"]["mean"]["acc"],
             "encodes_per_pose": (estimator.object_encodes - encodes_before) / s["targets"],
             "table_build_s_per_object": build_s,
@@ -223,12 +225,13 @@ def drive(target: str, frames: list[Frame], clients: int, requests: int) -> dict
 def format_accuracy(rows: list[dict], header: bool = True) -> str:
     stage_head = " ".join(f"{name + ' ms':>10}" for name in STAGES)
     lines = [f"{'preset':<8} {'mode':<6} {'targets':>7} {'s/pose':>7} {stage_head} {'ACC score':>9} {'AUC score':>9} "
-             f"{'ACC latent':>10} {'AUC latent':>10} {'oracle':>7} {'encodes':>7}"] if header else []
+             f"{'ACC latent':>10} {'AUC latent':>10} {'ACC joint':>9} {'oracle':>7} {'encodes':>7}"] if header else []
     for r in rows:
         stages = " ".join(f"{1000 * r['stage_seconds_per_pose'][name]:>10.1f}" for name in STAGES)
         lines.append(f"{r['preset']:<8} {r['mode']:<6} {r['targets']:>7} {r['seconds_per_pose']:>7.3f} {stages} "
                      f"{100 * r['acc_score']:>8.1f}% {r['auc_score']:>9.3f} {100 * r['acc_latent']:>9.1f}% "
-                     f"{r['auc_latent']:>10.3f} {100 * r['acc_oracle']:>6.1f}% {r['encodes_per_pose']:>7.1f}")
+                     f"{r['auc_latent']:>10.3f} {100 * r['acc_joint']:>8.1f}% {100 * r['acc_oracle']:>6.1f}% "
+                     f"{r['encodes_per_pose']:>7.1f}")
     return "\n".join(lines)
 
 

@@ -89,7 +89,8 @@ class ServerConfig:
     default_steps: int | None = _opt(None, "Langevin steps when a request leaves it unset (unset: the preset's, "
                                            "40 for default and 100 for paper)")
     default_render_interval: int = _opt(1, "rendering interval k when a request leaves it unset")
-    default_selection: str = _opt("score", "selection rule when a request leaves it unset: score or latent")
+    default_selection: str | None = _opt(None, "selection rule when a request leaves it unset: score, latent or "
+                                               "joint (unset: the preset's, joint for default and score for paper)")
     default_num_hypotheses: int = _opt(0, "hypotheses returned when a request leaves it unset (0: all)")
     tracking_start_time: float = _opt(0.15, "diffusion time a warm start begins at, in (0, 1]")
     tracking_lost_score_ratio: float = _opt(3.0, "warm-start score norm over last full search's that means lost")
@@ -138,7 +139,7 @@ class ServerConfig:
             problems.append(f"torch_threads must be ≥ 0, got {self.torch_threads}")
         if self.default_num_hypotheses < 0:
             problems.append(f"default_num_hypotheses must be ≥ 0, got {self.default_num_hypotheses}")
-        if self.default_selection not in RULES:
+        if self.default_selection is not None and self.default_selection not in RULES:
             problems.append(f"default_selection must be one of {RULES}, got {self.default_selection!r}")
         if self.default_steps is not None and self.default_steps < 1:
             problems.append(f"default_steps must be ≥ 1, got {self.default_steps}")
@@ -171,6 +172,11 @@ class ServerConfig:
     def full_search_steps(self) -> int:
         """``default_steps``, else the preset's steps."""
         return self.default_steps if self.default_steps is not None else pipeline(self.preset).steps
+
+    @property
+    def selection(self) -> str:
+        """``default_selection``, else the preset's rule."""
+        return self.default_selection if self.default_selection is not None else pipeline(self.preset).selection
 
     @property
     def tls(self) -> bool:

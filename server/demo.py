@@ -16,6 +16,7 @@ from scipy.spatial.transform import Rotation
 from client import InferenceParams
 from model.data.pointcloud import CameraIntrinsics
 from model.pipeline import PRESETS
+from model.selection import RULES
 
 from . import logs
 from .app import PoseServer, serving
@@ -33,7 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--particles", type=int, default=0, help="0: the server's default")
     parser.add_argument("--steps", type=int, default=0, help="0: the server's default")
     parser.add_argument("--render-interval", type=int, default=0, help="0: the server's default")
-    parser.add_argument("--selection", choices=("score", "latent"))
+    parser.add_argument("--selection", choices=RULES)
     parser.add_argument("--device", default="auto")
     parser.add_argument("--torch-threads", type=int, default=0, help="0: torch's default")
     parser.add_argument("--preset", choices=tuple(PRESETS), default="default",
@@ -111,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
 
 # The ranking key's column, by Hypothesis.rank_key_kind (weighed by the depth check when "depth f" is set).
 KEY_COLUMNS = {"denoising_error": "denoise err", "score_norm": "score key", "noise_norm": "noise norm",
-               "latent_distance": "latent key"}
+               "latent_distance": "latent key", "joint": "joint key"}
 
 
 def _mode(render_interval: int, renders: int) -> str:

@@ -286,6 +286,7 @@ class PoseEstimatorServicer(pb_grpc.PoseEstimatorServicer):
                                                 latent_distance=h.latent_distance, rank=h.rank,
                                                 free_space_violation=h.free_space_violation,
                                                 rank_key=h.rank_key, rank_key_kind=kind,
-                                                denoising_error=h.score_key if denoising else None))
+                                                denoising_error=h.score_key if denoising else None,
+                                                fit_residual=h.fit_residual))
         msg.selected_pose.CopyFrom(msg.hypotheses[0].pose)
         return msg

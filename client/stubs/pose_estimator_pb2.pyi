@@ -27,12 +27,14 @@ class RankKeyKind(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     RANK_KEY_KIND_SCORE_NORM: _ClassVar[RankKeyKind]
     RANK_KEY_KIND_NOISE_NORM: _ClassVar[RankKeyKind]
     RANK_KEY_KIND_LATENT_DISTANCE: _ClassVar[RankKeyKind]
+    RANK_KEY_KIND_JOINT: _ClassVar[RankKeyKind]
 
 class SelectionRule(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
     SELECTION_RULE_UNSPECIFIED: _ClassVar[SelectionRule]
     SELECTION_RULE_SCORE: _ClassVar[SelectionRule]
     SELECTION_RULE_LATENT: _ClassVar[SelectionRule]
+    SELECTION_RULE_JOINT: _ClassVar[SelectionRule]
 
 class TrackingState(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
@@ -51,9 +53,11 @@ RANK_KEY_KIND_DENOISING_ERROR: RankKeyKind
 RANK_KEY_KIND_SCORE_NORM: RankKeyKind
 RANK_KEY_KIND_NOISE_NORM: RankKeyKind
 RANK_KEY_KIND_LATENT_DISTANCE: RankKeyKind
+RANK_KEY_KIND_JOINT: RankKeyKind
 SELECTION_RULE_UNSPECIFIED: SelectionRule
 SELECTION_RULE_SCORE: SelectionRule
 SELECTION_RULE_LATENT: SelectionRule
+SELECTION_RULE_JOINT: SelectionRule
 TRACKING_STATE_UNSPECIFIED: TrackingState
 TRACKING_STATE_INITIALISED: TrackingState
 TRACKING_STATE_TRACKED: TrackingState
@@ -164,7 +168,7 @@ class Pose(_message.Message):
     def __init__(self, rotation: _Optional[_Iterable[float]] = ..., translation: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class Hypothesis(_message.Message):
-    __slots__ = ("pose", "score_norm", "latent_distance", "rank", "free_space_violation", "rank_key", "rank_key_kind", "denoising_error")
+    __slots__ = ("pose", "score_norm", "latent_distance", "rank", "free_space_violation", "rank_key", "rank_key_kind", "denoising_error", "fit_residual")
     POSE_FIELD_NUMBER: _ClassVar[int]
     SCORE_NORM_FIELD_NUMBER: _ClassVar[int]
     LATENT_DISTANCE_FIELD_NUMBER: _ClassVar[int]
@@ -173,6 +177,7 @@ class Hypothesis(_message.Message):
     RANK_KEY_FIELD_NUMBER: _ClassVar[int]
     RANK_KEY_KIND_FIELD_NUMBER: _ClassVar[int]
     DENOISING_ERROR_FIELD_NUMBER: _ClassVar[int]
+    FIT_RESIDUAL_FIELD_NUMBER: _ClassVar[int]
     pose: Pose
     score_norm: float
     latent_distance: float
@@ -181,7 +186,8 @@ class Hypothesis(_message.Message):
     rank_key: float
     rank_key_kind: RankKeyKind
     denoising_error: float
-    def __init__(self, pose: _Optional[_Union[Pose, _Mapping]] = ..., score_norm: _Optional[float] = ..., latent_distance: _Optional[float] = ..., rank: _Optional[int] = ..., free_space_violation: _Optional[float] = ..., rank_key: _Optional[float] = ..., rank_key_kind: _Optional[_Union[RankKeyKind, str]] = ..., denoising_error: _Optional[float] = ...) -> None: ...
+    fit_residual: float
+    def __init__(self, pose: _Optional[_Union[Pose, _Mapping]] = ..., score_norm: _Optional[float] = ..., latent_distance: _Optional[float] = ..., rank: _Optional[int] = ..., free_space_violation: _Optional[float] = ..., rank_key: _Optional[float] = ..., rank_key_kind: _Optional[_Union[RankKeyKind, str]] = ..., denoising_error: _Optional[float] = ..., fit_residual: _Optional[float] = ...) -> None: ...
 
 class ObjectResult(_message.Message):
     __slots__ = ("object_id", "instance", "status", "hypotheses", "selected_pose", "tracking", "scene_points", "object_renders")

@@ -109,6 +109,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="sensor families drawn from (default: %(default)s; tof is held out of training)")
     rand.add_argument("--backdrops", nargs="+", choices=BACKDROPS, default=list(Randomization.backdrops),
                       help="backdrops drawn from (default: %(default)s; bin is held out of training)")
+    rand.add_argument("--occluder-range", type=int, nargs=2, default=Randomization.occluders, metavar=("MIN", "MAX"),
+                      help="boxes/cylinders per image, drawn uniformly (default: %(default)s)")
 
     noise = parser.add_argument_group("depth sensor")
     noise.add_argument("--noise", choices=("kinect", "none"), default="kinect",
@@ -183,6 +185,9 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--images-per-object must be > 0, got {args.images_per_object}")
     if args.workers < 1:
         raise ValueError(f"--workers must be ≥ 1, got {args.workers}")
+    low, high = args.occluder_range
+    if not 0 <= low <= high:
+        raise ValueError(f"--occluder-range must be 0 ≤ MIN ≤ MAX, got {low} {high}")
     intrinsics = CameraIntrinsics(args.fx, args.fy, args.cx, args.cy, args.width, args.height)
     config = SceneConfig(
         views=args.views, distance_m=tuple(args.distance), elevation_deg=tuple(args.elevation),
@@ -193,8 +198,8 @@ def run(args: argparse.Namespace) -> int:
         disparity_steps_per_px=args.disparity_steps, baseline_m=args.baseline, edge_dropout=args.edge_dropout,
         grazing_cos=args.grazing_cos, random_dropout=args.random_dropout,
     )
-    randomization = Randomization(sensors=tuple(args.sensors), backdrops=tuple(args.backdrops)) \
-        if args.randomize else None
+    randomization = Randomization(sensors=tuple(args.sensors), backdrops=tuple(args.backdrops),
+                                  occluders=tuple(args.occluder_range)) if args.randomize else None
     models = load_models(args.objects)
     target_ids = sorted(models) if args.obj_ids is None else sorted(set(args.obj_ids))
     missing = [i for i in target_ids if i not in models]

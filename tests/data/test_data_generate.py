@@ -9,6 +9,7 @@ from scipy.spatial import cKDTree
 
 from model import cli
 from model.data import bop
+from model.data.generate import Randomization
 from model.data.objects import load_models
 from model.data.pointcloud import backproject
 
@@ -155,6 +156,15 @@ def test_refuses_to_overwrite_and_checks_arguments(noisy_dataset, monkeypatch):
     with pytest.raises(ValueError, match="--workers must be ≥ 1"):
         make_dataset(monkeypatch, "--out", str(Path(noisy_dataset) / "y"), "--split", "test",
                      "--images-per-object", "1", "--workers", "0")
+    with pytest.raises(ValueError, match="--occluder-range must be 0 ≤ MIN ≤ MAX, got 3 1"):
+        make_dataset(monkeypatch, "--out", str(Path(noisy_dataset) / "z"), "--split", "test",
+                     "--images-per-object", "1", "--randomize", "--occluder-range", "3", "1")
+
+
+def test_randomize_draws_the_occluder_count_from_its_range():
+    rng = np.random.default_rng(0)
+    counts = {Randomization(occluders=(2, 4)).draw(rng)[0].occluders for _ in range(60)}
+    assert counts == {2, 3, 4}
 
 
 def test_randomize_draws_camera_sensor_and_backdrop_per_image(monkeypatch, tmp_path):

@@ -6,13 +6,13 @@ from model.engine import EstimationRequest, InferenceParams, ObjectCloud, PoseEs
 
 
 def test_results_are_ranked_deterministic_and_complete(estimator, box_object, box_scene):
-    params = InferenceParams(particles=6, steps=8, seed=3)
+    params = InferenceParams(particles=6, steps=8, seed=3, selection="score")
     a = estimator.estimate(EstimationRequest(box_scene, box_object, params))
     b = estimator.estimate(EstimationRequest(box_scene, box_object, params))
     assert [h.rank for h in a.hypotheses] == list(range(1, 7))
     keys = [h.rank_key for h in a.hypotheses]
     assert keys == sorted(keys)
-    # No depth image: nothing weighs the denoising error, the default score rule's key.
+    # No depth image: nothing weighs the denoising error, the default pipeline's score key.
     assert a.score_key_kind == a.rank_key_kind == "denoising_error"
     assert all(h.rank_key == h.score_key and h.score_norm > 0 for h in a.hypotheses)
     assert len({h.score_norm for h in a.hypotheses}) == 6  # the final score norm, a quantity of its own
@@ -22,8 +22,21 @@ def test_results_are_ranked_deterministic_and_complete(estimator, box_object, bo
     for h in a.hypotheses:
         np.testing.assert_allclose(h.R @ h.R.T, np.eye(3), atol=1e-5)
         assert np.isfinite(h.t).all() and h.latent_distance >= 0
-    c = estimator.estimate(EstimationRequest(box_scene, box_object, InferenceParams(particles=6, steps=8, seed=4)))
+    c = estimator.estimate(EstimationRequest(box_scene, box_object, InferenceParams(particles=6, steps=8, seed=4,
+                                                                                    selection="score")))
     assert not np.allclose(a.best.t, c.best.t)
+
+
+def test_the_default_rule_ranks_by_the_models_keys_and_the_fit_residual(estimator, box_object, box_scene):
+    result = estimator.estimate(EstimationRequest(box_scene, box_object, InferenceParams(particles=6, steps=8, seed=3)))
+    assert result.selection == "joint" and result.rank_key_kind == "joint"
+    score = np.array([h.score_key for h in result.hypotheses])
+    latent = np.array([h.latent_distance for h in result.hypotheses])
+    fit = np.array([h.fit_residual for h in result.hypotheses])
+    assert (fit > 0).all() and fit.min() < fit.max()  # the untrained model leaves most at the cap
+    keys = score / score.min() + latent / latent.min() + fit / fit.min()
+    np.testing.assert_allclose([h.rank_key for h in result.hypotheses], keys, rtol=1e-5)
+    assert list(keys) == sorted(keys)
 
 
 def test_batched_requests_equal_single_requests(tiny_model, box_object, box_scene):

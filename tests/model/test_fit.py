@@ -162,3 +162,10 @@ def test_models_lists_the_bundled_ones(capsys):
     assert cli(["models", "--json"]) == 0
     names = [b["name"] for b in json.loads(capsys.readouterr().out)]
     assert "default" in names and names == sorted(names)
+
+
+def test_the_report_leads_with_the_rule_the_bundle_is_served_with():
+    from model.fit import SERVED_RULE
+    from model.pipeline import PRESETS
+
+    assert SERVED_RULE == PRESETS["default"].selection

@@ -53,7 +53,7 @@ def mean_fit(hypotheses, obj, scene) -> float:
 
 
 def test_refined_hypotheses_fit_the_depth_better_and_are_ranked_where_they_end(tiny_model, box_object, box_scene):
-    params = InferenceParams(particles=6, steps=8, seed=3)
+    params = InferenceParams(particles=6, steps=8, seed=3, selection="score")
     plain = PoseEstimator(tiny_model, refine=None).estimate(EstimationRequest(box_scene, box_object, params))
     refined = PoseEstimator(tiny_model).estimate(EstimationRequest(box_scene, box_object, params))  # ICP: the default
     # The same particles (one seed) before and after; the untrained model leaves some too far off

@@ -1,7 +1,8 @@
+import numpy as np
 import pytest
 import torch
 
-from model.selection import latent_distance, rank_order, ranking_norm, verified
+from model.selection import joint_key, latent_distance, rank_order, ranking_norm, verified
 
 
 def test_rank_by_score_picks_smallest_final_score_norm():
@@ -27,6 +28,22 @@ def test_latent_distance_is_mean_not_sum_of_vector_distances():
     assert float(latent_distance(z_s, z_o)) == pytest.approx(0.5)
 
 
+def test_joint_rule_picks_the_particle_good_by_both_keys_over_one_best_by_either():
+    score = torch.tensor([1.0, 1.1, 4.0])  # particle 0 best by score
+    latent = torch.tensor([0.3, 0.11, 0.1])  # particle 2 best by latent
+    assert rank_order("joint", score, latent).tolist() == [1, 0, 2]
+    torch.testing.assert_close(joint_key(score, latent), torch.tensor([4.0, 2.2, 5.0]))
+
+
+def test_joint_rule_does_not_depend_on_either_keys_units():
+    score, latent = torch.rand(50) + 0.1, torch.rand(50) + 0.1
+    order = rank_order("joint", score, latent)
+    assert torch.equal(rank_order("joint", 1000.0 * score, latent), order)
+    assert torch.equal(rank_order("joint", score, 1e-3 * latent), order)
+    # Numpy arrays too: evaluate ranks its stored records with the same function.
+    np.testing.assert_allclose(joint_key(score.numpy(), latent.numpy()), joint_key(score, latent).numpy(), rtol=1e-6)
+
+
 def test_unknown_rule_is_rejected():
     with pytest.raises(ValueError, match="selection"):
         rank_order("oracle", torch.zeros(2), torch.zeros(2))
@@ -48,7 +65,7 @@ def test_unknown_ranking_units_are_rejected():
         ranking_norm(torch.zeros(2, 6), torch.ones(2, 6), "radians")
 
 
-@pytest.mark.parametrize("rule", ["score", "latent"])
+@pytest.mark.parametrize("rule", ["score", "latent", "joint"])
 def test_the_depth_check_outweighs_a_slightly_better_key_but_not_a_much_better_one(rule):
     key = torch.tensor([1.0, 1.2, 3.0])
     violation = torch.tensor([0.1, 0.0, 0.0])  # particle 0: a tenth of its surface contradicted

@@ -80,7 +80,7 @@ def test_evaluate_writes_a_csv_whose_rows_recompute_the_summary(dataset, tmp_pat
         assert score_rule["per_object"][str(obj_id)]["acc"] == pytest.approx(recall(np.array(errs), ACC_THRESHOLD))
     assert score_rule["mean"]["acc"] == pytest.approx(np.mean([recall(np.array(e), ACC_THRESHOLD) for e in errors.values()]))
     # The oracle is the best particle, so no rule beats it; its ranking is the true one.
-    for rule in ("score", "latent", "single"):
+    for rule in ("score", "latent", "joint", "single"):
         assert summary["rules"][rule]["mean"]["auc"] <= summary["rules"]["oracle"]["mean"]["auc"] + 1e-12
     assert summary["rules"]["oracle"]["spearman"] == pytest.approx(1.0)
     # Up to the shape's symmetries no pick is worse than as scored (the identity is among them);

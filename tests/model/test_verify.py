@@ -75,7 +75,7 @@ def test_the_engine_ranks_by_the_verified_key_when_the_request_has_its_depth(tin
     depth, mask = scene
     obj = ObjectCloud(points.numpy(), normals.numpy())
     cloud = backproject(depth, mask, K)
-    params = InferenceParams(particles=8, steps=6, seed=4)
+    params = InferenceParams(particles=8, steps=6, seed=4, selection="score")
     estimator = PoseEstimator(tiny_model, refine=None, verify=VerifyConfig(weight=50.0))
     checked = estimator.estimate(EstimationRequest(cloud, obj, params, view=DepthView(depth, K)))
     plain = estimator.estimate(EstimationRequest(cloud, obj, params))

@@ -9,20 +9,21 @@ from grpc_status import rpc_status
 
 from client import Frame, InferenceParams, ObjectQuery, PoseClient, PoseServiceError
 from client.convert import frame_to_proto
-from model.selection import verified
+from model.selection import joint_key, verified
 from model.verify import VerifyConfig
 from service_helpers import BOX, CYLINDER, INTRINSICS, frame_of, raw_stub, render, two_objects
 
 
 def test_estimate_one_object(server, client):
     view = render(server)
-    result = client.estimate(frame_of(view, params=InferenceParams(particles=6, steps=4, seed=3), request_id="one"))
+    result = client.estimate(frame_of(view, params=InferenceParams(particles=6, steps=4, seed=3, selection="score"),
+                                      request_id="one"))
     assert result.ok and result.request_id == "one"
     (obj,) = result.objects
     assert obj.ok and obj.object_id == BOX and obj.tracking == ""
     assert obj.scene_points == int(view.mask.sum())
     assert [h.rank for h in obj.hypotheses] == [1, 2, 3, 4, 5, 6]
-    # Ranked by score, the default rule, weighed by the depth check (on by default).
+    # Ranked by score, weighed by the depth check (on by default).
     assert all(0.0 <= h.free_space_violation <= 1.0 for h in obj.hypotheses)
     keys = [verified(h.denoising_error, h.free_space_violation, VerifyConfig().weight) for h in obj.hypotheses]
     assert keys == sorted(keys)
@@ -41,9 +42,21 @@ def test_estimate_one_object(server, client):
 def test_defaults_fill_unset_params_and_seed_is_echoed(server, client):
     result = client.estimate(frame_of(render(server), params=InferenceParams()))
     assert (result.params.particles, result.params.steps, result.params.render_interval) == (4, 5, 1)
-    assert result.params.selection == "score" and result.params.seed is not None
+    assert result.params.selection == "joint" and result.params.seed is not None
     again = client.estimate(frame_of(render(server), params=InferenceParams(seed=result.params.seed)))
     np.testing.assert_allclose(again.objects[0].best.t, result.objects[0].best.t)
+
+
+def test_joint_selection_the_default_ranks_by_three_keys_relative_to_their_best(server, client):
+    result = client.estimate(frame_of(render(server), params=InferenceParams(particles=6, steps=4, seed=3)))
+    hyps = result.objects[0].hypotheses
+    assert result.params.selection == "joint" and all(h.rank_key_kind == "joint" for h in hyps)
+    assert all(0 < h.fit_residual < 1 for h in hyps)
+    both = joint_key(np.array([h.denoising_error for h in hyps]), np.array([h.latent_distance for h in hyps]),
+                     np.array([h.fit_residual for h in hyps]))
+    keys = verified(both, np.array([h.free_space_violation for h in hyps]), VerifyConfig().weight)
+    np.testing.assert_allclose([h.rank_key for h in hyps], keys, rtol=1e-5)
+    assert list(keys) == sorted(keys)
 
 
 def test_latent_selection_and_hypothesis_count(server, client):
@@ -59,7 +72,8 @@ def test_latent_selection_and_hypothesis_count(server, client):
 def test_without_the_depth_check_hypotheses_rank_by_the_model_alone(make_server):
     server = make_server(verify=False)
     with PoseClient(f"127.0.0.1:{server.port}", timeout=30) as client:
-        result = client.estimate(frame_of(render(server), params=InferenceParams(particles=5, steps=3, seed=2)))
+        result = client.estimate(frame_of(render(server), params=InferenceParams(particles=5, steps=3, seed=2,
+                                                                                 selection="score")))
     hyps = result.objects[0].hypotheses
     assert all(h.free_space_violation is None for h in hyps)
     assert [h.rank_key for h in hyps] == sorted(h.rank_key for h in hyps)
@@ -143,11 +157,11 @@ def test_list_objects_and_server_info(server, client):
     assert info.model_config["encoder"]["latent_vectors"] == 8
     assert info.model_metadata == {"step": "0"}
     assert info.device == "cpu"
-    assert info.defaults.particles == 4 and info.defaults.steps == 5 and info.defaults.selection == "score"
+    assert info.defaults.particles == 4 and info.defaults.steps == 5 and info.defaults.selection == "joint"
     assert info.limits.max_batch_particles == 256 and info.limits.max_queue_size == 64
     assert info.tracking_defaults.start_time == pytest.approx(0.15)
     assert [o.object_id for o in info.objects] == [BOX, CYLINDER]
-    assert info.protocol_revision == 2 and info.preset == "default"
+    assert info.protocol_revision == 3 and info.preset == "default"
     assert info.defaults.render_interval == 1  # this server renders (no latent cache)
 
 
