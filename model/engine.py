@@ -160,7 +160,8 @@ class EstimationResult:
 
     @property
     def rank_key_kind(self) -> str:
-        """What ``Hypothesis.rank_key`` weighs: the score rule's key, the latent distance, or both."""
+        """What ``Hypothesis.rank_key`` weighs: the score rule's key, the latent distance, or the
+        joint rule's sum of both with the fit residual."""
         return {"latent": "latent_distance", "joint": "joint"}.get(self.selection, self.score_key_kind)
 
     @property

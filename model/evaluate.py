@@ -413,7 +413,7 @@ def settings_of(config: type):
 def add_pipeline_arguments(p: argparse.ArgumentParser) -> None:
     """``--preset`` and the settings that override it (:mod:`model.pipeline`)."""
     p.add_argument("--preset", choices=tuple(PRESETS), default="default",
-                   help="the pipeline: 'default' (ICP, depth check, ranked by the denoising error) or 'paper' "
+                   help="the pipeline: 'default' (ICP, depth check, the joint ranking) or 'paper' "
                         "(the paper's sampler, step 2/|s|^2, noise 0.01, wrapped-normal start, ranked by the "
                         "final score norm, no ICP, no depth check); the flags below override it")
     p.add_argument("--sampler", type=settings_of(SamplerConfig), default="", metavar="FIELD=VALUE,...",

@@ -43,7 +43,8 @@ TABLE_S_PER_OBJECT = 38.0
 EVAL_S_PER_TARGET = 0.95
 TARGETS_PER_IMAGE = 3.1
 PARALLEL_RENDER_IMAGES = 100
-# The rule the bundle is served with (model.pipeline's default preset); the report leads with it.
+# The rule the bundle is served with, model.pipeline's default preset's, which the report leads
+# with. A literal because fit imports torch only inside its stages; a test holds the two equal.
 SERVED_RULE = "joint"
 ENCODE_S_PER_CLOUD = 0.05
 # Fractions of the budget: rendering, training; the rest is encoding, tables and evaluation.

@@ -3,8 +3,8 @@
 ``default`` is the service's pipeline: 40 Langevin steps of the sampler of
 :class:`~model.sampler.SamplerConfig`'s defaults (η = 1, its score key the denoising error), ICP
 onto the depth before the ranking (:mod:`model.refine`), the depth check weighing it
-(:mod:`model.verify`), and the ranking by both the score key and the latent distance (the
-``joint`` rule of :mod:`model.selection`). ``paper`` is the paper's method: 100 steps of its
+(:mod:`model.verify`), and the ranking by the score key, the latent distance and the fit residual
+together (the ``joint`` rule of :mod:`model.selection`). ``paper`` is the paper's method: 100 steps of its
 sampler (:data:`~model.sampler.PAPER`), no ICP and no depth check, ranked by the final score norm.
 Settings given beside a preset override it: ``--preset paper --refine`` is the paper's sampler
 with ICP.
@@ -37,9 +37,9 @@ class Pipeline:
     # 30 steps gave 97.5 and 94.3%.
     steps: int = 40
     # The selection rule where a request does not say (model.selection). joint for the default: on
-    # the validation and held-out splits of 2026-12-17 it ranked as well as the score rule on the
-    # training generator's own images and up to 5 points better on every other sensor, backdrop,
-    # mask corruption and the real frames (docs/evaluation.md, "Ranking by both keys").
+    # the splits of 2026-12-17 it was within 1.2 points of the score rule on the training
+    # generator's own images and 2.4 to 9.6 points above it on held-out sensors and backdrops and
+    # on the real frames (docs/evaluation.md, "Ranking by three keys").
     selection: str = "joint"
 
 

@@ -1,4 +1,4 @@
-"""Ranking particles: by score and by latent proximity (paper §Particle selection), and by both.
+"""Ranking particles: by score and by latent proximity (paper §Particle selection), and jointly.
 
 Every rule ranks ascending: a small final score norm (the paper's key) or denoising error means a
 particle at a mode of the learned density; a small latent distance means its rendered object

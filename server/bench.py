@@ -105,9 +105,9 @@ def accuracy_rows(args: argparse.Namespace) -> list[dict]:
             for m in models.values():
                 estimator.prepare(ObjectCloud.of(m, estimator.config.cloud.object_points))
             build_s = (time.perf_counter() - start) / len(models)
-        steps = args.steps or pipeline(preset).steps
-        params = InferenceParams(particles=args.particles, steps=steps, render_interval=k or 1,
-                                 selection=pipeline(preset).selection, seed=args.seed)
+        pipe = pipeline(preset)
+        params = InferenceParams(particles=args.particles, steps=args.steps or pipe.steps, render_interval=k or 1,
+                                 selection=pipe.selection, seed=args.seed)
         encodes_before = estimator.object_encodes
         with torch.inference_mode():
             results = run_evaluation(estimator, args.data, args.split, params, limit=args.limit, per_target=True)

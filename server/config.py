@@ -57,7 +57,7 @@ class ServerConfig:
                                     "model and mesh: tables persist on disk) instead of rendering and encoding "
                                     "them; k = 1 fidelity at k ≫ 10 speed, and what the bundled head is trained on")
     latent_cache_directions: int = _opt(2562, "viewing directions per object table")
-    preset: str = _opt("default", "the pipeline: default (ICP, the depth check, ranked by the denoising error) or "
+    preset: str = _opt("default", "the pipeline: default (ICP, the depth check, the joint ranking) or "
                                   "paper (the paper's sampler and ranking, no ICP, no depth check); sampler, "
                                   "refine and verify override it")
     refine: bool | None = _opt(None, "ICP every final pose onto the observed depth before ranking (not the paper's "
