@@ -12,7 +12,7 @@ def test_rank_by_score_picks_smallest_final_score_norm():
 
 
 def test_rank_by_latent_picks_the_render_closest_to_the_scene_latent():
-    z_s = torch.randn(1, 8, 3).expand(3, 8, 3)
+    z_s = torch.randn(1, 8, 3, generator=torch.Generator().manual_seed(0)).expand(3, 8, 3)
     offsets = torch.tensor([0.3, 0.01, 0.1])
     z_o = z_s + offsets[:, None, None] * torch.tensor([1.0, 0.0, 0.0])
     dist = latent_distance(z_s, z_o)
@@ -36,7 +36,8 @@ def test_joint_rule_picks_the_particle_good_by_both_keys_over_one_best_by_either
 
 
 def test_joint_rule_does_not_depend_on_either_keys_units():
-    score, latent = torch.rand(50) + 0.1, torch.rand(50) + 0.1
+    gen = torch.Generator().manual_seed(0)
+    score, latent = torch.rand(50, generator=gen) + 0.1, torch.rand(50, generator=gen) + 0.1
     order = rank_order("joint", score, latent)
     assert torch.equal(rank_order("joint", 1000.0 * score, latent), order)
     assert torch.equal(rank_order("joint", score, 1e-3 * latent), order)
