@@ -13,6 +13,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "make-dataset": ("model.data.generate", "render a BOP-format dataset of the bundled objects"),
     "train": ("model.train", "train the score model by denoising score matching"),
     "train-head": ("model.head_train", "train the score head alone on frozen encoder latents (stage 3)"),
+    "adapt-encoder": ("model.scene_adapt", "train a scene encoder of the model's own on sensor-like clouds, "
+                                           "with the head and the latent tables frozen"),
     "evaluate": ("model.evaluate", "run the estimator on a BOP split and score it"),
     "fit": ("model.fit", "fit a servable model bundle to a BOP models folder (render, train, tables, evaluate)"),
     "models": ("model.bundle", "list the bundled models with their objects, training data and figures"),

@@ -92,6 +92,10 @@ class ModelConfig:
     score_net: ScoreNetConfig = field(default_factory=ScoreNetConfig)
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
     cloud: CloudConfig = field(default_factory=CloudConfig)
+    # A second encoder of the same sizes for scene clouds (model.scene_adapt): the sensor's
+    # clouds are noisy, cut and grown by masks where the object renders are clean, so the scene
+    # side can adapt to them while the object side, and with it every latent table, stays as it is.
+    scene_encoder: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -105,10 +109,13 @@ class ModelConfig:
             "diffusion": DiffusionConfig,
             "cloud": CloudConfig,
         }
-        unknown = set(data) - {"name", *sections}
+        unknown = set(data) - {"name", "scene_encoder", *sections}
         if unknown:
             raise ValueError(f"model config: unknown keys {sorted(unknown)}")
-        kwargs: dict[str, Any] = {"name": str(data.get("name", "custom"))}
+        scene_encoder = data.get("scene_encoder", False)
+        if not isinstance(scene_encoder, bool):
+            raise ValueError(f"model config: scene_encoder must be true or false, got {scene_encoder!r}")
+        kwargs: dict[str, Any] = {"name": str(data.get("name", "custom")), "scene_encoder": scene_encoder}
         for key, section in sections.items():
             kwargs[key] = _section_from_dict(section, data.get(key, {}), key)
         return cls(**kwargs)

@@ -224,6 +224,10 @@ class PoseEstimator:
         self.encoder_batch = encoder_batch
         self.compiled = compile
         self._encode = torch.compile(self.model.encode, dynamic=False) if compile else self.model.encode
+        self._encode_scene = self._encode
+        if self.model.scene_encoder is not None:
+            self._encode_scene = (torch.compile(self.model.encode_scene, dynamic=False) if compile
+                                  else self.model.encode_scene)
         self.object_encodes = 0  # running count, for tests and metrics
         self.latent_cache = latent_cache
         self.refine = refine
@@ -244,8 +248,10 @@ class PoseEstimator:
         return cls(model, device=device, **kwargs)
 
     # -- encoder --------------------------------------------------------------------------------
-    def encode(self, clouds: torch.Tensor) -> torch.Tensor:
-        """Network-frame clouds ``(B, N, 3) -> (B, D, 3)`` float32, in chunks."""
+    def encode(self, clouds: torch.Tensor, scene: bool = False) -> torch.Tensor:
+        """Network-frame clouds ``(B, N, 3) -> (B, D, 3)`` float32, in chunks: object renders, or
+        observed scene clouds where ``scene`` (the model's scene encoder, where it has one)."""
+        encode = self._encode_scene if scene else self._encode
         autocast = (
             torch.autocast(self.device.type, dtype=torch.bfloat16) if self.bf16 else nullcontext()
         )
@@ -258,7 +264,7 @@ class PoseEstimator:
                     # a power of two, so a single scene costs one cloud, not encoder_batch.
                     size = min(self.encoder_batch, 1 << (n - 1).bit_length())
                     chunk = torch.cat([chunk, chunk[:1].expand(size - n, -1, -1)])
-                out.append(self._encode(chunk)[:n].float())
+                out.append(encode(chunk)[:n].float())
         return torch.cat(out) if out else clouds.new_zeros(0, self.config.encoder.latent_vectors, 3)
 
     # -- latent cache ---------------------------------------------------------------------------
@@ -319,7 +325,10 @@ class PoseEstimator:
         size = 1
         while self.compiled and size <= self.encoder_batch:
             gen = torch.Generator().manual_seed(size)
-            self.encode(torch.randn(size, self.config.cloud.points, 3, generator=gen).to(self.device) * 0.1)
+            clouds = torch.randn(size, self.config.cloud.points, 3, generator=gen).to(self.device) * 0.1
+            self.encode(clouds)
+            if self.model.scene_encoder is not None:
+                self.encode(clouds, scene=True)
             size *= 2
 
     # -- estimation -----------------------------------------------------------------------------
@@ -380,7 +389,7 @@ class PoseEstimator:
         centroid_t = torch.stack(centroids).to(dev)
         start = clock(dev)
         scene_batch = torch.stack(scenes).to(dev)  # (G, N, 3)
-        z_s = self.encode(scene_batch)[groups_t]  # (P, D, 3)
+        z_s = self.encode(scene_batch, scene=True)[groups_t]  # (P, D, 3)
         encode_s = clock(dev) - start
         cameras = [-c for c in centroid_t]  # the camera centre in each scene-centred frame
 

@@ -17,7 +17,6 @@ import hashlib
 import json
 import math
 import shutil
-import time
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
@@ -30,7 +29,7 @@ from .diffusion import dsm_loss, perturb, sample_times
 from .engine import ObjectCloud, PoseEstimator
 from .latent_cache import LatentCacheConfig, LatentTable, encoder_digest, posed_latents, table_file, tables_beside
 from .network import ScoreModel
-from .train import band_summary, cosine_lr, has_checkpoint, load_training_state, make_batch, save_training_state
+from .train import band_summary, checkpointed_loop, cosine_lr, has_checkpoint, load_training_state, make_batch
 from .train_data import TrainScene
 
 
@@ -117,7 +116,7 @@ def encode_scenes(estimator: PoseEstimator, scenes: list[TrainScene], obj_ids: l
         for start in range(0, len(work), chunk):
             group = work[start:start + chunk]
             batch = make_batch(group, cloud.points, cloud.unit_m, rng)
-            z_s = estimator.encode(batch.scenes.to(estimator.device)).cpu()
+            z_s = estimator.encode(batch.scenes.to(estimator.device), scene=True).cpu()
             parts.append(LatentSet(z_s, batch.R, batch.t, batch.camera,
                                    torch.tensor([index[s.obj_id] for s in group])))
             if bar is not None:
@@ -128,7 +127,7 @@ def encode_scenes(estimator: PoseEstimator, scenes: list[TrainScene], obj_ids: l
 
 
 def with_new_head(model: ScoreModel, changes: dict) -> ScoreModel:
-    """``model``'s encoder under a freshly initialised head: the old head settings with ``changes``
+    """``model``'s encoders under a freshly initialised head: the old head settings with ``changes``
     (``ScoreNetConfig`` fields, e.g. ``{"feature_layers": [512, 512]}``)."""
     from .config import ModelConfig
 
@@ -139,6 +138,8 @@ def with_new_head(model: ScoreModel, changes: dict) -> ScoreModel:
     data["score_net"].update(changes)
     new = ScoreModel(ModelConfig.from_dict(data))
     new.encoder.load_state_dict(model.encoder.state_dict())
+    if model.scene_encoder is not None:
+        new.scene_encoder.load_state_dict(model.scene_encoder.state_dict())
     return new
 
 
@@ -148,7 +149,8 @@ class HeadTrainer:
 
     def __init__(self, model: ScoreModel, tables: list[LatentTable], config: HeadTrainConfig):
         self.model, self.tables, self.config = model, tables, config
-        model.encoder.requires_grad_(False)
+        model.requires_grad_(False)
+        model.score_net.requires_grad_(True)
         self.optimizer = torch.optim.AdamW(model.score_net.parameters(), lr=config.lr,
                                            weight_decay=config.weight_decay)
         self.step = 0
@@ -254,12 +256,13 @@ def fit_head(
     if resume and has_checkpoint(out_dir, "last"):
         best = float(load_training_state(trainer, out_dir, "last").get("best_val", math.inf))
     digest = encoder_digest(model)
+    scene_digest = encoder_digest(model, scene=True)
     sets = {}
     latents_dir = Path(latents_dir or out_dir)
     latents_dir.mkdir(parents=True, exist_ok=True)
     for name, scenes, samples, seed in (("train", train, config.samples_per_target, config.seed + 1),
                                         ("val", val, 1, config.seed + 2)):
-        key = latent_set_key(digest, scenes, samples, seed)
+        key = latent_set_key(scene_digest, scenes, samples, seed)
         path = latents_dir / f"latents_{name}_{key[:16]}.safetensors"
         sets[name] = LatentSet.load(path, key)
         if sets[name] is None:
@@ -267,51 +270,24 @@ def fit_head(
             sets[name].save(path, key)
     (out_dir / "train_config.json").write_text(json.dumps(asdict(config), indent=2))
     metadata = {"head_train_config": asdict(config), "encoder_digest": digest}
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=config.steps, initial=trainer.step, desc="train head", unit="step")
-    start, last_save = time.time(), time.time()
-    history: list[dict] = []
-
-    def validate(step: int) -> None:
-        nonlocal best
-        val = trainer.validate(sets["val"])
-        record = {"step": step, "elapsed_s": round(time.time() - start, 1), "lr": trainer.lr_at(step), **val}
-        history.append(record)
-        with open(out_dir / "history.jsonl", "a") as fh:
-            fh.write(json.dumps(record) + "\n")
-        metadata["val"] = val
-        if step > 0 and val["trans_ratio"] + val["rot_ratio"] < best:
-            best = val["trans_ratio"] + val["rot_ratio"]
-            metadata["best_val"] = best
-            save_training_state(trainer, out_dir, "best", metadata)
-        if bar is not None:
-            bar.write(f"step {step}: held-out trans {val['trans_ratio']:.3f} rot {val['rot_ratio']:.3f} "
-                      f"(rot at t < 0.1: {val.get('rot_ratio_t0-0.1', float('nan')):.3f})")
-
-    if trainer.step == 0:
-        validate(0)  # the starting model, for comparison
     window: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
-    while trainer.step < config.steps:
+
+    def train_step() -> dict[str, str] | None:
+        nonlocal window
         gen = torch.Generator().manual_seed(config.seed * 1_000_003 + trainer.step)
         window = (window + [trainer.train_step(sets["train"], gen)])[-config.log_every:]
-        if bar is not None:
-            bar.update(1)
-            if trainer.step % config.log_every == 0:
-                s = band_summary(torch.cat([w[2] for w in window]), torch.cat([w[0] for w in window]),
-                                 torch.cat([w[1] for w in window]))
-                bar.set_postfix(trans=f"{s['trans_ratio']:.3f}", rot=f"{s['rot_ratio']:.3f}")
-        if trainer.step % config.val_every == 0 or trainer.step == config.steps:
-            validate(trainer.step)
-        if time.time() - last_save > config.checkpoint_every_s or trainer.step == config.steps:
-            metadata["best_val"] = best
-            save_training_state(trainer, out_dir, "last", metadata)
-            last_save = time.time()
-    if bar is not None:
-        bar.close()
-    return history
+        if trainer.step % config.log_every:
+            return None
+        s = band_summary(torch.cat([w[2] for w in window]), torch.cat([w[0] for w in window]),
+                         torch.cat([w[1] for w in window]))
+        return {"trans": f"{s['trans_ratio']:.3f}", "rot": f"{s['rot_ratio']:.3f}"}
+
+    return checkpointed_loop(
+        trainer, out_dir, config.steps, config.val_every, config.checkpoint_every_s, train_step,
+        lambda: trainer.validate(sets["val"]), lambda val: val["trans_ratio"] + val["rot_ratio"],
+        lambda val: (f"held-out trans {val['trans_ratio']:.3f} rot {val['rot_ratio']:.3f} "
+                     f"(rot at t < 0.1: {val.get('rot_ratio_t0-0.1', float('nan')):.3f})"),
+        metadata, best, "train head", progress)
 
 
 # ------------------------------------------------------------------------------------- command

@@ -193,12 +193,15 @@ def build_table(
     return LatentTable(grid, encode(renders), config.neighbours)
 
 
-def encoder_digest(model: torch.nn.Module) -> str:
+def encoder_digest(model: torch.nn.Module, scene: bool = False) -> str:
     """SHA-256 of what a latent depends on in a score model: the encoder's weights and its
-    encoder and cloud settings. The head is left out, so a head-only fine-tune keeps its tables."""
+    encoder and cloud settings. The head is left out, so a head-only fine-tune keeps its tables.
+    ``scene``: of a scene cloud's latent, which the model's own scene encoder makes where it has one
+    (a table's latents never depend on that encoder)."""
     config = model.config.to_dict()
+    encoder = model.scene_encoder if scene and model.scene_encoder is not None else model.encoder
     h = hashlib.sha256(json.dumps({"encoder": config["encoder"], "cloud": config["cloud"]}, sort_keys=True).encode())
-    for name, tensor in sorted(model.encoder.state_dict().items()):
+    for name, tensor in sorted(encoder.state_dict().items()):
         h.update(name.encode())
         h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
     return h.hexdigest()

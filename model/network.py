@@ -1,4 +1,7 @@
-"""The score model: one shared VN encoder for scene and object, and the score head.
+"""The score model: a VN encoder for scene and object clouds, and the score head.
+
+As in the paper, one encoder serves both clouds; a model adapted to sensors
+(:mod:`model.scene_adapt`, ``ModelConfig.scene_encoder``) gives scene clouds an encoder of their own.
 
 Everything here works in the network frame: lengths in ``cloud.unit_m`` (0.5 m), origin at the
 scene cloud's mean. :mod:`model.engine` converts from and to metres in the camera frame.
@@ -19,11 +22,18 @@ class ScoreModel(nn.Module):
         super().__init__()
         self.config = config
         self.encoder = VNEncoder(config.encoder)
+        self.scene_encoder = VNEncoder(config.encoder) if config.scene_encoder else None
         self.score_net = ScoreNet(config.score_net, config.encoder.latent_vectors)
 
     def encode(self, points: torch.Tensor) -> torch.Tensor:
-        """SE(3)-equivariant latent of clouds. ``(B, N, 3) -> (B, D, 3)``."""
+        """SE(3)-equivariant latent of object clouds (renders). ``(B, N, 3) -> (B, D, 3)``."""
         return equivariant_latent(self.encoder, points)
+
+    def encode_scene(self, points: torch.Tensor) -> torch.Tensor:
+        """SE(3)-equivariant latent of observed scene clouds, by the scene's own encoder where the
+        model has one. ``(B, N, 3) -> (B, D, 3)``."""
+        encoder = self.encoder if self.scene_encoder is None else self.scene_encoder
+        return equivariant_latent(encoder, points)
 
     def raw_score(
         self, z_s: torch.Tensor, z_o: torch.Tensor, R: torch.Tensor, t: torch.Tensor, time: torch.Tensor,

@@ -17,6 +17,7 @@ import time
 from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -114,6 +115,10 @@ class Trainer:
         self.optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
         self.step = 0
         self.encode = torch.compile(model.encode, dynamic=False) if config.compile else model.encode
+        self.encode_scene = self.encode
+        if model.scene_encoder is not None:
+            self.encode_scene = (torch.compile(model.encode_scene, dynamic=False) if config.compile
+                                 else model.encode_scene)
 
     def lr_at(self, step: int) -> float:
         return cosine_lr(step, self.config.lr, self.config.warmup_steps, self.config.steps)
@@ -142,7 +147,7 @@ class Trainer:
         renders = self.render(batch, rep, R_noisy, t_noisy, threshold, gen)
         autocast = torch.autocast(dev.type, dtype=torch.bfloat16) if c.bf16 else nullcontext()
         with autocast:
-            z_s = self.encode(batch.scenes.to(dev))
+            z_s = self.encode_scene(batch.scenes.to(dev))
             z_o = self.encode(renders)
             f = self.model.raw_score(z_s[rep.to(dev)], z_o, R_noisy, t_noisy, time_).float()
             latent = None
@@ -241,6 +246,63 @@ def has_checkpoint(out_dir: Path, name: str) -> bool:
 
 
 # ------------------------------------------------------------------------------------- loop
+
+
+def checkpointed_loop(
+    trainer, out_dir: Path, steps: int, val_every: int, checkpoint_every_s: float,
+    train_step: Callable[[], dict[str, str] | None], validate: Callable[[], dict[str, float]],
+    val_loss: Callable[[dict[str, float]], float], describe: Callable[[dict[str, float]], str],
+    metadata: dict, best: float, desc: str, progress: bool,
+) -> list[dict]:
+    """The loop of the stages that train one part of a model with the rest frozen (the head,
+    the scene encoder), on one process. ``trainer`` has ``model``, ``optimizer``, ``step`` and
+    ``lr_at``; ``train_step()`` takes one optimizer step and returns the progress bar's postfix,
+    or None to leave it. A fresh run validates the starting model first (step 0); then every
+    ``val_every`` steps and at the end, ``validate()`` appends to ``history.jsonl`` and writes
+    ``best.*`` at the lowest ``val_loss``; ``last.*`` is written every ``checkpoint_every_s`` and
+    at the end. ``metadata`` (kept in both) gains ``val`` and ``best_val``, ``best`` being the
+    lowest loss so far (``inf`` for a fresh run). Returns this call's validation records."""
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=steps, initial=trainer.step, desc=desc, unit="step")
+    start, last_save = time.time(), time.time()
+    history: list[dict] = []
+
+    def run_validation() -> None:
+        nonlocal best
+        val = validate()
+        step = trainer.step
+        record = {"step": step, "elapsed_s": round(time.time() - start, 1), "lr": trainer.lr_at(step), **val}
+        history.append(record)
+        with open(out_dir / "history.jsonl", "a") as fh:
+            fh.write(json.dumps(record) + "\n")
+        metadata["val"] = val
+        if step > 0 and val_loss(val) < best:
+            best = val_loss(val)
+            metadata["best_val"] = best
+            save_training_state(trainer, out_dir, "best", metadata)
+        if bar is not None:
+            bar.write(f"step {step}: {describe(val)}")
+
+    if trainer.step == 0:
+        run_validation()
+    while trainer.step < steps:
+        postfix = train_step()
+        if bar is not None:
+            bar.update(1)
+            if postfix:
+                bar.set_postfix(postfix)
+        if trainer.step % val_every == 0 or trainer.step == steps:
+            run_validation()
+        if time.time() - last_save > checkpoint_every_s or trainer.step == steps:
+            metadata["best_val"] = best
+            save_training_state(trainer, out_dir, "last", metadata)
+            last_save = time.time()
+    if bar is not None:
+        bar.close()
+    return history
 
 
 @dataclass
