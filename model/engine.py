@@ -286,21 +286,22 @@ class PoseEstimator:
         ``directions`` encoder passes), and its distance field. A no-op cost after the first call
         per object."""
         points, normals = self._object_tensors(obj)
-        self._field(points)
-        return self._table(points, normals, obj.source)
+        memo = cloud_memo(obj)
+        self._field(points, memo)
+        return self._table(points, normals, obj.source, memo)
 
-    def _field(self, points: torch.Tensor) -> DistanceField:
-        """The distance field of a network-unit object cloud (:mod:`model.residual`), built once."""
-        memo = points.cpu().numpy().tobytes()
+    def _field(self, points: torch.Tensor, memo: bytes) -> DistanceField:
+        """The distance field of a network-unit object cloud (:mod:`model.residual`), built once;
+        ``memo``: :func:`cloud_memo` of its object."""
         if memo not in self._fields:
             self._fields[memo] = distance_field(points.cpu()).to(points.device)
         return self._fields[memo]
 
-    def _table(self, points: torch.Tensor, normals: torch.Tensor, source: str = "") -> LatentTable:
-        """:meth:`prepare` for the network-unit cloud of :meth:`_object_tensors`."""
+    def _table(self, points: torch.Tensor, normals: torch.Tensor, source: str, memo: bytes) -> LatentTable:
+        """:meth:`prepare` for the network-unit cloud of :meth:`_object_tensors`; ``memo``:
+        :func:`cloud_memo` of its object."""
         if self.latent_cache is None:
             raise RuntimeError("prepare: this estimator has no latent cache configured")
-        memo = points.cpu().numpy().tobytes() + normals.cpu().numpy().tobytes()
         if memo not in self._tables:
             key = self._table_key(points, normals, source)
             self._tables[memo] = load_or_build(
@@ -393,8 +394,9 @@ class PoseEstimator:
         encode_s = clock(dev) - start
         cameras = [-c for c in centroid_t]  # the camera centre in each scene-centred frame
 
-        tables = ([self._table(pts, nrm, req.obj.source) for (pts, nrm), req in zip(objects, requests)]
-                  if self.latent_cache else None)
+        memos = [cloud_memo(req.obj) for req in requests]
+        tables = ([self._table(pts, nrm, req.obj.source, memo)
+                   for (pts, nrm), req, memo in zip(objects, requests, memos)] if self.latent_cache else None)
         particle_cameras = -centroid_t[groups_t]
         # Every particle's own object cloud, padded to one size, so that ICP and the depth check
         # run once for the whole batch instead of once per request.
@@ -428,8 +430,8 @@ class PoseEstimator:
         weight = self.verify.weight if self.verify else 0.0
         start = clock(dev)
         violations = self._violations(requests, groups_t, counts, clouds, out.R, t_cam)
-        residuals = [residual(self._field(points), scene_batch[g], R, t) * unit for g, ((points, _), R, t)
-                     in enumerate(zip(objects, out.R.split(counts), out.t.split(counts)))]
+        residuals = [residual(self._field(points, memo), scene_batch[g], R, t) * unit for g, ((points, _), memo, R, t)
+                     in enumerate(zip(objects, memos, out.R.split(counts), out.t.split(counts)))]
         stages = {"encode": encode_s, "steps": out.seconds["steps"], "icp": out.seconds["refine"],
                   "ranking": out.seconds["ranking"], "check": clock(dev) - start}
         results = []
@@ -490,6 +492,12 @@ class PoseEstimator:
         order = torch.randperm(len(points), generator=torch.Generator().manual_seed(0))
         order = order[: self.config.cloud.object_points]
         return points[order].to(self.device), normals[order].to(self.device)
+
+
+def cloud_memo(obj: ObjectCloud) -> bytes:
+    """The in-memory key of an object's table and distance field: its cloud's bytes, read from the
+    host arrays, so that a request on a GPU copies nothing back to find them."""
+    return np.ascontiguousarray(obj.points).tobytes() + np.ascontiguousarray(obj.normals).tobytes()
 
 
 def padded_clouds(objects: list[tuple[torch.Tensor, torch.Tensor]]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

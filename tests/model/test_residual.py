@@ -39,3 +39,19 @@ def test_the_residual_follows_the_pose_and_ranks_the_true_pose_first():
     t = t_true.expand(3, 3)
     r = residual(field, scene, R, t)
     assert float(r[0]) < 0.003 and int(r.argmin()) == 0 and (r[1:] > 3 * r[0]).all()
+
+
+def test_each_object_gets_one_distance_field_and_one_table_however_many_requests(tiny_model, box_object, box_scene,
+                                                                                  monkeypatch, tmp_path):
+    from model import engine
+    from model.engine import EstimationRequest, InferenceParams, PoseEstimator
+    from model.latent_cache import LatentCacheConfig
+
+    built = []
+    monkeypatch.setattr(engine, "distance_field", lambda points: built.append(1) or distance_field(points))
+    est = PoseEstimator(tiny_model, latent_cache=LatentCacheConfig(directions=64, cache_dir=tmp_path))
+    est.prepare(box_object)
+    params = InferenceParams(particles=3, steps=4, seed=1)
+    est.estimate_batch([EstimationRequest(box_scene, box_object, params)] * 2)
+    est.estimate(EstimationRequest(box_scene, box_object, params))
+    assert len(built) == 1 and len(est._tables) == 1
