@@ -30,7 +30,7 @@ from .latent_cache import (
     LatentCacheConfig, LatentTable, build_table, encoder_digest, load_or_build, posed_latents, table_key,
     with_shipped_tables,
 )
-from .network import ScoreModel
+from .network import ScoreModel, encoders
 from .pipeline import PRESETS, Pipeline
 from .render import partial_render
 from .residual import DistanceField, distance_field, residual
@@ -223,11 +223,7 @@ class PoseEstimator:
         self.bf16 = bf16
         self.encoder_batch = encoder_batch
         self.compiled = compile
-        self._encode = torch.compile(self.model.encode, dynamic=False) if compile else self.model.encode
-        self._encode_scene = self._encode
-        if self.model.scene_encoder is not None:
-            self._encode_scene = (torch.compile(self.model.encode_scene, dynamic=False) if compile
-                                  else self.model.encode_scene)
+        self._encode, self._encode_scene = encoders(self.model, compile)
         self.object_encodes = 0  # running count, for tests and metrics
         self.latent_cache = latent_cache
         self.refine = refine

@@ -8,6 +8,8 @@ scene cloud's mean. :mod:`model.engine` converts from and to metres in the camer
 """
 from __future__ import annotations
 
+from typing import Callable
+
 import torch
 from torch import nn
 
@@ -50,3 +52,12 @@ class ScoreModel(nn.Module):
         """The score ``s (B, 6) = [s_t, s_ω]`` of the noisy pose distribution at ``(R, t)``."""
         f = self.raw_score(z_s, z_o, R, t, time, paired)
         return f / noise_scales(time, self.config.diffusion).to(f.dtype)
+
+
+def encoders(model: ScoreModel, compile: bool = False) -> tuple[Callable[[torch.Tensor], torch.Tensor],
+                                                             Callable[[torch.Tensor], torch.Tensor]]:
+    """``(encode, encode_scene)`` of ``model``, each ``torch.compile``d where ``compile``. A model
+    without a scene encoder gets one function for both, so it compiles once."""
+    wrap = (lambda f: torch.compile(f, dynamic=False)) if compile else (lambda f: f)
+    encode = wrap(model.encode)
+    return encode, encode if model.scene_encoder is None else wrap(model.encode_scene)

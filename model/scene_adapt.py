@@ -38,7 +38,8 @@ from .engine import PoseEstimator
 from .head_train import object_tables
 from .latent_cache import LatentCacheConfig, LatentTable, encoder_digest, posed_latents
 from .network import ScoreModel
-from .train import band_summary, checkpointed_loop, cosine_lr, has_checkpoint, load_training_state, make_batch
+from .train import (band_summary, checkpointed_loop, cosine_lr, has_checkpoint, latent_consistency,
+                    load_training_state, make_batch)
 from .train_data import TrainScene
 
 
@@ -135,8 +136,7 @@ class SceneAdapter:
         runs = [int(n) for n in counts if n]
         z_s = self.model.encode_scene(batch.scenes)
         z_gt = posed_latents(tables, batch.R, batch.t, batch.camera, runs)
-        spread = (z_gt - z_gt.mean(1, keepdim=True)).pow(2).sum((1, 2)).clamp_min(1e-6)
-        latent = (z_s - z_gt).pow(2).sum((1, 2)) / spread
+        latent = latent_consistency(z_s, z_gt)
         n = c.poses_per_scene
         rep = torch.arange(len(scenes)).repeat_interleave(n)
         time_ = sample_times(len(rep), cfg.diffusion, gen, power=c.time_power)
@@ -274,10 +274,11 @@ def run(args) -> int:
     train = BopScenes(list(args.data) * args.mask_draws, "train", corrupt_masks=True, clean=CleanConfig(),
                       seed=config.seed)
     val = BopScenes(args.val_data, args.val_split, corrupt_masks=True, clean=CleanConfig(), seed=config.seed + 1)
-    resuming = args.resume and has_checkpoint(args.out, "last")
-    model, _ = load_checkpoint(args.out / "last" if resuming else args.checkpoint)
+    model, start_metadata = load_checkpoint(args.checkpoint)
+    if args.resume and has_checkpoint(args.out, "last"):
+        model, _ = load_checkpoint(args.out / "last")
     cache = with_shipped_tables(cache_config(args), args.checkpoint)
-    started_from = {"checkpoint": str(args.checkpoint), "metadata": load_checkpoint(args.checkpoint)[1]}
+    started_from = {"checkpoint": str(args.checkpoint), "metadata": start_metadata}
     history = adapt_scene_encoder(model, train.scenes, val.scenes, train.objects, config, args.out,
                                   resume=args.resume, cache=cache, started_from=started_from)
     final = (f"; validation trans {history[-1]['trans_ratio']:.3f} rot {history[-1]['rot_ratio']:.3f} "

@@ -25,7 +25,7 @@ from safetensors.torch import load_file, save_file
 
 from .checkpoint import checkpoint_paths, load_checkpoint, save_checkpoint
 from .diffusion import DSMLoss, dsm_loss, perturb, sample_times
-from .network import ScoreModel
+from .network import ScoreModel, encoders
 from .data.pointcloud import sample_points
 from .render import partial_render, training_threshold
 from .train_data import SceneSource, TrainScene
@@ -114,11 +114,7 @@ class Trainer:
         }
         self.optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
         self.step = 0
-        self.encode = torch.compile(model.encode, dynamic=False) if config.compile else model.encode
-        self.encode_scene = self.encode
-        if model.scene_encoder is not None:
-            self.encode_scene = (torch.compile(model.encode_scene, dynamic=False) if config.compile
-                                 else model.encode_scene)
+        self.encode, self.encode_scene = encoders(model, config.compile)
 
     def lr_at(self, step: int) -> float:
         return cosine_lr(step, self.config.lr, self.config.warmup_steps, self.config.steps)
@@ -155,8 +151,7 @@ class Trainer:
                 gt_renders = self.render(batch, torch.arange(B), batch.R.to(dev), batch.t.to(dev),
                                          torch.zeros(B), gen)
                 z_gt = self.encode(gt_renders).float()
-                spread = (z_gt - z_gt.mean(1, keepdim=True)).pow(2).sum((1, 2)).clamp_min(1e-6)
-                latent = ((z_s.float() - z_gt).pow(2).sum((1, 2)) / spread).mean()
+                latent = latent_consistency(z_s.float(), z_gt).mean()
         dsm = dsm_loss(f, z, c.rotation_weight)
         loss = dsm.total + (c.latent_weight * latent if latent is not None else 0.0)
         return StepOutput(loss, dsm, latent, time_.detach(), ((f + z) ** 2).detach(), (z ** 2).detach())
@@ -184,6 +179,14 @@ class Trainer:
         outs = [self.forward(b, gen) for b in batches]
         return band_summary(torch.cat([o.time for o in outs]), torch.cat([o.sq for o in outs]),
                             torch.cat([o.z2 for o in outs]))
+
+
+def latent_consistency(z_s: torch.Tensor, z_gt: torch.Tensor) -> torch.Tensor:
+    """The squared distance from each scene latent to the object latent at its true pose, over
+    that latent's own spread about its mean vector, so the term is scale-free: 0 when they agree.
+    ``(B, D, 3), (B, D, 3) -> (B,)``."""
+    spread = (z_gt - z_gt.mean(1, keepdim=True)).pow(2).sum((1, 2)).clamp_min(1e-6)
+    return (z_s - z_gt).pow(2).sum((1, 2)) / spread
 
 
 def band_summary(time_: torch.Tensor, sq: torch.Tensor, z2: torch.Tensor) -> dict[str, float]:
