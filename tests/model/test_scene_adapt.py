@@ -147,3 +147,10 @@ def test_a_scene_encoder_grafts_onto_a_head_of_the_same_object_encoder_only(tmp_
     with pytest.raises(SystemExit, match="different object encoders"):
         cli(["adapt-encoder", "--checkpoint", str(tmp_path / "other"), "--graft-from", str(tmp_path / "adapted"),
              "--out", str(tmp_path / "out2")])
+
+
+@pytest.mark.parametrize("extra, reason", [([], "--data and --val-data"),
+                                           (["--data", "D", "--val-data", "D", "--mask-draws", "0"], "--mask-draws")])
+def test_the_adapt_encoder_command_names_a_missing_or_bad_flag(tmp_path, extra, reason):
+    with pytest.raises(SystemExit, match=reason):
+        cli(["adapt-encoder", "--out", str(tmp_path / "out"), *extra])
