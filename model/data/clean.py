@@ -5,10 +5,17 @@ neighbour, and any mask brings in flying pixels and specks. ``clean_mask`` drops
 
 1. ``plane``: points on the dominant plane of a ring of pixels just outside the mask (the support
    surface or wall the object stands against), found by RANSAC, whose local surface normal is
-   the plane's too, in patches that reach the mask's outline: the object's sides where it meets
-   the table are near the plane but face elsewhere, and a mug's floor is walled in, so both
-   stay. Skipped when the ring has no dominant plane (at least ``plane_min_inliers`` of it).
-2. ``discontinuity``: the mask's pixels are split into surfaces, 4-neighbours joined where their
+   the plane's too, in patches that go on beyond the mask: the object's sides where it meets the
+   table are near the plane but face elsewhere, and a mug's floor is walled in, so both stay.
+   A normal is taken on the pixel's own side of a depth edge, so the table right beside the
+   object's outline is the table's. Skipped when the ring has no dominant plane (at least
+   ``plane_min_inliers`` of it).
+2. ``flying``: pixels within ``flying_px`` of a depth edge, where a sensor mixes the depths of
+   the surfaces either side, and lone outliers, join the surfaces of rule 3 only where they are
+   smooth with one; the rest are dropped. A chain of such mixed depths would otherwise join an
+   object to the background behind it somewhere along its outline, and then no later rule could
+   tell the two apart. ``flying_px = 0`` turns the rule off.
+3. ``discontinuity``: the mask's pixels are split into surfaces, 4-neighbours joined where their
    depths differ by at most ``jump_m + jump_per_m2 z²``. The largest surface is the main one. A
    surface apart from it with background between the two is dropped: most pixels on the image
    line between them lie on the support plane or behind both, where an object cut in two by an
@@ -17,7 +24,7 @@ neighbour, and any mask brings in flying pixels and specks. ``clean_mask`` drops
    in space, is attached and stays, here and in the ``small`` rule: a mug's handle, seen over the
    table through its hole. (Dropping every surface behind the main one across an edge removed under 1%
    more of a grown mask's background on real frames and, on a mug seen from above, half of it.)
-3. ``rim``: surfaces that touch the main one across a depth edge, lie behind it where they touch
+4. ``rim``: surfaces that touch the main one across a depth edge, lie behind it where they touch
    and, by their median depth, more than ``rim_gap`` × the object's diameter behind its median,
    go on without a depth edge into what is known not to be the object (off the mask, or the
    support plane), and are thin (no pixel deeper inside the mask than ``rim_ratio`` of the main
@@ -28,9 +35,9 @@ neighbour, and any mask brings in flying pixels and specks. ``clean_mask`` drops
    and grown by 4 px, the object's own surfaces that the other tests let through lay 0.28-0.51
    diameters behind, and background from 0.01 (5% of it within 0.35): the gap test keeps all but
    68 of those 1,029 object pixels and drops 79% of that background.
-4. ``small``: surfaces with fewer than ``min_component_fraction`` of the valid pixels (or fewer
+5. ``small``: surfaces with fewer than ``min_component_fraction`` of the valid pixels (or fewer
    than ``min_component_points``) that are not attached: specks, flying pixels.
-5. ``diameter``: points farther than ``diameter_margin`` × the object's diameter from the main
+6. ``diameter``: points farther than ``diameter_margin`` × the object's diameter from the main
    surface's median point; no two points of the object are farther apart than its diameter.
 
 What it cannot remove: background that continues the object's surface without a depth edge, off
@@ -44,16 +51,17 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from model.data.masks import bbox_window, grow, shrink
+from model.data.masks import bbox_window, grow
 from model.data.pointcloud import CameraIntrinsics, backproject
 
-RULES = ("plane", "discontinuity", "rim", "small", "diameter")
+RULES = ("plane", "flying", "discontinuity", "rim", "small", "diameter")
 
 
 @dataclass(frozen=True)
 class CleanConfig:
     jump_m: float = 0.01
     jump_per_m2: float = 0.01
+    flying_px: int = 1
     plane_ring_px: tuple[int, int] = (3, 15)
     plane_tolerance_m: float = 0.005
     plane_min_inliers: float = 0.6
@@ -68,8 +76,8 @@ class CleanConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("jump_m", "jump_per_m2", "plane_tolerance_m", "min_component_fraction", "diameter_margin",
-                     "rim_ratio", "rim_gap"):
+        for name in ("jump_m", "jump_per_m2", "flying_px", "plane_tolerance_m", "min_component_fraction",
+                     "diameter_margin", "rim_ratio", "rim_gap"):
             if getattr(self, name) < 0:
                 raise ValueError(f"clean {name} must be ≥ 0, got {getattr(self, name)}")
         lo, hi = self.plane_ring_px
@@ -137,12 +145,14 @@ def _clean_window(depth_m: np.ndarray, mask: np.ndarray, intrinsics: CameraIntri
     points = _points(depth_m, intrinsics)
 
     plane = _support_plane(depth_m, mask, points, config)
-    on_plane = _reaching_outline(plane & result.mask, mask)
+    on_plane = result.mask & _going_on(plane, mask)
     result.dropped["plane"] = int(on_plane.sum())
     result.mask &= ~on_plane
 
     labels, main = _surfaces(depth_m, result.mask, config)
-    kept = result.mask.copy()
+    flying = result.mask & (labels < 0)
+    result.dropped["flying"] = int(flying.sum())
+    kept = result.mask & ~flying
     if main >= 0:
         # Surfaces touching the main one, or within ``attached_m`` of it in space, are the object's
         # own parts (a mug's handle) as often as not: they stay.
@@ -190,11 +200,53 @@ def _smooth(za: np.ndarray, zb: np.ndarray, config: CleanConfig) -> np.ndarray:
 
 
 def _surfaces(depth_m: np.ndarray, keep: np.ndarray, config: CleanConfig) -> tuple[np.ndarray, int]:
-    """(H, W) int surface labels (-1 off ``keep``) and the largest surface's label (-1 if none)."""
-    index = np.full(keep.shape, -1, dtype=np.int64)
+    """(H, W) int surface labels (-1 off ``keep``, and on flying pixels) and the largest surface's
+    label (-1 if none).
+
+    With ``flying_px`` > 0, the pixels within ``flying_px`` of a depth edge among ``keep`` (the
+    band where a sensor mixes the two surfaces' depths) join no surface at first: a chain of mixed
+    depths across an edge would otherwise join an object to the background behind it anywhere
+    along its outline. Each band pixel then joins the 4-neighbouring surface nearest in depth that
+    it is smooth with, and one smooth with none is a flying pixel, labelled -1."""
+    band = _edge_band(depth_m, keep, config) if config.flying_px > 0 else np.zeros_like(keep)
+    if not (keep & ~band).any():
+        band = np.zeros_like(keep)  # all edge: too small to split, segment it as it is
+    labels = _components(depth_m, keep & ~band, config)
+    labels = _join_band(depth_m, labels, band, config)
+    sizes = np.bincount(labels[labels >= 0])
+    return labels, int(np.argmax(sizes)) if len(sizes) else -1
+
+
+def _edge_band(depth_m: np.ndarray, keep: np.ndarray, config: CleanConfig) -> np.ndarray:
+    """(H, W) bool: the pixels of ``keep`` beside a depth edge, within ``flying_px``, and the lone
+    outliers (more than a jump off the median depth of their window), which would otherwise mark
+    an edge around every noisy pixel."""
+    from numpy.lib.stride_tricks import sliding_window_view
+    from scipy.ndimage import maximum_filter, minimum_filter
+
+    size = 2 * config.flying_px + 1
+    z = np.pad(np.where(keep, depth_m, np.nan), config.flying_px, constant_values=np.nan)
+    # The median of each window's valid depths (np.nanmedian's, at a fraction of its cost): NaNs
+    # sort last, so the middle of the first ``count`` values.
+    windows = np.sort(sliding_window_view(z, (size, size)).reshape(*keep.shape, -1), axis=-1)
+    count = np.maximum((~np.isnan(windows)).sum(axis=-1, keepdims=True), 1)
+    middle = np.take_along_axis(windows, (count - 1) // 2, -1) + np.take_along_axis(windows, count // 2, -1)
+    median = 0.5 * middle[..., 0]
+    with np.errstate(invalid="ignore"):
+        outlier = keep & ~_smooth(depth_m, median, config)
+    rest = keep & ~outlier
+    near = minimum_filter(np.where(rest, depth_m, np.inf), size=size)
+    far = maximum_filter(np.where(rest, depth_m, -np.inf), size=size)
+    return outlier | (rest & (far - near > _jump(near, config)))
+
+
+def _components(depth_m: np.ndarray, keep: np.ndarray, config: CleanConfig) -> np.ndarray:
+    """(H, W) int labels of the smooth 4-connected surfaces of ``keep``, -1 off it."""
+    labels = np.full(keep.shape, -1, dtype=np.int64)
     count = int(keep.sum())
     if count == 0:
-        return index, -1
+        return labels
+    index = np.full(keep.shape, -1, dtype=np.int64)
     index[keep] = np.arange(count)
     rows, cols = [], []
     for a, b, za, zb in ((index[:, :-1], index[:, 1:], depth_m[:, :-1], depth_m[:, 1:]),
@@ -204,23 +256,46 @@ def _surfaces(depth_m: np.ndarray, keep: np.ndarray, config: CleanConfig) -> tup
         cols.append(b[joined])
     r, c = np.concatenate(rows), np.concatenate(cols)
     graph = coo_matrix((np.ones(len(r), dtype=np.int8), (r, c)), shape=(count, count))
-    _, component = connected_components(graph, directed=False)
-    labels = np.full(keep.shape, -1, dtype=np.int64)
-    labels[keep] = component
-    main = int(np.argmax(np.bincount(component)))
-    return labels, main
+    labels[keep] = connected_components(graph, directed=False)[1]
+    return labels
 
 
-def _reaching_outline(candidates: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """The parts of ``candidates`` (H, W) bool, 8-connected, that reach the mask's outline: a
-    support surface continues out of the mask, where a floor inside a mug is walled in."""
+def _join_band(depth_m: np.ndarray, labels: np.ndarray, band: np.ndarray, config: CleanConfig) -> np.ndarray:
+    """``labels`` with each ``band`` pixel given the label of its 4-neighbour nearest in depth among
+    those it is smooth with, growing from the labelled pixels a ring per pass (the band is
+    2 flying_px + 1 wide at most); the rest stay -1."""
+    labels, z = labels.copy(), np.where(band | (labels >= 0), depth_m, np.nan)
+    h, w = labels.shape
+    for _ in range(2 * config.flying_px + 1):
+        open_ = band & (labels < 0)
+        if not open_.any():
+            break
+        best, gap = labels.copy(), np.full(labels.shape, np.inf)
+        padded_l = np.pad(labels, 1, constant_values=-1)
+        padded_z = np.pad(z, 1, constant_values=np.nan)
+        for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+            nl = padded_l[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
+            nz = padded_z[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
+            dz = np.abs(nz - z)
+            with np.errstate(invalid="ignore"):
+                better = open_ & (nl >= 0) & _smooth(z, nz, config) & (dz < gap)
+            best[better], gap[better] = nl[better], dz[better]
+        if (best == labels).all():
+            break
+        labels = best
+    return labels
+
+
+def _going_on(on_plane: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """The parts of ``on_plane`` (H, W) bool, 8-connected, that go on beyond the mask: the table
+    a grown mask brought in continues out of it, where a mug's floor is walled in."""
     from scipy.ndimage import label
 
-    parts, count = label(candidates, structure=np.ones((3, 3), dtype=bool))
+    parts, count = label(on_plane, structure=np.ones((3, 3), dtype=bool))
     if count == 0:
-        return candidates
-    touching = np.unique(parts[candidates & ~shrink(mask, 1)])
-    return np.isin(parts, touching[touching > 0])
+        return on_plane
+    out = np.unique(parts[on_plane & ~mask])
+    return np.isin(parts, out[out > 0])
 
 
 def _neighbour_pairs(first: np.ndarray, second: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -308,7 +383,9 @@ def _beyond_background(depth_m: np.ndarray, labels: np.ndarray, main: int, plane
 
 
 def _support_plane(depth_m: np.ndarray, mask: np.ndarray, points: np.ndarray, config: CleanConfig) -> np.ndarray:
-    """(H, W) bool: pixels with depth within tolerance of the dominant plane of the ring around the mask."""
+    """(H, W) bool: pixels within tolerance of the dominant plane of the ring around the mask (at
+    least ``plane_min_inliers`` of it, found by RANSAC), facing as that plane does; none if the
+    ring has no such plane."""
     inner, outer = config.plane_ring_px
     ring = grow(mask, outer) & ~grow(mask, inner) & (depth_m > 0)
     ring_points = points[ring]
@@ -331,30 +408,37 @@ def _support_plane(depth_m: np.ndarray, mask: np.ndarray, points: np.ndarray, co
         inliers = int((np.abs((ring_points - p[0]) @ n) < tolerance).sum())
         if inliers > best_count:
             best, best_count = (n, p[0]), inliers
-    if best is None or best_count < config.plane_min_inliers * len(ring_points):
+    if best is None:
         return none
-    n, p0 = best
     # Refit to the inliers so the tolerance is measured from the least-squares plane.
+    n, p0 = best
     inl = ring_points[np.abs((ring_points - p0) @ n) < tolerance]
     centroid = inl.mean(axis=0)
     n = np.linalg.svd(inl - centroid, full_matrices=False)[2][-1]
-    distance = np.abs((points - centroid) @ n)
-    near = (depth_m > 0) & (distance < config.plane_tolerance_m * (1.0 + depth_m ** 2))
+    if (np.abs((ring_points - centroid) @ n) < tolerance).sum() < config.plane_min_inliers * len(ring_points):
+        return none
+    near = (depth_m > 0) & (np.abs((points - centroid) @ n) < config.plane_tolerance_m * (1.0 + depth_m ** 2))
     return near & (np.abs(_normals(points, depth_m > 0) @ n) >= config.plane_normal_cos)
 
 
-def _normals(points: np.ndarray, valid: np.ndarray, half: int = 2) -> np.ndarray:
-    """(H, W, 3) unit surface normals from the point map (H, W, 3), over ±``half`` pixels; 0 where
-    a neighbour needed is missing."""
-    h, w, _ = points.shape
-    normals = np.zeros_like(points)
-    if h <= 2 * half or w <= 2 * half:
-        return normals
-    du = points[half:-half, 2 * half:] - points[half:-half, :-2 * half]
-    dv = points[2 * half:, half:-half] - points[:-2 * half, half:-half]
-    n = np.cross(du, dv)
-    ok = (valid[half:-half, 2 * half:] & valid[half:-half, :-2 * half] & valid[2 * half:, half:-half]
-          & valid[:-2 * half, half:-half])
+def _normals(points: np.ndarray, valid: np.ndarray, span: int = 4) -> np.ndarray:
+    """(H, W, 3) unit surface normals from the point map (H, W, 3): along each image axis, the
+    difference to the pixel ``span`` away on whichever side changes less in depth, so that a
+    pixel beside a depth edge takes its own surface's normal, not a blend of both surfaces'
+    (a table pixel beside an object's outline is still the table's). 0 where an axis has a
+    valid pixel on neither side."""
+    padded = np.pad(points, ((span, span), (span, span), (0, 0)))
+    ok = np.pad(valid, span)
+    h, w = valid.shape
+    tangents = []
+    for dy, dx in ((0, 1), (1, 0)):
+        after = padded[span + dy * span:span + dy * span + h, span + dx * span:span + dx * span + w] - points
+        before = points - padded[span - dy * span:span - dy * span + h, span - dx * span:span - dx * span + w]
+        after_ok = valid & ok[span + dy * span:span + dy * span + h, span + dx * span:span + dx * span + w]
+        before_ok = valid & ok[span - dy * span:span - dy * span + h, span - dx * span:span - dx * span + w]
+        use_after = after_ok & (~before_ok | (np.abs(after[..., 2]) <= np.abs(before[..., 2])))
+        tangent = np.where(use_after[..., None], after, np.where(before_ok[..., None], before, 0.0))
+        tangents.append(tangent)
+    n = np.cross(*tangents)
     norm = np.linalg.norm(n, axis=-1, keepdims=True)
-    normals[half:-half, half:-half] = np.where(ok[..., None] & (norm > 0), n / np.maximum(norm, 1e-12), 0.0)
-    return normals
+    return np.where(norm > 0, n / np.maximum(norm, 1e-12), 0.0)

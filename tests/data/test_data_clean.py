@@ -63,8 +63,8 @@ def test_a_grown_mask_loses_most_of_the_table_it_brought_in(scene):
     extra = grown & ~truth & (scene.depth > 0)
     assert extra.sum() > 0.3 * truth.sum()  # the error is large
     result = clean_mask(scene.depth, grown, CAM, diameter())
-    # Table pixels within 2 px of the object see its side in their normal's window and stay.
-    assert (result.mask & extra).sum() <= 0.25 * extra.sum()
+    # Right beside the outline too: a table pixel's normal is taken on the table's side of the edge.
+    assert (result.mask & extra).sum() <= 0.1 * extra.sum()
     assert (result.mask & truth).sum() >= 0.9 * truth.sum()
     assert result.dropped["plane"] > 0
 
@@ -127,6 +127,38 @@ def test_a_handle_peeking_out_behind_the_body_stays(part_depth):
         assert (result.mask & truth).sum() == truth.sum()
 
 
+def test_flying_pixels_do_not_join_the_background_to_the_object():
+    """A run of mixed depths along the square's edge, from the object's depth to the wall's in
+    steps each within the jump: the chain a sensor's flying pixels make somewhere along an outline.
+    It would make the band a grown mask brings in one surface with the object."""
+    depth, truth = square_before_a_wall()
+    ramp = np.arange(1, 14)
+    depth[44 + ramp, 100] = 0.8 + 0.015 * ramp  # 0.815 ... 0.995 m, beside the square's right edge
+    grown = grow(truth, 4)
+    result = clean_mask(depth, grown, CAM, diameter_m=0.3, config=CleanConfig(**NO_PLANE))
+    assert (result.mask & truth).sum() == truth.sum()
+    assert (result.mask & ~truth).sum() <= 2  # the first mixed pixels, within a jump of the object
+    assert result.dropped["flying"] >= 9 and result.dropped["rim"] > 0.9 * (grown & ~truth).sum()
+    # The rule is what cuts the chain: without it, all of the band stays.
+    kept = clean_mask(depth, grown, CAM, diameter_m=0.3, config=CleanConfig(**NO_PLANE, flying_px=0)).mask
+    assert (kept & ~truth).sum() == (grown & ~truth & (depth > 0)).sum()
+
+
+def test_lone_outliers_are_dropped_and_leave_the_surface_whole():
+    depth, truth = square_before_a_wall()
+    rows, cols = np.nonzero(truth)
+    pick = np.random.default_rng(0).choice(len(rows), 40, replace=False)
+    outliers = np.zeros_like(truth)
+    outliers[rows[pick], cols[pick]] = True
+    depth[outliers] = 0.9  # 10 cm off the surface, each alone
+    result = clean_mask(depth, truth, CAM, diameter_m=0.3, config=CleanConfig(**NO_PLANE))
+    assert (result.mask == (truth & ~outliers)).all()
+    assert result.dropped["flying"] == 40
+    # Without the rule they touch the object across a depth edge and stay as its own.
+    kept = clean_mask(depth, truth, CAM, diameter_m=0.3, config=CleanConfig(**NO_PLANE, flying_px=0)).mask
+    assert (kept & outliers).sum() == 40
+
+
 def test_a_thick_surface_behind_the_object_stays():
     """A cup seen from above: its inside, behind the rim, fills the middle of the mask."""
     depth, _ = square_before_a_wall()
@@ -186,6 +218,8 @@ def test_bad_settings_are_refused():
         CleanConfig(rim_gap=-0.1)
     with pytest.raises(ValueError, match="plane_ring_px"):
         CleanConfig(plane_ring_px=(5, 2))
+    with pytest.raises(ValueError, match="flying_px"):
+        CleanConfig(flying_px=-1)
 
 
 def test_a_floor_walled_in_by_the_object_stays_while_the_table_around_it_goes():
