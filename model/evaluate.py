@@ -67,8 +67,15 @@ class TargetResult:
     # and the joint rule then ranks them by the model's two keys
     residual: np.ndarray | None = None
 
+    @property
+    def failed(self) -> bool:
+        """No estimate was made (the mask left no point): every particle misses, none ranks first."""
+        return not np.isfinite(self.score_key).any()
+
     def pick(self, rule: str) -> int:
         """Particle chosen by ``rule``, as the engine ranks it."""
+        if self.failed:
+            return 0
         if rule in SELECTION_RULES:
             return int(np.argmin(self.ranking_key(rule)))
         if rule == "single":
@@ -84,6 +91,8 @@ class TargetResult:
         return float(shape.min() if rule == "oracle" else shape[self.pick(rule)])
 
     def ranking_key(self, rule: str) -> np.ndarray:
+        if self.failed:
+            return np.full(len(self.errors), np.inf)
         if rule in SELECTION_RULES:
             return rank_key(rule, self.score_key, self.latent, self.violation, self.verify_weight, self.residual)
         return {"single": np.arange(len(self.errors)), "oracle": self.errors}[rule]
@@ -282,7 +291,8 @@ def summarise(results: list[TargetResult]) -> dict:
         }
         shape = np.array([r.shape_error(rule) for r in results])
         shape_per_object = {str(o): recall(shape[ids == o], ACC_THRESHOLD) for o in obj_ids}
-        corr = np.array([rank_correlation(r.ranking_key(rule), r.errors) for r in results])
+        corr = np.array([(np.nan, np.nan) if r.failed else rank_correlation(r.ranking_key(rule), r.errors)
+                         for r in results])
         summary["rules"][rule] = {
             "mean": {"acc": float(np.mean([v["acc"] for v in per_object.values()])),
                      "auc": float(np.mean([v["auc"] for v in per_object.values()]))},

@@ -4,6 +4,7 @@ import os
 import socket
 import subprocess
 import sys
+import warnings
 from dataclasses import asdict
 from pathlib import Path
 
@@ -16,7 +17,7 @@ from model.cli import main as cli
 from model.config import tiny
 from model.data.bop import iter_targets
 from model.data.objects import load_models
-from model.evaluate import load_records, read_csv, summarise
+from model.evaluate import load_records, read_csv, summarise, write_csv
 from model.metrics import ACC_THRESHOLD, pose_error, recall
 from model.network import ScoreModel
 from model.train import TrainConfig, Trainer, fit, make_batch
@@ -292,8 +293,15 @@ def test_a_target_whose_mask_the_cleaning_empties_counts_as_failed(dataset, tmp_
     estimator = PoseEstimator(ScoreModel(tiny()), refine=None, verify=None)
     results = evaluate.run_evaluation(estimator, dataset, "test", InferenceParams(particles=2, steps=2), limit=3,
                                       progress=False)
-    assert len(results) == 3 and np.isinf(results[0].errors).all()
-    summary = summarise(results)
+    assert len(results) == 3 and np.isinf(results[0].errors).all() and results[0].failed
+    assert not results[1].failed
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no NaN from ranking what was never estimated
+        summary = summarise(results)
+        for rule in ("score", "latent", "joint"):
+            write_csv(tmp_path / f"{rule}.csv", results, rule)
+            # BOP's results file: the failed target scores 0, not NaN.
+            assert float(read_csv(tmp_path / f"{rule}.csv")[0]["score"]) == 0.0
     assert summary["targets"] == 3
 
 
