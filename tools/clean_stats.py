@@ -15,20 +15,10 @@ from model.config import from_settings
 from model.data.bop import iter_targets
 from model.data.clean import RULES, CleanConfig, clean_mask
 from model.data.masks import grow
-from model.data.objects import ObjectModel, load_models
+from model.data.objects import load_models, surface_samples
 from model.data.pointcloud import backproject
 
 OFF_SURFACE_M = 0.01
-
-
-def surface_tree(model: ObjectModel, samples: int = 40000) -> cKDTree:
-    """A KD-tree over points drawn uniformly on the mesh's surface (model frame, metres)."""
-    rng = np.random.default_rng(0)
-    a, b, c = (model.vertices[model.faces[:, k]] for k in range(3))
-    area = np.linalg.norm(np.cross(b - a, c - a), axis=1)
-    face = rng.choice(len(area), samples, p=area / area.sum())
-    r1, r2 = np.sqrt(rng.random(samples))[:, None], rng.random(samples)[:, None]
-    return cKDTree((1 - r1) * a[face] + r1 * (1 - r2) * b[face] + r1 * r2 * c[face])
 
 
 def off_surface(tree: cKDTree, g, mask: np.ndarray) -> float:
@@ -49,7 +39,8 @@ def main() -> None:
     args = p.parse_args()
     config = from_settings(CleanConfig, args.settings)
     models = load_models(args.data / "models")
-    trees = {obj_id: surface_tree(model) for obj_id, model in models.items()}
+    trees = {obj_id: cKDTree(surface_samples(model, 40000, np.random.default_rng(0)))
+             for obj_id, model in models.items()}
     lost_true, lost_grown, removed, dropped = [], [], [], {r: [] for r in RULES}
     off_true, off_grown = [], []
     for n, g in enumerate(iter_targets(args.data / args.split, min_visib_fract=0.1)):

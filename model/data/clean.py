@@ -265,25 +265,31 @@ def _join_band(depth_m: np.ndarray, labels: np.ndarray, band: np.ndarray, config
     those it is smooth with, growing from the labelled pixels a ring per pass (the band is
     2 flying_px + 1 wide at most); the rest stay -1."""
     labels, z = labels.copy(), np.where(band | (labels >= 0), depth_m, np.nan)
-    h, w = labels.shape
+    steps = ((-1, 0), (1, 0), (0, -1), (0, 1))
+    with np.errstate(invalid="ignore"):
+        near = [(_smooth(z, nz, config), np.abs(nz - z)) for nz in (_shifted(z, dy, dx, np.nan) for dy, dx in steps)]
     for _ in range(2 * config.flying_px + 1):
         open_ = band & (labels < 0)
         if not open_.any():
             break
         best, gap = labels.copy(), np.full(labels.shape, np.inf)
-        padded_l = np.pad(labels, 1, constant_values=-1)
-        padded_z = np.pad(z, 1, constant_values=np.nan)
-        for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1)):
-            nl = padded_l[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
-            nz = padded_z[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
-            dz = np.abs(nz - z)
-            with np.errstate(invalid="ignore"):
-                better = open_ & (nl >= 0) & _smooth(z, nz, config) & (dz < gap)
+        for (dy, dx), (smooth, dz) in zip(steps, near):
+            nl = _shifted(labels, dy, dx, -1)
+            better = open_ & (nl >= 0) & smooth & (dz < gap)
             best[better], gap[better] = nl[better], dz[better]
         if (best == labels).all():
             break
         labels = best
     return labels
+
+
+def _shifted(a: np.ndarray, dy: int, dx: int, fill) -> np.ndarray:
+    """``a`` (H, W, ...) moved so that pixel (y, x) holds ``a[y + dy, x + dx]``, and ``fill`` where
+    that lies off the image."""
+    h, w = a.shape[:2]
+    pad = max(abs(dy), abs(dx))
+    padded = np.pad(a, ((pad, pad), (pad, pad)) + ((0, 0),) * (a.ndim - 2), constant_values=fill)
+    return padded[pad + dy:pad + dy + h, pad + dx:pad + dx + w]
 
 
 def _going_on(on_plane: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -427,18 +433,14 @@ def _normals(points: np.ndarray, valid: np.ndarray, span: int = 4) -> np.ndarray
     pixel beside a depth edge takes its own surface's normal, not a blend of both surfaces'
     (a table pixel beside an object's outline is still the table's). 0 where an axis has a
     valid pixel on neither side."""
-    padded = np.pad(points, ((span, span), (span, span), (0, 0)))
-    ok = np.pad(valid, span)
-    h, w = valid.shape
     tangents = []
-    for dy, dx in ((0, 1), (1, 0)):
-        after = padded[span + dy * span:span + dy * span + h, span + dx * span:span + dx * span + w] - points
-        before = points - padded[span - dy * span:span - dy * span + h, span - dx * span:span - dx * span + w]
-        after_ok = valid & ok[span + dy * span:span + dy * span + h, span + dx * span:span + dx * span + w]
-        before_ok = valid & ok[span - dy * span:span - dy * span + h, span - dx * span:span - dx * span + w]
+    for dy, dx in ((0, span), (span, 0)):
+        after = _shifted(points, dy, dx, 0.0) - points
+        before = points - _shifted(points, -dy, -dx, 0.0)
+        after_ok = valid & _shifted(valid, dy, dx, False)
+        before_ok = valid & _shifted(valid, -dy, -dx, False)
         use_after = after_ok & (~before_ok | (np.abs(after[..., 2]) <= np.abs(before[..., 2])))
-        tangent = np.where(use_after[..., None], after, np.where(before_ok[..., None], before, 0.0))
-        tangents.append(tangent)
+        tangents.append(np.where(use_after[..., None], after, np.where(before_ok[..., None], before, 0.0)))
     n = np.cross(*tangents)
     norm = np.linalg.norm(n, axis=-1, keepdims=True)
     return np.where(norm > 0, n / np.maximum(norm, 1e-12), 0.0)
