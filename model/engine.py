@@ -34,6 +34,7 @@ from .network import ScoreModel, encoders
 from .pipeline import PRESETS, Pipeline
 from .render import partial_render
 from .residual import DistanceField, distance_field, residual
+from .second_look import SecondLookConfig, second_cloud
 from .refine import RefineConfig, icp
 from .sampler import SamplerConfig, clock, initial_particles, langevin, step_noise
 from .selection import RULES, latent_distance, rank_key
@@ -155,8 +156,12 @@ class EstimationResult:
     object_encodes: int
     seconds: float
     # Wall time of the batch's stages ('encode' the scenes, 'steps', 'icp', 'ranking', 'check'),
-    # shared by the requests of one sampler run, as ``seconds`` is.
+    # shared by the requests of one sampler run, as ``seconds`` is; both runs' where a second
+    # look ran.
     stage_seconds: dict[str, float] = field(default_factory=dict)
+    # Share of the scene cloud the second look left out (model.second_look); 0.0 where the first
+    # estimate stood or there was no second look.
+    second_look_dropped: float = 0.0
 
     @property
     def rank_key_kind(self) -> str:
@@ -202,6 +207,9 @@ class PoseEstimator:
         verify: weigh either rule's ranking key by the free-space violation of each pose, for
             requests that carry their depth image (:mod:`model.verify`). ``None`` ranks by the
             model alone.
+        second_look: estimate again on the points the first estimate's best poses explain, where
+            it leaves enough of the cloud unexplained (:mod:`model.second_look`). ``None``
+            answers with the first estimate.
     """
 
     def __init__(
@@ -215,6 +223,7 @@ class PoseEstimator:
         latent_cache: LatentCacheConfig | None = None,
         refine: RefineConfig | None = RefineConfig(),
         verify: VerifyConfig | None = VerifyConfig(),
+        second_look: SecondLookConfig | None = None,
     ):
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
@@ -228,6 +237,7 @@ class PoseEstimator:
         self.latent_cache = latent_cache
         self.refine = refine
         self.verify = verify
+        self.second_look = second_look
         self._tables: dict[bytes, LatentTable] = {}  # object cloud bytes -> its table
         self._fields: dict[bytes, DistanceField] = {}  # object cloud bytes -> its distance field
         self._encoder_hash: str | None = None
@@ -271,9 +281,11 @@ class PoseEstimator:
         return other
 
     def with_pipeline(self, pipeline: Pipeline) -> "PoseEstimator":
-        """This estimator (same model, encoder and tables) with another sampler, ICP and depth check."""
+        """This estimator (same model, encoder and tables) with another sampler, ICP, depth check
+        and second look."""
         other = copy.copy(self)
         other.sampler, other.refine, other.verify = pipeline.sampler, pipeline.refine, pipeline.verify
+        other.second_look = pipeline.second_look
         return other
 
     @torch.inference_mode()
@@ -335,7 +347,37 @@ class PoseEstimator:
     @torch.inference_mode()
     def estimate_batch(self, requests: list[EstimationRequest]) -> list[EstimationResult]:
         """Estimate every request; those with the same schedule (steps, k, start time) share one
-        sampler run."""
+        sampler run. With a second look, the requests whose first estimate leaves part of the
+        cloud unexplained run again, together, on the rest of their clouds."""
+        results = self._estimate_batch(requests)
+        if self.second_look is None:
+            return results
+        again, where = [], []
+        for i, (req, res) in enumerate(zip(requests, results)):
+            keep = self._second_cloud(req, res)
+            if keep is not None:
+                again.append(dataclasses.replace(req, scene_points=np.asarray(req.scene_points)[keep]))
+                where.append((i, 1.0 - float(keep.mean())))
+        for (i, dropped), res in zip(where, self._estimate_batch(again)):
+            first = results[i]
+            res.seconds += first.seconds
+            res.stage_seconds = {k: v + first.stage_seconds.get(k, 0.0) for k, v in res.stage_seconds.items()}
+            res.object_encodes += first.object_encodes
+            res.second_look_dropped = dropped
+            results[i] = res
+        return results
+
+    def _second_cloud(self, request: EstimationRequest, result: EstimationResult) -> np.ndarray | None:
+        """:func:`~model.second_look.second_cloud` for one request and its first estimate."""
+        unit = self.config.cloud.unit_m
+        points, _ = self._object_tensors(request.obj)
+        best = result.hypotheses[: self.second_look.top]
+        R = torch.as_tensor(np.stack([h.R for h in best]), dtype=torch.float32, device=self.device)
+        t = torch.as_tensor(np.stack([h.t for h in best]), dtype=torch.float32, device=self.device) / unit
+        scene = torch.as_tensor(np.asarray(request.scene_points), dtype=torch.float32, device=self.device) / unit
+        return second_cloud(self.second_look, self._field(points, cloud_memo(request.obj)), scene, R, t)
+
+    def _estimate_batch(self, requests: list[EstimationRequest]) -> list[EstimationResult]:
         results: list[EstimationResult | None] = [None] * len(requests)
         by_schedule: dict[tuple[int, int, float], list[int]] = defaultdict(list)
         for i, r in enumerate(requests):

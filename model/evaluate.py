@@ -66,6 +66,9 @@ class TargetResult:
     # (P,) the fit residual (model.residual), metres; records written before 2026-12-17 have none,
     # and the joint rule then ranks them by the model's two keys
     residual: np.ndarray | None = None
+    # Share of the cloud the second look left out (EstimationResult.second_look_dropped): 0.0
+    # where the first estimate stood, and in records written before 2026-12-18
+    second_look_dropped: float = 0.0
 
     @property
     def failed(self) -> bool:
@@ -199,7 +202,7 @@ def run_evaluation(
                 np.array([h.score_key for h in hyps]), np.array([h.latent_distance for h in hyps]), R, t, seconds,
                 np.array([h.free_space_violation for h in hyps]) if checked else None,
                 estimator.verify.weight if checked else 0.0, stages, shape,
-                np.array([h.fit_residual for h in hyps]),
+                np.array([h.fit_residual for h in hyps]), out.second_look_dropped,
             ))
         if records is not None and not truncated:  # an image cut short by the limit is not complete
             save_records(records / f"{image}.npz", results[first:])
@@ -242,6 +245,7 @@ def save_records(path: Path, results: list[TargetResult]) -> None:
         "stages": np.array([json.dumps(r.stages) for r in results]),
         "has_residual": np.array([r.residual is not None for r in results]),
         "residual": np.stack([nan if r.residual is None else r.residual for r in results]),
+        "second_look_dropped": np.array([r.second_look_dropped for r in results]),
     }
     tmp = path.with_name(path.name + ".part")
     with open(tmp, "wb") as fh:
@@ -258,7 +262,8 @@ def load_records(path: Path) -> list[TargetResult]:
                      a["score_key"][i], a["latent"][i], a["R"][i], a["t"][i], float(a["seconds"][i]),
                      a["violation"][i] if a["verified"][i] else None, float(a["verify_weight"][i]),
                      json.loads(str(a["stages"][i])), a["shape_errors"][i] if a["shaped"][i] else None,
-                     a["residual"][i] if "residual" in a and a["has_residual"][i] else None)
+                     a["residual"][i] if "residual" in a and a["has_residual"][i] else None,
+                     float(a["second_look_dropped"][i]) if "second_look_dropped" in a else 0.0)
         for i, ids in enumerate(a["ids"])
     ]
 
@@ -281,6 +286,9 @@ def summarise(results: list[TargetResult]) -> dict:
     names = sorted({name for stages in by_image.values() for name in stages})
     summary["stage_seconds_per_target"] = {
         name: float(sum(stages.get(name, 0.0) for stages in by_image.values()) / len(results)) for name in names}
+    dropped = np.array([r.second_look_dropped for r in results])
+    summary["second_look"] = {"share_of_targets": float((dropped > 0).mean()),
+                              "mean_dropped": float(dropped[dropped > 0].mean()) if (dropped > 0).any() else 0.0}
     for rule in RULES:
         chosen = np.array([r.errors[r.pick(rule)] for r in results])
         ids = np.array([r.obj_id for r in results])
@@ -359,6 +367,9 @@ def format_table(summary: dict) -> str:
                      f"{v['spearman']:>9.3f} {v['kendall']:>8.3f} {100 * v['shape']['mean']['acc']:>11.1f}%")
     lines.append(f"{summary['targets']} targets, {summary['seconds_per_target']:.2f} s per target "
                  f"({summary['seconds_per_image']:.2f} s per image)")
+    if summary["second_look"]["share_of_targets"]:
+        lines.append(f"second look on {100 * summary['second_look']['share_of_targets']:.1f}% of the targets, "
+                     f"leaving out {100 * summary['second_look']['mean_dropped']:.1f}% of their clouds on average")
     return "\n".join(lines)
 
 
@@ -436,10 +447,14 @@ def add_pipeline_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--verify", action=argparse.BooleanOptionalAction, default=None,
                    help="weigh the ranking by how much of each pose the depth image contradicts (on in the "
                         "default preset; not the paper's method, model.verify)")
+    p.add_argument("--second-look", action=argparse.BooleanOptionalAction, default=None,
+                   help="estimate again on the points the first estimate's best poses explain, where it leaves "
+                        "some of the cloud unexplained (on in the default preset; not the paper's method, "
+                        "model.second_look)")
 
 
 def pipeline_of(args: argparse.Namespace) -> Pipeline:
-    return pipeline(args.preset, args.sampler, args.refine, args.verify, args.icp)
+    return pipeline(args.preset, args.sampler, args.refine, args.verify, args.icp, args.second_look)
 
 
 def add_cache_arguments(p: argparse.ArgumentParser, switch: bool = True) -> None:
@@ -496,6 +511,7 @@ def run(args: argparse.Namespace) -> int:
                 "latent_cache_directions": args.cache_directions if args.latent_cache else None,
                 "preset": args.preset, "sampler": asdict(pipe.sampler), "refine": asdict(refine) if refine else None,
                 "verify": asdict(verify) if verify else None,
+                "second_look": asdict(pipe.second_look) if pipe.second_look else None,
                 "mask_noise": asdict(args.mask_noise) if args.mask_noise else None,
                 "clean": asdict(clean) if clean else None}
     try:
@@ -506,7 +522,8 @@ def run(args: argparse.Namespace) -> int:
     # After the records: a refused resume loads no model and builds no table.
     estimator = PoseEstimator.from_checkpoint(args.checkpoint, device=args.device, bf16=args.bf16, compile=args.compile,
                                               latent_cache=cache_config(args) if args.latent_cache else None,
-                                              sampler=pipe.sampler, refine=refine, verify=verify)
+                                              sampler=pipe.sampler, refine=refine, verify=verify,
+                                              second_look=pipe.second_look)
     results = run_evaluation(estimator, args.data, args.split, params, limit=args.limit, mask_noise=args.mask_noise,
                              clean=clean, records=records)
     summary = summarise(results)

@@ -272,12 +272,11 @@ def evaluate_bundle(out: Path, device: str, splits: dict[str, Path], limit: int 
     from model.evaluate import plot_recall, run_evaluation, save_records, summarise
     from model.metrics import recall_curve
     from model.latent_cache import LatentCacheConfig, default_cache_dir
-    from model.refine import RefineConfig
-    from model.verify import VerifyConfig
+    from model.pipeline import PRESETS
 
-    estimator = PoseEstimator.from_checkpoint(out / "model", device=device, refine=RefineConfig(),
-                                              verify=VerifyConfig(),
-                                              latent_cache=LatentCacheConfig(cache_dir=default_cache_dir()))
+    estimator = PoseEstimator.from_checkpoint(out / "model", device=device,
+                                              latent_cache=LatentCacheConfig(cache_dir=default_cache_dir())
+                                              ).with_pipeline(PRESETS["default"])
     summaries = {}
     for name, root in splits.items():
         results = run_evaluation(estimator, root, "test", InferenceParams(), limit=limit)

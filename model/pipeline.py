@@ -1,18 +1,20 @@
-"""Named pipelines: the sampler, the ICP refinement and the depth check, chosen together.
+"""Named pipelines: the sampler, the ICP refinement, the depth check and the second look, chosen together.
 
 ``default`` is the service's pipeline: 40 Langevin steps of the sampler of
 :class:`~model.sampler.SamplerConfig`'s defaults (η = 1, its score key the denoising error), ICP
 onto the depth before the ranking (:mod:`model.refine`), the depth check weighing it
 (:mod:`model.verify`), and the ranking by the score key, the latent distance and the fit residual
-together (the ``joint`` rule of :mod:`model.selection`). ``paper`` is the paper's method: 100 steps of its
-sampler (:data:`~model.sampler.PAPER`), no ICP and no depth check, ranked by the final score norm.
+together (the ``joint`` rule of :mod:`model.selection`), and a second estimate on the part of the cloud the
+first explains where it leaves some unexplained (:mod:`model.second_look`). ``paper`` is the
+paper's method: 100 steps of its sampler (:data:`~model.sampler.PAPER`), no ICP, no depth check
+and no second look, ranked by the final score norm.
 Settings given beside a preset override it: ``--preset paper --refine`` is the paper's sampler
 with ICP.
 
 Example:
     >>> p = pipeline("paper")
-    >>> p.sampler.step_rule, p.refine, p.verify, p.selection
-    ('particle_norm', None, None, 'score')
+    >>> p.sampler.step_rule, p.refine, p.verify, p.second_look, p.selection
+    ('particle_norm', None, None, None, 'score')
     >>> pipeline("paper", sampler="noise_scale=0.1", refine=True).refine is not None
     True
 """
@@ -23,6 +25,7 @@ from dataclasses import dataclass
 from .config import from_settings
 from .refine import RefineConfig
 from .sampler import PAPER, SamplerConfig
+from .second_look import SecondLookConfig
 from .verify import VerifyConfig
 
 
@@ -31,6 +34,7 @@ class Pipeline:
     sampler: SamplerConfig
     refine: RefineConfig | None  # None: the sampler's poses are returned as they are
     verify: VerifyConfig | None  # None: the model's key alone ranks
+    second_look: SecondLookConfig | None = None  # None: the first estimate is the answer
     # Langevin steps of a full search where a request does not say. 40 for the default: on the
     # validation splits eval_hemi and val_occ (2026-12-17, ACC-0.1 by score) 40 steps gave 97.8 and
     # 95.4% against 97.8 and 95.9% at 50 and 97.8 and 96.0% at 100, for 0.8 of the steps' time at 50;
@@ -44,15 +48,16 @@ class Pipeline:
 
 
 PRESETS: dict[str, Pipeline] = {
-    "default": Pipeline(SamplerConfig(), RefineConfig(), VerifyConfig(), steps=40),
+    "default": Pipeline(SamplerConfig(), RefineConfig(), VerifyConfig(), SecondLookConfig(), steps=40),
     "paper": Pipeline(PAPER, None, None, steps=100, selection="score"),  # the paper's standard configuration
 }
 
 
 def pipeline(preset: str = "default", sampler: str = "", refine: bool | None = None,
-             verify: bool | None = None, icp: str = "") -> Pipeline:
-    """The preset with overrides: ``sampler`` settings (``FIELD=VALUE,...``) over its sampler, ICP
-    and the depth check turned on or off where ``refine`` or ``verify`` is not ``None``, and
+             verify: bool | None = None, icp: str = "", second_look: bool | None = None) -> Pipeline:
+    """The preset with overrides: ``sampler`` settings (``FIELD=VALUE,...``) over its sampler, ICP,
+    the depth check and the second look turned on or off where ``refine``, ``verify`` or
+    ``second_look`` is not ``None``, and
     ``icp`` settings over its ICP (``iterations=5``; they apply where ICP is on).
     Raises ``ValueError`` naming an unknown preset or setting."""
     if preset not in PRESETS:
@@ -63,6 +68,7 @@ def pipeline(preset: str = "default", sampler: str = "", refine: bool | None = N
         sampler=from_settings(SamplerConfig, sampler, base=base.sampler),
         refine=(base.refine and icp_config) if refine is None else (icp_config if refine else None),
         verify=base.verify if verify is None else (VerifyConfig() if verify else None),
+        second_look=base.second_look if second_look is None else (SecondLookConfig() if second_look else None),
         steps=base.steps,
         selection=base.selection,
     )

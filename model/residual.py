@@ -75,11 +75,18 @@ def distance_field(points: torch.Tensor, truncate: float = TRUNCATE, resolution:
 def residual(field: DistanceField, scene: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     """Mean capped distance from the observed points to the model posed by ``(R, t)``, for each
     pose: ``scene (P, N, 3)`` or ``(N, 3)`` shared, ``R (P, 3, 3)``, ``t (P, 3)`` -> ``(P,)``, in
-    the field's units. A point outside the grid is farther than the cap from the model."""
+    the field's units."""
+    return surface_distances(field, scene, R, t).mean(dim=1)
+
+
+def surface_distances(field: DistanceField, scene: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """Each observed point's capped distance to the model posed by ``(R, t)``: ``scene (P, N, 3)``
+    or ``(N, 3)`` shared, ``R (P, 3, 3)``, ``t (P, 3)`` -> ``(P, N)``, in the field's units. A point
+    outside the grid is farther than the cap from the model."""
     local = torch.einsum("pij,pnj->pni", R.transpose(1, 2), scene.expand(len(R), -1, -1) - t[:, None])
     coords = 2.0 * (local - field.lo) / (field.hi - field.lo) - 1.0  # grid_sample's [-1, 1], x first
     volume = field.grid[None, None].to(scene.dtype)
     sampled = F.grid_sample(volume, coords.reshape(1, 1, 1, -1, 3), mode="bilinear", padding_mode="border",
                             align_corners=True).reshape(len(R), -1)
     outside = (coords.abs() > 1.0).any(dim=-1)
-    return torch.where(outside, torch.full_like(sampled, field.cap), sampled).mean(dim=1)
+    return torch.where(outside, torch.full_like(sampled, field.cap), sampled)

@@ -100,7 +100,7 @@ class PoseServer:
             torch.set_num_threads(config.torch_threads)
         self.estimator, model_info = load_estimator(
             config.checkpoint, resolve_device(config.device), config.bf16, latent_cache_config(config), config.compile,
-            pipeline(config.preset, config.sampler, config.refine, config.verify, config.icp))
+            pipeline(config.preset, config.sampler, config.refine, config.verify, config.icp, config.second_look))
         self.objects = load_objects(config.objects, self.estimator.config.cloud.object_points)
         self.metrics = Metrics()
         self.batcher = Batcher(

@@ -88,7 +88,7 @@ def accuracy_rows(args: argparse.Namespace) -> list[dict]:
     pipe = pipeline_of(args)
     rendering = PoseEstimator.from_checkpoint(args.checkpoint, device=args.device, bf16=args.bf16,
                                               compile=args.compile, sampler=pipe.sampler, refine=pipe.refine,
-                                              verify=pipe.verify)
+                                              verify=pipe.verify, second_look=pipe.second_look)
     runs = [(args.preset, mode, rendering) for mode in args.modes]
     for name in args.compare_presets:
         other = pipeline(name)
@@ -153,7 +153,7 @@ def server_rows(args: argparse.Namespace) -> list[dict]:
         max_batch_particles=most * args.particles, max_particles=args.particles,
         max_steps=max(args.steps or 0, ServerConfig.max_steps),
         default_particles=args.particles, default_steps=args.steps, preset=args.preset, sampler=args.sampler, icp=args.icp,
-        refine=args.refine, verify=args.verify,
+        refine=args.refine, verify=args.verify, second_look=args.second_look,
     )
     server = PoseServer(config)
     frames = single_object_frames(args.data, args.split, most * args.requests,
@@ -259,7 +259,7 @@ def run(args: argparse.Namespace) -> int:
         "particles": args.particles, "steps": args.steps, "seed": args.seed, "bf16": args.bf16,
         "compile": args.compile, "threads": args.threads, "device": args.device,
         "cache_directions": args.cache_directions, "preset": args.preset, "sampler": args.sampler,
-        "refine": args.refine, "verify": args.verify}}
+        "refine": args.refine, "verify": args.verify, "second_look": args.second_look}}
     print(f"{report['machine']}; preset {args.preset}; {args.particles} particles × {args.steps} steps, bf16 {args.bf16}, "
           f"compile {args.compile}, threads {args.threads or 'default'}", flush=True)
     report["modes"] = accuracy_rows(args) if args.modes else []

@@ -58,14 +58,17 @@ class ServerConfig:
                                     "them; k = 1 fidelity at k ≫ 10 speed, and what the bundled head is trained on")
     latent_cache_directions: int = _opt(2562, "viewing directions per object table")
     preset: str = _opt("default", "the pipeline: default (ICP, the depth check, the joint ranking) or "
-                                  "paper (the paper's sampler and ranking, no ICP, no depth check); sampler, "
-                                  "refine and verify override it")
+                                  "paper (the paper's sampler and ranking, no ICP, no depth check, no second "
+                                  "look); sampler, refine, verify and second_look override it")
     refine: bool | None = _opt(None, "ICP every final pose onto the observed depth before ranking (not the paper's "
                                      "method; on in the default preset, about 2× the inference time with the "
                                      "latent cache)")
     verify: bool | None = _opt(None, "weigh the ranking by how much of each pose the frame's depth image contradicts "
                                      "(surface that would hide depth seen behind it; not the paper's method; on "
                                      "in the default preset)")
+    second_look: bool | None = _opt(None, "estimate again on the points the first estimate's best poses explain, "
+                                          "where it leaves 2% of the cloud or more unexplained (background a "
+                                          "grown mask let in; not the paper's method; on in the default preset)")
     clean_masks: bool = _opt(True, "drop what cannot be the object from each mask before estimating: the support "
                                    "plane around it, surfaces apart from it with background between, specks, points beyond the "
                                    "object's diameter (model.data.clean); a mask left empty fails that object "

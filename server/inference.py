@@ -77,7 +77,7 @@ def load_estimator(
         raise ConfigError(str(e)) from e
     estimator = PoseEstimator(model, device=device, bf16=bf16, compile=compile,
                               latent_cache=with_shipped_tables(latent_cache, weights), sampler=pipeline.sampler,
-                              refine=pipeline.refine, verify=pipeline.verify)
+                              refine=pipeline.refine, verify=pipeline.verify, second_look=pipeline.second_look)
     info = pb.ModelInfo(
         name=model.config.name,
         version="sha256:" + _file_sha256(weights)[:16],

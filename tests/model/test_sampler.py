@@ -240,3 +240,11 @@ def test_icp_settings_apply_where_icp_is_on():
     assert pipeline("paper", refine=True, icp="iterations=5").refine.iterations == 5
     with pytest.raises(ValueError, match="iteratons"):
         pipeline(icp="iteratons=5")
+
+
+def test_the_second_look_is_on_in_the_default_pipeline_only_unless_set():
+    from model.pipeline import pipeline
+
+    assert pipeline("default").second_look is not None and pipeline("paper").second_look is None
+    assert pipeline("default", second_look=False).second_look is None
+    assert pipeline("paper", second_look=True).second_look is not None

@@ -118,6 +118,7 @@ def test_an_interrupted_evaluation_resumes_where_it_stopped_with_the_same_result
     resumed = json.loads((tmp_path / "part" / "summary.json").read_text())
     assert len(estimated) - before == whole["targets"] - kept  # the kept images were read, not estimated
     assert resumed["rules"] == whole["rules"] and resumed["targets"] == whole["targets"]
+    assert resumed["second_look"] == whole["second_look"]  # kept in the records with the rest
     poses = [[r[k] for k in ("scene_id", "im_id", "obj_id")] + list(r["R"].ravel()) + list(r["t"]) for r in
              read_csv(tmp_path / "part" / "results.csv")]
     assert poses == [[r[k] for k in ("scene_id", "im_id", "obj_id")] + list(r["R"].ravel()) + list(r["t"]) for r in
@@ -215,9 +216,12 @@ __import__('os')._exit(0)
 def test_bench_compares_modes_and_drives_the_server(dataset, tmp_path):
     save_checkpoint(ScoreModel(tiny()), tmp_path / "m")
     out = tmp_path / "bench"
+    # No second look: the untrained model's poses leave clouds unexplained, and a second estimate
+    # would add its encodes to the counts checked below.
     assert cli(["bench", "--data", str(dataset), "--checkpoint", str(tmp_path / "m"), "--out", str(out),
                 "--limit", "2", "--particles", "3", "--steps", "12", "--clients", "1", "3", "--requests", "2",
-                "--cache-directions", "16", "--cache-dir", str(tmp_path / "cache"), "--threads", "1"]) == 0
+                "--cache-directions", "16", "--cache-dir", str(tmp_path / "cache"), "--threads", "1",
+                "--no-second-look"]) == 0
     report = json.loads((out / "bench.json").read_text())
     modes = {r["mode"]: r for r in report["modes"] if r["preset"] == "default"}
     assert set(modes) == {"k1", "k10", "cache"}

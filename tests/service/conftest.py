@@ -74,6 +74,9 @@ def base_config(checkpoint, objects_dir) -> ServerConfig:
         port=0, metrics_port=0, checkpoint=str(checkpoint), objects=str(objects_dir), device="cpu",
         torch_threads=1, default_particles=4, default_steps=5, max_queue_delay_ms=1.0, grace_s=2.0,
         min_scene_points=8, log_level="WARNING", latent_cache=False,
+        # The untrained test model's poses leave most clouds partly unexplained, so a second look
+        # would run a second estimate at random and the encode counts checked here would vary.
+        second_look=False,
     )
 
 

@@ -48,11 +48,12 @@ def vga_template(server) -> pb.EstimatePoseRequest:
 
 def test_under_load_every_request_gets_exactly_one_answer_equal_to_its_unloaded_result(make_server):
     # A queue of 2 frames against 8 eager clients: refusals are part of the load, not a failure.
-    # Without ICP or the depth check: ICP's nearest-neighbour matches, and the check's pixel of a
-    # projected point, can flip on a batch's float32 rounding; from the untrained test model's far-off
-    # poses that ends somewhere else (or in another order), so results would not compare at 1e-5.
+    # Without ICP, the depth check or the second look: ICP's nearest-neighbour matches, the check's
+    # pixel of a projected point and the second look's explained points can flip on a batch's float32
+    # rounding; from the untrained test model's far-off poses that ends somewhere else (or in another
+    # order), so results would not compare at 1e-5.
     server = make_server(max_queue_size=2, max_queue_delay_ms=2.0, max_batch_particles=16, max_particles=4,
-                         refine=False, verify=False)
+                         refine=False, verify=False, second_look=False)
     template = vga_template(server)
     target = f"127.0.0.1:{server.port}"
     # The same shape of load first: per-thread allocator arenas and gRPC buffers grow once.

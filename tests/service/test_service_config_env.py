@@ -81,3 +81,11 @@ def test_unset_default_steps_are_the_presets_and_bounded_by_max_steps():
 def test_a_bad_icp_setting_is_refused_naming_it():
     with pytest.raises(ConfigError, match="icp: .*iterations must be ≥ 1"):
         config_from_args(parse(["--icp", "iterations=0"]), {})
+
+
+def test_the_server_takes_a_second_look_as_its_preset_does_unless_told_not_to(make_server):
+    assert config_from_args(parse(["--no-second-look"]), {}).second_look is False
+    assert config_from_args(parse([]), {"PARTICLEPOSE_SECOND_LOOK": "off"}).second_look is False
+    assert make_server(start=False, second_look=None).estimator.second_look is not None
+    assert make_server(start=False, second_look=None, preset="paper").estimator.second_look is None
+    assert make_server(start=False, second_look=False).estimator.second_look is None
