@@ -31,7 +31,7 @@ from .types import (
 MaskEncoding = Literal["png", "raw"]
 
 # The protocol revision this package speaks (ServerInfo.protocol_revision; the .proto's notes).
-PROTOCOL_REVISION = 3
+PROTOCOL_REVISION = 4
 SELECTIONS: dict[str, int] = {"score": pb.SELECTION_RULE_SCORE, "latent": pb.SELECTION_RULE_LATENT,
                               "joint": pb.SELECTION_RULE_JOINT}
 RANK_KEY_KINDS: dict[str, int] = {
@@ -176,6 +176,7 @@ def object_result_from_proto(msg: pb.ObjectResult) -> ObjectResult:
         scene_points=msg.scene_points,
         violations=violations_from_status(msg.status),
         object_renders=msg.object_renders,
+        second_look_dropped=msg.second_look_dropped,
     )
 
 
@@ -238,7 +239,7 @@ def result_to_dict(result: FrameResult) -> dict:
             "object_id": o.object_id, "instance": o.instance,
             "status": {"code": o.code.name, "message": o.message,
                        "violations": [{"field": v.field, "description": v.description} for v in o.violations]},
-            "tracking": o.tracking, "scene_points": o.scene_points,
+            "tracking": o.tracking, "scene_points": o.scene_points, "second_look_dropped": o.second_look_dropped,
             "selected": hyp(o.best) if o.best else None,
             "hypotheses": [hyp(h) for h in o.hypotheses],
         }

@@ -136,6 +136,8 @@ class ObjectResult:
     scene_points: int = 0
     violations: list[FieldViolation] = field(default_factory=list)
     object_renders: int = 0  # render-and-encode passes over this object's particles (0 with the latent cache)
+    # Share of the scene cloud the server's second look left out before estimating again (0: none)
+    second_look_dropped: float = 0.0
 
     @property
     def ok(self) -> bool:

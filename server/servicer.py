@@ -281,6 +281,7 @@ class PoseEstimatorServicer(pb_grpc.PoseEstimatorServicer):
         kind = RANK_KEY_KINDS[result.rank_key_kind]
         denoising = result.score_key_kind == "denoising_error"
         msg.object_renders = result.object_encodes
+        msg.second_look_dropped = result.second_look_dropped
         for h in result.hypotheses:
             msg.hypotheses.append(pb.Hypothesis(pose=pose_to_proto(h.R, h.t), score_norm=h.score_norm,
                                                 latent_distance=h.latent_distance, rank=h.rank,

@@ -190,7 +190,7 @@ class Hypothesis(_message.Message):
     def __init__(self, pose: _Optional[_Union[Pose, _Mapping]] = ..., score_norm: _Optional[float] = ..., latent_distance: _Optional[float] = ..., rank: _Optional[int] = ..., free_space_violation: _Optional[float] = ..., rank_key: _Optional[float] = ..., rank_key_kind: _Optional[_Union[RankKeyKind, str]] = ..., denoising_error: _Optional[float] = ..., fit_residual: _Optional[float] = ...) -> None: ...
 
 class ObjectResult(_message.Message):
-    __slots__ = ("object_id", "instance", "status", "hypotheses", "selected_pose", "tracking", "scene_points", "object_renders")
+    __slots__ = ("object_id", "instance", "status", "hypotheses", "selected_pose", "tracking", "scene_points", "object_renders", "second_look_dropped")
     OBJECT_ID_FIELD_NUMBER: _ClassVar[int]
     INSTANCE_FIELD_NUMBER: _ClassVar[int]
     STATUS_FIELD_NUMBER: _ClassVar[int]
@@ -199,6 +199,7 @@ class ObjectResult(_message.Message):
     TRACKING_FIELD_NUMBER: _ClassVar[int]
     SCENE_POINTS_FIELD_NUMBER: _ClassVar[int]
     OBJECT_RENDERS_FIELD_NUMBER: _ClassVar[int]
+    SECOND_LOOK_DROPPED_FIELD_NUMBER: _ClassVar[int]
     object_id: int
     instance: int
     status: _status_pb2.Status
@@ -207,7 +208,8 @@ class ObjectResult(_message.Message):
     tracking: TrackingState
     scene_points: int
     object_renders: int
-    def __init__(self, object_id: _Optional[int] = ..., instance: _Optional[int] = ..., status: _Optional[_Union[_status_pb2.Status, _Mapping]] = ..., hypotheses: _Optional[_Iterable[_Union[Hypothesis, _Mapping]]] = ..., selected_pose: _Optional[_Union[Pose, _Mapping]] = ..., tracking: _Optional[_Union[TrackingState, str]] = ..., scene_points: _Optional[int] = ..., object_renders: _Optional[int] = ...) -> None: ...
+    second_look_dropped: float
+    def __init__(self, object_id: _Optional[int] = ..., instance: _Optional[int] = ..., status: _Optional[_Union[_status_pb2.Status, _Mapping]] = ..., hypotheses: _Optional[_Iterable[_Union[Hypothesis, _Mapping]]] = ..., selected_pose: _Optional[_Union[Pose, _Mapping]] = ..., tracking: _Optional[_Union[TrackingState, str]] = ..., scene_points: _Optional[int] = ..., object_renders: _Optional[int] = ..., second_look_dropped: _Optional[float] = ...) -> None: ...
 
 class Timing(_message.Message):
     __slots__ = ("queue_ms", "preprocess_ms", "inference_ms", "total_ms", "batch_requests", "batch_particles", "object_renders")

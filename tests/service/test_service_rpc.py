@@ -161,7 +161,7 @@ def test_list_objects_and_server_info(server, client):
     assert info.limits.max_batch_particles == 256 and info.limits.max_queue_size == 64
     assert info.tracking_defaults.start_time == pytest.approx(0.15)
     assert [o.object_id for o in info.objects] == [BOX, CYLINDER]
-    assert info.protocol_revision == 3 and info.preset == "default"
+    assert info.protocol_revision == 4 and info.preset == "default"
     assert info.defaults.render_interval == 1  # this server renders (no latent cache)
 
 
@@ -235,3 +235,40 @@ def test_preset_settings_override_the_preset(make_server):
     server = make_server(start=False, preset="paper", refine=True, sampler="noise_scale=0.2")
     assert server.estimator.refine is not None and server.estimator.verify is None
     assert server.estimator.sampler.noise_scale == 0.2 and server.estimator.sampler.step_rule == "particle_norm"
+
+
+def test_the_response_gives_the_share_of_the_cloud_the_second_look_left_out(make_server, tmp_path):
+    from dataclasses import replace
+
+    import trimesh
+    from scipy.ndimage import binary_dilation
+
+    from model.data.objects import make_object, save_models
+
+    # The shared box has 12 faces, so its object cloud is 12 face centroids, too sparse for any
+    # point of its surface to lie within 0.1 diameters of one; this box's 2 mm faces are not.
+    box = trimesh.creation.box((0.06, 0.04, 0.03)).subdivide_to_size(0.002)
+    save_models(tmp_path, [make_object(BOX, "box", box.vertices, box.faces)])
+    # The preset's second look, and no mask cleaning before it.
+    server = make_server(objects=str(tmp_path), second_look=None, clean_masks=False)
+    view = render(server)
+    run = server.estimator._estimate_batch
+
+    def at_the_true_pose(batch):
+        # The untrained test model's poses are anywhere: put every estimate at the true pose.
+        results = run(batch)
+        for res in results:
+            res.hypotheses = [replace(h, R=view.R, t=view.t) for h in res.hypotheses]
+        return results
+
+    server.estimator._estimate_batch = at_the_true_pose
+    depth = np.where(view.depth_mm > 0, view.depth_mm, 600).astype(np.uint16)  # a wall 60 cm away
+    grown = binary_dilation(view.mask, iterations=4)  # a segmenter's grown mask takes in the wall
+    wall_share = (grown & ~view.mask).sum() / grown.sum()
+    params = InferenceParams(particles=4, steps=3, seed=1)
+    with PoseClient(f"127.0.0.1:{server.port}", timeout=30) as client:
+        exact, bad = (client.estimate(Frame(depth=depth, depth_unit="mm", intrinsics=INTRINSICS,
+                                            objects=[ObjectQuery(BOX, mask)], params=params)).objects[0]
+                      for mask in (view.mask, grown))
+    assert exact.ok and exact.second_look_dropped == 0.0  # the true pose explains the whole cloud
+    assert bad.ok and bad.second_look_dropped == pytest.approx(wall_share, abs=0.02)
