@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from .checkpoint import load_checkpoint
-from .data.objects import ObjectModel, object_cloud
+from .data.objects import ObjectModel, is_coarse, object_cloud
 from .config import DiffusionConfig, ModelConfig
 from .diffusion import perturb
 from .latent_cache import (
@@ -76,7 +76,9 @@ class ObjectCloud:
         mesh's digest: the same mesh finds the same latent table on any CPU, though the samples'
         last bits differ between CPUs."""
         points, normals = object_cloud(model, max_points)
-        return cls(points, normals, source=f"{model.digest}/{max_points}")
+        # Tables of a coarse mesh's face centroids, cached before 2026-12-18, must not be reused.
+        drawn = "/surface" if is_coarse(model, max_points) else ""
+        return cls(points, normals, source=f"{model.digest}/{max_points}{drawn}")
 
     def __post_init__(self):
         for name in ("points", "normals"):

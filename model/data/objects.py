@@ -104,18 +104,24 @@ class ObjectModel:
 def object_cloud(
     obj: ObjectModel, max_points: int, rng: np.random.Generator | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Face centroids (M, 3) m and unit face normals (M, 3) with M = min(F, max_points).
+    """``max_points`` surface points (M, 3) m and their unit face normals (M, 3).
 
-    With more faces than max_points, faces are drawn without replacement with probability
-    proportional to their area, so the cloud covers the surface evenly even where a mesh has
-    denser triangles. rng None uses a fixed seed (0), so repeated calls agree.
+    With at least max_points faces, they are face centroids, the faces drawn without replacement
+    with probability proportional to their area, so the cloud covers the surface evenly even where
+    a mesh has denser triangles. A coarser mesh (a CAD box has 12 faces) gets points drawn
+    uniformly over its surface instead: its centroids alone would leave most of the surface
+    farther from any point than ICP, the fit residual and the second look can bridge. rng None
+    uses a fixed seed (0), so repeated calls agree.
     """
     if max_points <= 0:
         raise ValueError(f"max_points must be > 0, got {max_points}")
     count = len(obj.faces)
-    if count <= max_points:
-        return obj.face_centroids.copy(), obj.face_normals.copy()
     rng = np.random.default_rng(0) if rng is None else rng
+    if count < max_points:
+        points, face = _surface_draw(obj, max_points, rng)
+        return points, obj.face_normals[face].copy()
+    if count == max_points:
+        return obj.face_centroids.copy(), obj.face_normals.copy()
     # Gumbel top-k: the k largest log(area) + Gumbel noise are an area-weighted draw without
     # replacement; zero-area faces get -inf and are never drawn.
     with np.errstate(divide="ignore"):
@@ -124,13 +130,24 @@ def object_cloud(
     return obj.face_centroids[chosen], obj.face_normals[chosen]
 
 
+def is_coarse(obj: ObjectModel, max_points: int) -> bool:
+    """Whether :func:`object_cloud` draws surface points for ``obj`` rather than face centroids."""
+    return len(obj.faces) < max_points
+
+
 def surface_samples(obj: ObjectModel, count: int, rng: np.random.Generator) -> np.ndarray:
     """(count, 3) points spread uniformly over the surface (area-weighted), metres, model frame."""
+    return _surface_draw(obj, count, rng)[0]
+
+
+def _surface_draw(obj: ObjectModel, count: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`surface_samples` and the face each point lies on, ``(count,)``."""
     tri = obj.vertices[obj.faces]
     face = rng.choice(len(obj.faces), size=count, p=obj.face_areas / obj.face_areas.sum())
     r1, r2 = rng.random(count), rng.random(count)
     s = np.sqrt(r1)
-    return (1 - s)[:, None] * tri[face, 0] + (s * (1 - r2))[:, None] * tri[face, 1] + (s * r2)[:, None] * tri[face, 2]
+    points = (1 - s)[:, None] * tri[face, 0] + (s * (1 - r2))[:, None] * tri[face, 1] + (s * r2)[:, None] * tri[face, 2]
+    return points, face
 
 
 def symmetry_transformations(obj: ObjectModel, max_step: float = 0.01) -> np.ndarray:

@@ -14,6 +14,7 @@ from model.data.objects import (
     load_models,
     make_object,
     object_cloud,
+    surface_samples,
     read_models_info,
     save_models,
     symmetry_transformations,
@@ -171,10 +172,35 @@ def test_object_cloud_uses_face_centroids_and_normals(models):
     np.testing.assert_allclose(points, obj.face_centroids[index], atol=1e-12)
     np.testing.assert_allclose(normals, obj.face_normals[index], atol=1e-12)
     assert len(np.unique(index)) == 1024  # without replacement
-    # All faces when there are fewer than asked for; rng None is deterministic.
-    everything, _ = object_cloud(obj, 10 ** 7)
-    assert len(everything) == len(obj.faces)
+    # Every face when there are as many as asked for; rng None is deterministic.
+    everything, _ = object_cloud(obj, len(obj.faces))
+    np.testing.assert_array_equal(everything, obj.face_centroids)
     np.testing.assert_array_equal(object_cloud(obj, 500)[0], object_cloud(obj, 500)[0])
+
+
+def test_a_coarse_mesh_gets_points_all_over_its_surface_not_its_few_centroids():
+    import trimesh
+
+    from model.engine import ObjectCloud
+
+    box = trimesh.creation.box((0.06, 0.04, 0.03))  # 12 faces, as a CAD export gives
+    obj = make_object(1, "box", box.vertices, box.faces)
+    points, normals = object_cloud(obj, 1024)
+    assert points.shape == normals.shape == (1024, 3)
+    # On the surface, each with the normal of the side it lies on.
+    half = np.array([0.03, 0.02, 0.015])
+    assert (np.abs(points) <= half + 1e-12).all()
+    side = np.abs(np.abs(points) - half) < 1e-12  # (M, 3): the coordinate at the box's bound
+    assert side.any(axis=1).all()
+    np.testing.assert_allclose(normals[side], np.sign(points[side]), atol=1e-9)
+    np.testing.assert_allclose(np.abs(normals).sum(axis=1), 1.0, atol=1e-9)
+    # No point of the surface is far from the cloud: 12 centroids would leave the corners 3.6 cm off.
+    dense = surface_samples(obj, 20000, np.random.default_rng(1))
+    assert cKDTree(points).query(dense)[0].max() < 0.006
+    np.testing.assert_array_equal(object_cloud(obj, 1024)[0], points)
+    # Its latent tables are keyed apart from those of the centroid clouds cached before.
+    assert ObjectCloud.of(obj, 1024).source.endswith("/surface")
+    assert not ObjectCloud.of(obj, 12).source.endswith("/surface")
 
 
 def test_object_cloud_draws_faces_by_area():

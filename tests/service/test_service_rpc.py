@@ -151,7 +151,8 @@ def test_list_objects_and_server_info(server, client):
     box = objects[0]
     np.testing.assert_allclose(box.bbox_size, [0.06, 0.04, 0.03], atol=1e-6)
     assert box.diameter == pytest.approx(np.linalg.norm([0.06, 0.04, 0.03]), rel=1e-6)
-    assert box.cloud_points == 12  # a box mesh has 12 triangles
+    # A box mesh has 12 triangles: its cloud is points drawn over its surface, the model's 256.
+    assert box.cloud_points == 256
     info = client.server_info()
     assert info.model_name == "tiny" and info.model_version.startswith("sha256:")
     assert info.model_config["encoder"]["latent_vectors"] == 8
@@ -237,20 +238,13 @@ def test_preset_settings_override_the_preset(make_server):
     assert server.estimator.sampler.noise_scale == 0.2 and server.estimator.sampler.step_rule == "particle_norm"
 
 
-def test_the_response_gives_the_share_of_the_cloud_the_second_look_left_out(make_server, tmp_path):
+def test_the_response_gives_the_share_of_the_cloud_the_second_look_left_out(make_server):
     from dataclasses import replace
 
-    import trimesh
     from scipy.ndimage import binary_dilation
 
-    from model.data.objects import make_object, save_models
-
-    # The shared box has 12 faces, so its object cloud is 12 face centroids, too sparse for any
-    # point of its surface to lie within 0.1 diameters of one; this box's 2 mm faces are not.
-    box = trimesh.creation.box((0.06, 0.04, 0.03)).subdivide_to_size(0.002)
-    save_models(tmp_path, [make_object(BOX, "box", box.vertices, box.faces)])
     # The preset's second look, and no mask cleaning before it.
-    server = make_server(objects=str(tmp_path), second_look=None, clean_masks=False)
+    server = make_server(second_look=None, clean_masks=False)
     view = render(server)
     run = server.estimator._estimate_batch
 
