@@ -117,9 +117,9 @@ def object_cloud(
         raise ValueError(f"max_points must be > 0, got {max_points}")
     count = len(obj.faces)
     rng = np.random.default_rng(0) if rng is None else rng
-    if count < max_points:
+    if is_coarse(obj, max_points):
         points, face = _surface_draw(obj, max_points, rng)
-        return points, obj.face_normals[face].copy()
+        return points, obj.face_normals[face]
     if count == max_points:
         return obj.face_centroids.copy(), obj.face_normals.copy()
     # Gumbel top-k: the k largest log(area) + Gumbel noise are an area-weighted draw without
