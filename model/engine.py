@@ -35,7 +35,7 @@ from .pipeline import PRESETS, Pipeline
 from .render import partial_render
 from .residual import DistanceField, distance_field, residual
 from .second_look import SecondLookConfig, second_cloud
-from .refine import RefineConfig, icp
+from .refine import RefineConfig, best_of_each, icp
 from .sampler import SamplerConfig, clock, initial_particles, langevin, step_noise
 from .selection import RULES, latent_distance, rank_key
 from .verify import DepthView, VerifyConfig, free_space_violation
@@ -202,7 +202,8 @@ class PoseEstimator:
         latent_cache: look object latents up in per-object tables (:mod:`model.latent_cache`)
             instead of rendering and encoding them: every step sees a fresh latent, as k = 1 does,
             and ``render_interval`` is ignored. ``None`` renders every k-th step.
-        refine: ICP every final particle onto the observed cloud (:mod:`model.refine`) before
+        refine: ICP every final particle onto the observed cloud (:mod:`model.refine`), and the few
+            of each request that fit it best once more on all the points (``polish``), before
             the ranking, which then judges the refined poses. ``None`` returns the sampler's own
             poses (the paper's output; then ``noise_scale=0.3, rank_times=(0.05, 0.1, 0.2, 0.3)``
             rank best, see :class:`SamplerConfig`).
@@ -458,7 +459,14 @@ class PoseEstimator:
 
         def refine_fn(R: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
             points, normals, _ = clouds
-            return icp(scene_batch[groups_t], points[groups_t], normals[groups_t], R, t, particle_cameras, self.refine)
+            R, t = icp(scene_batch[groups_t], points[groups_t], normals[groups_t], R, t, particle_cameras, self.refine)
+            if self.refine.polish:
+                fit = torch.cat(self._residuals(objects, memos, scene_batch, R, t, counts))
+                rows = best_of_each(fit, counts, self.refine.polish)
+                g = groups_t[rows]
+                R[rows], t[rows] = icp(scene_batch[g], points[g], normals[g], R[rows], t[rows], particle_cameras[rows],
+                                       self.refine.polishing())
+            return R, t
 
         out = langevin(
             score_fn, latent_fn, torch.cat(R0).to(dev), torch.cat(t0).to(dev),
@@ -470,8 +478,7 @@ class PoseEstimator:
         weight = self.verify.weight if self.verify else 0.0
         start = clock(dev)
         violations = self._violations(requests, groups_t, counts, clouds, out.R, t_cam)
-        residuals = [residual(self._field(points, memo), scene_batch[g], R, t) * unit for g, ((points, _), memo, R, t)
-                     in enumerate(zip(objects, memos, out.R.split(counts), out.t.split(counts)))]
+        residuals = [r * unit for r in self._residuals(objects, memos, scene_batch, out.R, out.t, counts)]
         stages = {"encode": encode_s, "steps": out.seconds["steps"], "icp": out.seconds["refine"],
                   "ranking": out.seconds["ranking"], "check": clock(dev) - start}
         results = []
@@ -496,6 +503,14 @@ class PoseEstimator:
             results.append(EstimationResult(hyps, rule, SCORE_KEY_KINDS[sampler.rank_units],
                                             0 if tables is not None else out.encodes, 0.0, stages))
         return results
+
+    def _residuals(self, objects: list[tuple[torch.Tensor, torch.Tensor]], memos: list[bytes], scenes: torch.Tensor,
+                   R: torch.Tensor, t: torch.Tensor, counts: list[int]) -> list[torch.Tensor]:
+        """Each request's fit residual ``(P_g,)`` (:func:`~model.residual.residual`, network units) at
+        the scene-centred poses ``R (P, 3, 3), t (P, 3)``, its particles in runs of ``counts``;
+        ``scenes (G, N, 3)``, ``objects`` and ``memos`` per request."""
+        return [residual(self._field(points, memo), scenes[g], R_g, t_g) for g, ((points, _), memo, R_g, t_g)
+                in enumerate(zip(objects, memos, R.split(counts), t.split(counts)))]
 
     def _violations(self, requests: list[EstimationRequest], groups: torch.Tensor, counts: list[int],
                     clouds: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None, R: torch.Tensor,

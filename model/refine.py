@@ -7,6 +7,11 @@ down directly. It runs before the ranking (``langevin(refine_fn=...)``), so the 
 ranks the poses that are returned, and it lets the sampler spread its particles wider (more of
 them reach the right basin) since each needs only land near a mode.
 
+After every particle's ICP, the few particles of each request that fit the depth best (lowest fit
+residual, :mod:`model.residual`) are polished: ICP again, matched against the whole object cloud
+and the whole sampled scene. The first pass runs on a sample of both so that every particle can
+afford it; the polish gives the poses that can win the ranking the precision of all the points.
+
 Each iteration matches every observed point ``s`` to its nearest camera-facing model point ``q``
 (normal ``m``) at the current pose, drops the pairs farther than ``trim`` times their median
 distance (points of an occluder or the mask's edge), and takes one Gauss-Newton step on
@@ -15,7 +20,7 @@ smooth surfaces, where point-to-point ICP crawls.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 
@@ -43,6 +48,15 @@ class RefineConfig:
     # floats (1 MiB a particle at 1,024 model points): on 2 CPU cores beside another job, chunks of 20
     # took 332 ms per 20 particles, one chunk of 80 took 534 ms (2026-12-17). A GPU wants it large.
     batch_particles: int = 20
+    # The polish (module docstring): particles per request, and the points its searches take (the
+    # first of the shuffled clouds, as above). 5 particles on 512 scene and 1,024 model points since
+    # 2026-12-18: on the held-out sensor and backdrop split, ACC-0.1 joint 82.55 -> 83.75%, with masks
+    # dilated by 4 px 78.25 -> 80.1% (means of two seeds), for 1.1-1.2x the time a target
+    # (docs/evaluation.md, "Polishing the best-fitting particles"). 0 turns it off.
+    polish: int = 5
+    polish_iterations: int = 10
+    polish_scene_points: int = 512
+    polish_model_points: int = 1024
 
     def __post_init__(self):
         if self.iterations < 1:
@@ -54,6 +68,30 @@ class RefineConfig:
                              f"{self.model_points}")
         if not self.trim > 1.0:
             raise ValueError(f"refine trim must be > 1, got {self.trim}")
+        if self.polish < 0:
+            raise ValueError(f"refine polish must be ≥ 0 particles, got {self.polish}")
+        if self.polish and (self.polish_iterations < 1 or self.polish_scene_points < 3 or self.polish_model_points < 3):
+            raise ValueError(f"refine polish_iterations must be ≥ 1 and polish_scene_points, polish_model_points ≥ 3, "
+                             f"got {self.polish_iterations}, {self.polish_scene_points}, {self.polish_model_points}")
+
+    def polishing(self) -> "RefineConfig":
+        """The settings of the polish's ICP."""
+        return replace(self, iterations=self.polish_iterations, scene_points=self.polish_scene_points,
+                       model_points=self.polish_model_points, polish=0)
+
+
+def best_of_each(key: torch.Tensor, counts: list[int], k: int) -> torch.Tensor:
+    """Indices of the ``k`` smallest keys of each request's particles (all of them where a request
+    has fewer), the requests' particles lying one after another in ``key (P,)`` in runs of
+    ``counts``. ``-> (≤ k × len(counts),)`` long.
+
+    Example:
+        >>> best_of_each(torch.tensor([3.0, 1.0, 2.0, 5.0, 4.0]), [3, 2], 2).tolist()
+        [1, 2, 4, 3]
+    """
+    starts = torch.cumsum(torch.tensor([0] + counts[:-1]), 0).tolist()
+    return torch.cat([start + torch.argsort(part, stable=True)[:k]
+                      for start, part in zip(starts, key.split(counts))]).to(key.device)
 
 
 def clamp_norm(x: torch.Tensor, limit: float) -> torch.Tensor:

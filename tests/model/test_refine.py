@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from model.engine import EstimationRequest, InferenceParams, PoseEstimator
-from model.refine import RefineConfig, icp
+from model.engine import EstimationRequest, InferenceParams, PoseEstimator, WarmStart
+from model.refine import RefineConfig, best_of_each, icp
 from model.render import facing_cosine
 from model.se3 import random_rotation, rotation_angle, so3_exp
 
@@ -37,7 +37,8 @@ def test_icp_pulls_perturbed_poses_onto_the_observed_surface_despite_an_occluder
     assert float((t_fit - t_true).norm(dim=1).max()) < 2e-3
 
 
-@pytest.mark.parametrize("bad", [dict(iterations=0), dict(trim=1.0), dict(scene_points=2), dict(batch_particles=0)])
+@pytest.mark.parametrize("bad", [dict(iterations=0), dict(trim=1.0), dict(scene_points=2), dict(batch_particles=0),
+                                 dict(polish=-1), dict(polish_iterations=0), dict(polish_model_points=2)])
 def test_bad_refine_settings_are_refused(bad):
     with pytest.raises(ValueError, match="refine"):
         RefineConfig(**bad)
@@ -125,3 +126,42 @@ def test_settled_poses_stop_iterating_and_end_where_every_iteration_would_take_t
     assert len(settling) < 20 and sum(settling) < 0.5 * sum(every)
     assert settling[-1] < 6  # the near ones dropped out while the far one still turned
     assert float(rotation_angle(R_fit, R_all).max()) < 1e-3 and float((t_fit - t_all).norm(dim=-1).max()) < 1e-4
+
+
+def test_best_of_each_takes_the_smallest_keys_of_every_request_and_all_of_a_small_one():
+    key = torch.tensor([0.5, 0.1, 0.9, 0.3, 7.0, 2.0, 1.0, 4.0])
+    assert best_of_each(key, [4, 1, 3], 2).tolist() == [1, 3, 4, 6, 5]
+    assert best_of_each(key, [8], 8).sort().values.tolist() == list(range(8))
+
+
+def test_the_polish_iterates_again_on_the_best_fitting_particles_of_each_request(tiny_model, box_object, box_scene,
+                                                                                 monkeypatch):
+    """After one ICP iteration of every particle, the 2 particles of each request that fit the depth
+    best iterate again on all the points: exactly those move, and the best fit of each request gets
+    better than the first pass left it."""
+    import model.engine as engine
+
+    calls = []
+    real_icp = engine.icp
+    monkeypatch.setattr(engine, "icp", lambda scene, points, normals, R, *a: calls.append((len(R), a[-1]))
+                        or real_icp(scene, points, normals, R, *a))
+    coarse = RefineConfig(iterations=1, polish=0)
+    # Started near the box's pose, so that the particles' fits differ (far off, every point is past
+    # the residual's cap and all fits tie).
+    near = WarmStart(so3_exp(torch.tensor([[0.15, -0.1, 0.05]]))[0].numpy(), np.array([0.015, -0.02, 0.7]),
+                     start_time=0.05, steps=2)
+    requests = [EstimationRequest(box_scene, box_object, InferenceParams(particles=n, steps=8, seed=s, selection="score"),
+                                  warm_start=near) for n, s in ((6, 3), (4, 5))]
+    plain = PoseEstimator(tiny_model, refine=coarse, verify=None).estimate_batch(requests)
+    polished = PoseEstimator(tiny_model, refine=dataclasses.replace(coarse, polish=2, polish_iterations=20),
+                             verify=None).estimate_batch(requests)
+    assert [n for n, _ in calls] == [10, 10, 4]
+    fine = calls[2][1]
+    assert (fine.iterations, fine.scene_points, fine.model_points, fine.polish) == (20, 512, 1024, 0)
+    for before, after in zip(plain, polished):
+        fit_before = {h.particle: h.fit_residual for h in before.hypotheses}
+        moved = {h.particle for h in after.hypotheses if not np.allclose(h.t, [x.t for x in before.hypotheses
+                                                                               if x.particle == h.particle][0])}
+        best_two = sorted(fit_before, key=fit_before.get)[:2]
+        assert moved == set(best_two)
+        assert min(h.fit_residual for h in after.hypotheses) < 0.9 * min(fit_before.values())
