@@ -5,7 +5,9 @@ particle at a mode of the learned density; a small latent distance means its ren
 latent sits on the scene latent. The ``joint`` rule (not the paper's) adds the two keys and the
 fit residual of :mod:`model.residual` (how far the observed points lie from the posed model),
 each divided by its best value among the request's particles, so that no key's units weigh more:
-a particle has to be good by all three. Any key can be weighed by the depth check of
+a particle has to be good by all three. The residual's ratio counts to the fourth power: sensor
+noise sets a floor under every pose's residual, so a pose that fits clearly worse is only 10-20%
+worse by it, where the score key of a wrong pose can be 3 times the right one's. Any key can be weighed by the depth check of
 :mod:`model.verify` (not the paper's method either).
 
 Example:
@@ -46,13 +48,25 @@ def latent_distance(z_s: torch.Tensor, z_o: torch.Tensor) -> torch.Tensor:
     return (z_s - z_o).norm(dim=-1).mean(dim=-1)
 
 
+# The power of the residual's ratio in the joint key. 4 since 2026-12-18: the records of 41
+# evaluation runs of that day (own, held-out and real splits, exact and corrupted masks, three
+# bundles, two seeds) ranked again gave ACC-0.1 by joint 0.7 points more on average than the
+# plain ratio on the 28 synthetic runs and 3.0 more on the 13 of the real frames, and at most 0.4
+# less on any run. Powers 3 to 8 were within 0.5 of each other on average (docs/evaluation.md,
+# "The fit residual's weight in the joint rule").
+RESIDUAL_POWER = 4
+
+
 def joint_key(score_key: torch.Tensor, latent_dist: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
-    """``score_key / min(score_key) + latent_dist / min(latent_dist) [+ residual / min(residual)]``
+    """``score_key / min(score_key) + latent_dist / min(latent_dist) [+ (residual / min(residual))⁴]``
     over one request's particles: 2 (3 with the residual) for a particle best by every key, and the
     same whatever units each key is in. ``(P,), (P,), (P,) -> (P,)``; tensors or numpy arrays alike."""
-    keys = (score_key, latent_dist) if residual is None else (score_key, latent_dist, residual)
     # Every key is positive; the tiny floor only keeps a degenerate zero from dividing by zero.
-    return sum(k / (k.min() + 1e-12) for k in keys)
+    def ratio(k):
+        return k / (k.min() + 1e-12)
+
+    key = ratio(score_key) + ratio(latent_dist)
+    return key if residual is None else key + ratio(residual) ** RESIDUAL_POWER
 
 
 def verified(key: torch.Tensor, violation: torch.Tensor | None, weight: float) -> torch.Tensor:

@@ -34,7 +34,7 @@ def test_the_default_rule_ranks_by_the_models_keys_and_the_fit_residual(estimato
     latent = np.array([h.latent_distance for h in result.hypotheses])
     fit = np.array([h.fit_residual for h in result.hypotheses])
     assert (fit > 0).all() and fit.min() < fit.max()  # the untrained model leaves most at the cap
-    keys = score / score.min() + latent / latent.min() + fit / fit.min()
+    keys = score / score.min() + latent / latent.min() + (fit / fit.min()) ** 4
     np.testing.assert_allclose([h.rank_key for h in result.hypotheses], keys, rtol=1e-5)
     assert list(keys) == sorted(keys)
 

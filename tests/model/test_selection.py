@@ -35,6 +35,18 @@ def test_joint_rule_picks_the_particle_good_by_both_keys_over_one_best_by_either
     torch.testing.assert_close(joint_key(score, latent), torch.tensor([4.0, 2.2, 5.0]))
 
 
+def test_a_pose_that_fits_the_depth_a_fifth_worse_loses_to_one_with_twice_its_score_key():
+    """Sensor noise puts a floor under every residual, so a clearly worse fit is only some 20%
+    worse by it: the residual's ratio counts to the fourth power (2.07 here), and outweighs a
+    score key twice the other's."""
+    score = torch.tensor([1.0, 2.0])  # particle 0 best by score
+    latent = torch.tensor([0.05, 0.05])
+    residual = torch.tensor([0.0060, 0.0050])  # metres: particle 1 fits better
+    assert rank_order("joint", score, latent, residual=residual).tolist() == [1, 0]
+    torch.testing.assert_close(joint_key(score, latent, residual), torch.tensor([2.0 + 1.2**4, 4.0]))
+    assert torch.equal(rank_order("joint", score, latent, residual=1000.0 * residual), torch.tensor([1, 0]))
+
+
 def test_joint_rule_does_not_depend_on_either_keys_units():
     gen = torch.Generator().manual_seed(0)
     score, latent = torch.rand(50, generator=gen) + 0.1, torch.rand(50, generator=gen) + 0.1

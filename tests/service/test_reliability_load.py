@@ -72,7 +72,9 @@ def test_under_load_every_request_gets_exactly_one_answer_equal_to_its_unloaded_
 
 
 def test_the_load_command_prints_its_figures(make_server, objects_dir, capsys):
-    server = make_server(max_queue_size=2)
+    # Without ICP and the depth check, for the reason given in the test above: its check that every
+    # result equals the unloaded one holds only without them.
+    server = make_server(max_queue_size=2, refine=False, verify=False)
     code = loadtest.main(["--target", f"127.0.0.1:{server.port}", "--server-pid", str(os.getpid()),
                           "--objects", str(objects_dir), "--clients", "3", "--requests", "3", "--stream-clients", "1",
                           "--particles", "4", "--steps", "2", "--seeds", "2", "--short-deadline-every", "3",
