@@ -521,9 +521,8 @@ def run(args: argparse.Namespace) -> int:
         return 2
     # After the records: a refused resume loads no model and builds no table.
     estimator = PoseEstimator.from_checkpoint(args.checkpoint, device=args.device, bf16=args.bf16, compile=args.compile,
-                                              latent_cache=cache_config(args) if args.latent_cache else None,
-                                              sampler=pipe.sampler, refine=refine, verify=verify,
-                                              second_look=pipe.second_look)
+                                              latent_cache=cache_config(args) if args.latent_cache else None
+                                              ).with_pipeline(pipe)
     results = run_evaluation(estimator, args.data, args.split, params, limit=args.limit, mask_noise=args.mask_noise,
                              clean=clean, records=records)
     summary = summarise(results)

@@ -21,6 +21,7 @@ smooth surfaces, where point-to-point ICP crawls.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from itertools import accumulate
 
 import torch
 
@@ -89,7 +90,7 @@ def best_of_each(key: torch.Tensor, counts: list[int], k: int) -> torch.Tensor:
         >>> best_of_each(torch.tensor([3.0, 1.0, 2.0, 5.0, 4.0]), [3, 2], 2).tolist()
         [1, 2, 4, 3]
     """
-    starts = torch.cumsum(torch.tensor([0] + counts[:-1]), 0).tolist()
+    starts = [0, *accumulate(counts[:-1])]
     return torch.cat([start + torch.argsort(part, stable=True)[:k]
                       for start, part in zip(starts, key.split(counts))]).to(key.device)
 

@@ -7,8 +7,8 @@ fit residual of :mod:`model.residual` (how far the observed points lie from the 
 each divided by its best value among the request's particles, so that no key's units weigh more:
 a particle has to be good by all three. The residual's ratio counts to the fourth power: sensor
 noise sets a floor under every pose's residual, so a pose that fits clearly worse is only 10-20%
-worse by it, where the score key of a wrong pose can be 3 times the right one's. Any key can be weighed by the depth check of
-:mod:`model.verify` (not the paper's method either).
+worse by it, where the score key of a wrong pose can be 3 times the right one's. Any key can be
+weighed by the depth check of :mod:`model.verify` (not the paper's method either).
 
 Example:
     >>> score = torch.tensor([[3.0, 0, 0, 0, 0, 0], [1.0, 0, 0, 0, 0, 0]])

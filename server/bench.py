@@ -87,8 +87,7 @@ def accuracy_rows(args: argparse.Namespace) -> list[dict]:
 
     pipe = pipeline_of(args)
     rendering = PoseEstimator.from_checkpoint(args.checkpoint, device=args.device, bf16=args.bf16,
-                                              compile=args.compile, sampler=pipe.sampler, refine=pipe.refine,
-                                              verify=pipe.verify, second_look=pipe.second_look)
+                                              compile=args.compile).with_pipeline(pipe)
     runs = [(args.preset, mode, rendering) for mode in args.modes]
     for name in args.compare_presets:
         other = pipeline(name)

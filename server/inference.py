@@ -76,8 +76,7 @@ def load_estimator(
     except CheckpointError as e:
         raise ConfigError(str(e)) from e
     estimator = PoseEstimator(model, device=device, bf16=bf16, compile=compile,
-                              latent_cache=with_shipped_tables(latent_cache, weights), sampler=pipeline.sampler,
-                              refine=pipeline.refine, verify=pipeline.verify, second_look=pipeline.second_look)
+                              latent_cache=with_shipped_tables(latent_cache, weights)).with_pipeline(pipeline)
     info = pb.ModelInfo(
         name=model.config.name,
         version="sha256:" + _file_sha256(weights)[:16],
