@@ -17,6 +17,7 @@ import time
 from collections import defaultdict
 from contextlib import nullcontext
 from dataclasses import dataclass, field
+from itertools import accumulate
 from pathlib import Path
 
 import numpy as np
@@ -35,7 +36,7 @@ from .pipeline import PRESETS, Pipeline
 from .render import partial_render
 from .residual import DistanceField, distance_field, residual
 from .second_look import SecondLookConfig, second_cloud
-from .refine import RefineConfig, best_of_each, icp
+from .refine import RefineConfig, best_of_each, better_than, half_turns, icp, turned
 from .sampler import SamplerConfig, clock, initial_particles, langevin, step_noise
 from .selection import RULES, latent_distance, rank_key
 from .verify import DepthView, VerifyConfig, free_space_violation
@@ -460,8 +461,12 @@ class PoseEstimator:
         def refine_fn(R: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
             points, normals, _ = clouds
             R, t = icp(scene_batch[groups_t], points[groups_t], normals[groups_t], R, t, particle_cameras, self.refine)
-            if self.refine.polish:
+            if self.refine.polish or self.refine.flips:
                 fit = torch.cat(self._residuals(objects, memos, scene_batch, R, t, counts))
+            if self.refine.flips:
+                R, t, fit = self._half_turns(objects, memos, scene_batch, R, t, fit, counts, groups_t, clouds,
+                                             particle_cameras)
+            if self.refine.polish:
                 rows = best_of_each(fit, counts, self.refine.polish)
                 g = groups_t[rows]
                 R[rows], t[rows] = icp(scene_batch[g], points[g], normals[g], R[rows], t[rows], particle_cameras[rows],
@@ -503,6 +508,29 @@ class PoseEstimator:
             results.append(EstimationResult(hyps, rule, SCORE_KEY_KINDS[sampler.rank_units],
                                             0 if tables is not None else out.encodes, 0.0, stages))
         return results
+
+    def _half_turns(self, objects: list[tuple[torch.Tensor, torch.Tensor]], memos: list[bytes], scenes: torch.Tensor,
+                    R: torch.Tensor, t: torch.Tensor, fit: torch.Tensor, counts: list[int], groups: torch.Tensor,
+                    clouds: tuple[torch.Tensor, torch.Tensor, torch.Tensor], cameras: torch.Tensor,
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The refined particles ``R (P, 3, 3), t (P, 3)`` with their residuals ``fit (P,)`` after
+        the half turns of :class:`~model.refine.RefineConfig` ``flips``: the best-fitting particles
+        of each request turned about each principal axis of its object, refined by ICP, and put in
+        place of the particles they fit better than."""
+        turns = [half_turns(points) for points, _ in objects]
+        F_all, c_all = torch.stack([F for F, _ in turns]), torch.stack([c for _, c in turns])  # (G, 3, 3, 3), (G, 3)
+        rows = best_of_each(fit, counts, self.refine.flips).repeat_interleave(3)
+        g = groups[rows]
+        F, c = F_all[g, torch.arange(3, device=rows.device).repeat(len(rows) // 3)], c_all[g]
+        points, normals, _ = clouds
+        R_c, t_c = icp(scenes[g], points[g], normals[g], *turned(R[rows], t[rows], F, c), cameras[rows], self.refine)
+        sizes = torch.bincount(g, minlength=len(counts)).tolist()
+        fit_c = self._residuals(objects, memos, scenes, R_c, t_c, sizes)
+        R, t, fit = R.clone(), t.clone(), fit.clone()
+        for start, start_c, n, fit_g in zip(accumulate([0, *counts[:-1]]), accumulate([0, *sizes[:-1]]), counts, fit_c):
+            out, won = better_than(fit[start:start + n], fit_g)
+            R[start + out], t[start + out], fit[start + out] = R_c[start_c + won], t_c[start_c + won], fit_g[won]
+        return R, t, fit
 
     def _residuals(self, objects: list[tuple[torch.Tensor, torch.Tensor]], memos: list[bytes], scenes: torch.Tensor,
                    R: torch.Tensor, t: torch.Tensor, counts: list[int]) -> list[torch.Tensor]:

@@ -2,13 +2,13 @@
 
 ``default`` is the service's pipeline: 40 Langevin steps of the sampler of
 :class:`~model.sampler.SamplerConfig`'s defaults (η = 1, its score key the denoising error), ICP
-onto the depth before the ranking, polishing the best-fitting particles (:mod:`model.refine`),
-the depth check weighing it (:mod:`model.verify`), and the ranking by the score key, the latent
-distance and the fit residual together (the ``joint`` rule of :mod:`model.selection`), and a
-second estimate on the part of the cloud the first explains where it leaves some unexplained
-(:mod:`model.second_look`). ``paper`` is the
-paper's method: 100 steps of its sampler (:data:`~model.sampler.PAPER`), no ICP, no depth check
-and no second look, ranked by the final score norm.
+onto the depth before the ranking, with half turns of the best-fitting particles and their polish
+(:mod:`model.refine`), the depth check weighing it (:mod:`model.verify`), and the ranking by the
+score key, the latent distance and the fit residual together (the ``joint`` rule of
+:mod:`model.selection`), and a second estimate on the part of the cloud the first explains where
+it leaves some unexplained (:mod:`model.second_look`). ``paper`` is the paper's method: 100 steps
+of its sampler (:data:`~model.sampler.PAPER`), no ICP, no depth check and no second look, ranked
+by the final score norm.
 Settings given beside a preset override it: ``--preset paper --refine`` is the paper's sampler
 with ICP.
 

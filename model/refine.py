@@ -7,10 +7,16 @@ down directly. It runs before the ranking (``langevin(refine_fn=...)``), so the 
 ranks the poses that are returned, and it lets the sampler spread its particles wider (more of
 them reach the right basin) since each needs only land near a mode.
 
-After every particle's ICP, the few particles of each request that fit the depth best (lowest fit
-residual, :mod:`model.residual`) are polished: ICP again, matched against the whole object cloud
-and the whole sampled scene. The first pass runs on a sample of both so that every particle can
-afford it; the polish gives the poses that can win the ranking the precision of all the points.
+After every particle's ICP, the two particles of each request that fit the depth best (lowest
+fit residual, :mod:`model.residual`) are turned half a turn about each of the object's principal
+axes and refined again. A partial view of an object often fits it the wrong way round nearly as
+well as the right way (a box, a can, a blob seen from one side), and the particles of a request
+tend to fall into one of the two; ICP cannot turn a pose over. Each turned pose takes the place
+of a particle that fits worse than it does, the worst first, so the ranking sees both ways round.
+Then the few particles of each request that fit best are polished: ICP again, matched against
+the whole object cloud and the whole sampled scene. The first pass runs on a sample of both so
+that every particle can afford it; the polish gives the poses that can win the ranking the
+precision of all the points.
 
 Each iteration matches every observed point ``s`` to its nearest camera-facing model point ``q``
 (normal ``m``) at the current pose, drops the pairs farther than ``trim`` times their median
@@ -56,6 +62,11 @@ class RefineConfig:
     # (docs/evaluation.md, "Polishing the best-fitting particles"). 0 turns it off.
     polish: int = 5
     polish_iterations: int = 10
+    # The half turns (module docstring): the particles of each request whose half turns are tried.
+    # 2 since 2026-12-18: the best of the 20 particles is right more often on every split, and
+    # the joint rule gains most on the held-out splits (docs/evaluation.md, "Half turns of the
+    # best-fitting particles"). 0 turns them off.
+    flips: int = 2
     polish_scene_points: int = 512
     polish_model_points: int = 1024
 
@@ -69,6 +80,8 @@ class RefineConfig:
                              f"{self.model_points}")
         if not self.trim > 1.0:
             raise ValueError(f"refine trim must be > 1, got {self.trim}")
+        if self.flips < 0:
+            raise ValueError(f"refine flips must be ≥ 0 particles, got {self.flips}")
         if self.polish < 0:
             raise ValueError(f"refine polish must be ≥ 0 particles, got {self.polish}")
         if self.polish and (self.polish_iterations < 1 or self.polish_scene_points < 3 or self.polish_model_points < 3):
@@ -93,6 +106,49 @@ def best_of_each(key: torch.Tensor, counts: list[int], k: int) -> torch.Tensor:
     starts = [0, *accumulate(counts[:-1])]
     return torch.cat([start + torch.argsort(part, stable=True)[:k]
                       for start, part in zip(starts, key.split(counts))]).to(key.device)
+
+
+def half_turns(points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The half turns about the principal axes of an object cloud ``points (M, 3)``, through its
+    centroid: ``F (3, 3, 3)`` rotations and the centroid ``c (3,)``, so that ``p -> c + F_i (p − c)``
+    turns the object over onto itself where it is symmetric, and elsewhere onto the pose a
+    partial view most often mistakes for its own.
+
+    Example:
+        >>> box = torch.tensor([[x, y, z] for x in (-2.0, 2) for y in (-1.0, 1) for z in (-0.5, 0.5)])
+        >>> F, c = half_turns(box)
+        >>> [torch.allclose((c + (box - c) @ f.T).sort(0).values, box.sort(0).values) for f in F]
+        [True, True, True]
+    """
+    c = points.mean(0)
+    d = (points - c).double()
+    axes = torch.linalg.eigh(d.T @ d).eigenvectors.T.to(points.dtype)  # (3, 3), one axis a row
+    F = 2 * axes[:, :, None] * axes[:, None, :] - torch.eye(3, dtype=points.dtype, device=points.device)
+    return F, c
+
+
+def turned(R: torch.Tensor, t: torch.Tensor, F: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The poses ``R (P, 3, 3), t (P, 3)`` with the object turned by ``F (P, 3, 3)`` about its
+    point ``c (P, 3)`` first: ``R F, t + R c − R F c``."""
+    RF = R @ F
+    return RF, t + ((R - RF) @ c[..., None]).squeeze(-1)
+
+
+def better_than(fit: torch.Tensor, candidate: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Which of one request's particles, ``fit (P,)`` their residuals, give way to which
+    candidates, ``candidate (C,)``: the worst-fitting particle to the best-fitting candidate, the
+    next to the next, while the candidate fits better. ``-> (particle indices, candidate indices)``.
+
+    Example:
+        >>> better_than(torch.tensor([1.0, 5.0, 3.0]), torch.tensor([4.0, 2.0]))
+        (tensor([1]), tensor([1]))
+    """
+    worst = torch.argsort(fit, descending=True, stable=True)
+    best = torch.argsort(candidate, stable=True)
+    n = min(len(worst), len(best))
+    wins = candidate[best[:n]] < fit[worst[:n]]
+    k = int(wins.cumprod(0).sum())
+    return worst[:k], best[:k]
 
 
 def clamp_norm(x: torch.Tensor, limit: float) -> torch.Tensor:

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from model.engine import EstimationRequest, InferenceParams, PoseEstimator, WarmStart
-from model.refine import RefineConfig, best_of_each, icp
+from model.engine import EstimationRequest, InferenceParams, ObjectCloud, PoseEstimator, WarmStart
+from model.refine import RefineConfig, best_of_each, better_than, half_turns, icp, turned
 from model.render import facing_cosine
 from model.se3 import random_rotation, rotation_angle, so3_exp
 
@@ -38,7 +38,7 @@ def test_icp_pulls_perturbed_poses_onto_the_observed_surface_despite_an_occluder
 
 
 @pytest.mark.parametrize("bad", [dict(iterations=0), dict(trim=1.0), dict(scene_points=2), dict(batch_particles=0),
-                                 dict(polish=-1), dict(polish_iterations=0), dict(polish_model_points=2)])
+                                 dict(polish=-1), dict(flips=-1), dict(polish_iterations=0), dict(polish_model_points=2)])
 def test_bad_refine_settings_are_refused(bad):
     with pytest.raises(ValueError, match="refine"):
         RefineConfig(**bad)
@@ -145,7 +145,7 @@ def test_the_polish_iterates_again_on_the_best_fitting_particles_of_each_request
     real_icp = engine.icp
     monkeypatch.setattr(engine, "icp", lambda scene, points, normals, R, *a: calls.append((len(R), a[-1]))
                         or real_icp(scene, points, normals, R, *a))
-    coarse = RefineConfig(iterations=1, polish=0)
+    coarse = RefineConfig(iterations=1, polish=0, flips=0)
     # Started near the box's pose, so that the particles' fits differ (far off, every point is past
     # the residual's cap and all fits tie).
     near = WarmStart(so3_exp(torch.tensor([[0.15, -0.1, 0.05]]))[0].numpy(), np.array([0.015, -0.02, 0.7]),
@@ -165,3 +165,56 @@ def test_the_polish_iterates_again_on_the_best_fitting_particles_of_each_request
         best_two = sorted(fit_before, key=fit_before.get)[:2]
         assert moved == set(best_two)
         assert min(h.fit_residual for h in after.hypotheses) < 0.9 * min(fit_before.values())
+
+
+def test_half_turns_are_rotations_about_the_centroid_and_undo_themselves():
+    gen = torch.Generator().manual_seed(2)
+    points = torch.randn(500, 3, generator=gen) * torch.tensor([0.08, 0.04, 0.02]) + torch.tensor([0.01, 0.0, -0.02])
+    F, c = half_turns(points)
+    assert torch.allclose(c, points.mean(0))
+    eye = torch.eye(3).expand(3, 3, 3)
+    assert torch.allclose(F @ F.transpose(1, 2), eye, atol=1e-5) and torch.allclose(F @ F, eye, atol=1e-5)
+    assert torch.allclose(torch.linalg.det(F), torch.ones(3), atol=1e-5)
+    # Each turn keeps its own axis (the cloud's longest first is not promised, only principal).
+    R, t = random_rotation(3, gen), torch.randn(3, 3, generator=gen)
+    R_f, t_f = turned(R, t, F, c.expand(3, 3))
+    assert torch.allclose(R_f @ c + t_f, R @ c + t, atol=1e-5)  # the centroid stays where it was
+    assert torch.allclose(rotation_angle(R_f, R), torch.full((3,), torch.pi), atol=1e-3)
+
+
+def test_better_than_swaps_the_worst_fits_for_better_candidates_only():
+    fit = torch.tensor([0.2, 0.9, 0.5, 0.7])
+    out, won = better_than(fit, torch.tensor([0.6, 0.1, 0.95]))
+    assert out.tolist() == [1, 3] and won.tolist() == [1, 0]  # 0.1 for 0.9, 0.6 for 0.7; not 0.95 for 0.5
+    out, won = better_than(fit, torch.tensor([1.0]))
+    assert out.tolist() == [] and won.tolist() == []
+
+
+def test_half_turns_bring_back_particles_started_the_wrong_way_round(tiny_model):
+    """Every particle starts half a turn from the true pose of an object with no symmetry, which ICP
+    alone cannot undo: the half turns of the best-fitting particles put poses near the true one in
+    place of worse fits, and the best fit becomes the right pose."""
+    import trimesh
+
+    # A 10 × 6 × 4 cm box with a 4 cm cube on one corner: no half turn maps it onto itself.
+    mesh = trimesh.util.concatenate([trimesh.creation.box((0.10, 0.06, 0.04)),
+                                     trimesh.creation.box((0.04, 0.04, 0.04)).apply_translation([0.04, 0.03, 0.03])])
+    points, faces = trimesh.sample.sample_surface(mesh, 1500, seed=0)
+    obj = ObjectCloud(points.astype(np.float32), mesh.face_normals[faces].astype(np.float32))
+    t_true = np.array([0.01, -0.02, 0.7], dtype=np.float32)
+    facing = obj.normals[:, 2] < 0
+    scene = obj.points[facing] + t_true
+    F, c = half_turns(torch.as_tensor(obj.points))
+    R_wrong, t_wrong = turned(torch.eye(3)[None], torch.as_tensor(t_true)[None], F[2:], c[None])
+    start = WarmStart(R_wrong[0].numpy(), t_wrong[0].numpy(), start_time=0.02, steps=2)
+    request = EstimationRequest(scene, obj, InferenceParams(particles=8, steps=4, seed=1, selection="score"),
+                                warm_start=start)
+    results = {}
+    for flips in (0, 3):
+        estimator = PoseEstimator(tiny_model, refine=RefineConfig(polish=0, flips=flips), verify=None)
+        best = min(estimator.estimate(request).hypotheses, key=lambda h: h.fit_residual)
+        results[flips] = best.fit_residual, float(rotation_angle(torch.as_tensor(best.R, dtype=torch.float32)[None],
+                                                                 torch.eye(3)[None])[0])
+    (fit_off, angle_off), (fit_on, angle_on) = results[0], results[3]
+    assert angle_off > 2.0 and angle_on < 0.1
+    assert fit_on < 0.9 * fit_off
