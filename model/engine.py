@@ -203,8 +203,9 @@ class PoseEstimator:
         latent_cache: look object latents up in per-object tables (:mod:`model.latent_cache`)
             instead of rendering and encoding them: every step sees a fresh latent, as k = 1 does,
             and ``render_interval`` is ignored. ``None`` renders every k-th step.
-        refine: ICP every final particle onto the observed cloud (:mod:`model.refine`), and the few
-            of each request that fit it best once more on all the points (``polish``), before
+        refine: ICP every final particle onto the observed cloud (:mod:`model.refine`), try the
+            best-fitting ones of each request turned half a turn (``flips``), and refine the few
+            that fit best once more on all the points (``polish``), before
             the ranking, which then judges the refined poses. ``None`` returns the sampler's own
             poses (the paper's output; then ``noise_scale=0.3, rank_times=(0.05, 0.1, 0.2, 0.3)``
             rank best, see :class:`SamplerConfig`).

@@ -62,13 +62,13 @@ class RefineConfig:
     # (docs/evaluation.md, "Polishing the best-fitting particles"). 0 turns it off.
     polish: int = 5
     polish_iterations: int = 10
+    polish_scene_points: int = 512
+    polish_model_points: int = 1024
     # The half turns (module docstring): the particles of each request whose half turns are tried.
     # 2 since 2026-12-18: the best of the 20 particles is right more often on every split, and
     # the joint rule gains most on the held-out splits (docs/evaluation.md, "Half turns of the
     # best-fitting particles"). 0 turns them off.
     flips: int = 2
-    polish_scene_points: int = 512
-    polish_model_points: int = 1024
 
     def __post_init__(self):
         if self.iterations < 1:

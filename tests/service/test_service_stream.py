@@ -12,7 +12,6 @@ from model.data.pointcloud import backproject
 from model.engine import EstimationRequest
 from model.engine import InferenceParams as EngineParams
 from model.engine import WarmStart
-from model.pipeline import pipeline
 from service_helpers import BOX, CAMERA, box_pose, frame_of, raw_stub, render
 
 PARAMS = InferenceParams(particles=4, steps=6, seed=2)
@@ -79,21 +78,22 @@ def test_warm_start_off_mid_stream_forces_a_full_search(server):
     assert states == [pb.TRACKING_STATE_INITIALISED, pb.TRACKING_STATE_UNSPECIFIED, pb.TRACKING_STATE_TRACKED]
 
 
-def test_warm_start_particles_start_around_the_given_pose(server):
+def test_warm_start_particles_start_around_the_given_pose(make_server):
+    # Without the half turns, which would turn some particles over onto the box's twins
+    # (tests/model/test_refine.py); otherwise the shared server's settings.
+    server = make_server(icp="flips=0")
     view = render(server)
     R, t = box_pose()
     cloud = server.objects[BOX].cloud
     scene = backproject(view.depth_mm.astype(np.float32) / 1000, view.mask, CAMERA)
     request = EstimationRequest(scene, cloud, EngineParams(particles=16, steps=1, seed=0))
     # At t_start = t_min the forward noise (std 0.4° and 0.2 mm here) and the step are tiny:
-    # every particle stays put. (The half turns of the refinement would turn some over onto the
-    # box's twins: tests/model/test_refine.py.)
+    # every particle stays put.
     request.warm_start = WarmStart(R, t, start_time=1e-5, steps=1)
-    estimator = server.estimator.with_pipeline(pipeline(icp="flips=0"))
-    (result,) = estimator.estimate_batch([request])
+    (result,) = server.estimator.estimate_batch([request])
     for h in result.hypotheses:
         assert np.linalg.norm(h.t - t) < 0.002
         assert np.degrees(np.arccos(np.clip((np.trace(h.R.T @ R) - 1) / 2, -1, 1))) < 3.0
-    again = estimator.estimate_batch([request])[0]
+    again = server.estimator.estimate_batch([request])[0]
     np.testing.assert_array_equal(again.best.t, result.best.t)  # seeded: deterministic
     assert [h.rank for h in result.hypotheses] == list(range(1, 17))
