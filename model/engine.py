@@ -17,7 +17,6 @@ import time
 from collections import defaultdict
 from contextlib import nullcontext
 from dataclasses import dataclass, field
-from itertools import accumulate
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +35,7 @@ from .pipeline import PRESETS, Pipeline
 from .render import partial_render
 from .residual import DistanceField, distance_field, residual
 from .second_look import SecondLookConfig, second_cloud
-from .refine import RefineConfig, best_of_each, better_than, half_turns, icp, turned
+from .refine import RefineConfig, best_of_each, better_than, half_turns, icp, run_starts, turned
 from .sampler import SamplerConfig, clock, initial_particles, langevin, step_noise
 from .selection import RULES, latent_distance, rank_key
 from .verify import DepthView, VerifyConfig, free_space_violation
@@ -488,8 +487,8 @@ class PoseEstimator:
         stages = {"encode": encode_s, "steps": out.seconds["steps"], "icp": out.seconds["refine"],
                   "ranking": out.seconds["ranking"], "check": clock(dev) - start}
         results = []
-        for g, req in enumerate(requests):
-            sl = slice(sum(counts[:g]), sum(counts[: g + 1]))
+        for g, (req, start) in enumerate(zip(requests, run_starts(counts))):
+            sl = slice(start, start + counts[g])
             violation = violations[g]
             rule = req.params.selection
             key = rank_key(rule, out.rank_key[sl], latent_dist[sl], violation, weight, residuals[g])
@@ -528,7 +527,7 @@ class PoseEstimator:
         sizes = torch.bincount(g, minlength=len(counts)).tolist()
         fit_c = self._residuals(objects, memos, scenes, R_c, t_c, sizes)
         R, t, fit = R.clone(), t.clone(), fit.clone()
-        for start, start_c, n, fit_g in zip(accumulate([0, *counts[:-1]]), accumulate([0, *sizes[:-1]]), counts, fit_c):
+        for start, start_c, n, fit_g in zip(run_starts(counts), run_starts(sizes), counts, fit_c):
             out, won = better_than(fit[start:start + n], fit_g)
             R[start + out], t[start + out], fit[start + out] = R_c[start_c + won], t_c[start_c + won], fit_g[won]
         return R, t, fit
@@ -552,7 +551,7 @@ class PoseEstimator:
         if self.verify is None or clouds is None:
             return out
         points, normals, valid = clouds
-        starts = [sum(counts[:g]) for g in range(len(requests))]
+        starts = run_starts(counts)
         by_image: dict[tuple[int, object], list[int]] = defaultdict(list)
         for g, req in enumerate(requests):
             if req.view is not None:

@@ -94,6 +94,17 @@ class RefineConfig:
                        model_points=self.polish_model_points, polish=0)
 
 
+def run_starts(counts: list[int]) -> list[int]:
+    """Where each run begins when runs of ``counts`` lie one after another (each request's
+    particles in a batch).
+
+    Example:
+        >>> run_starts([3, 2, 4])
+        [0, 3, 5]
+    """
+    return [0, *accumulate(counts[:-1])]
+
+
 def best_of_each(key: torch.Tensor, counts: list[int], k: int) -> torch.Tensor:
     """Indices of the ``k`` smallest keys of each request's particles (all of them where a request
     has fewer), the requests' particles lying one after another in ``key (P,)`` in runs of
@@ -103,9 +114,8 @@ def best_of_each(key: torch.Tensor, counts: list[int], k: int) -> torch.Tensor:
         >>> best_of_each(torch.tensor([3.0, 1.0, 2.0, 5.0, 4.0]), [3, 2], 2).tolist()
         [1, 2, 4, 3]
     """
-    starts = [0, *accumulate(counts[:-1])]
     return torch.cat([start + torch.argsort(part, stable=True)[:k]
-                      for start, part in zip(starts, key.split(counts))]).to(key.device)
+                      for start, part in zip(run_starts(counts), key.split(counts))]).to(key.device)
 
 
 def half_turns(points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
