@@ -8,6 +8,13 @@
 # PARTICLEPOSE_<SETTING> variables (`-e PARTICLEPOSE_LATENT_CACHE=true`), or mount a JSON/TOML file
 # and pass `--config FILE`; flags beat variables, variables beat the file. Objects and checkpoint: mount over
 # /opt/particlepose/assets/objects and /opt/particlepose/assets/model (see README "Deploy on a GPU").
+# Objects of your own: an image built on this one can build their latent tables at build time, so
+# that no start encodes them (about 40 s an object on 2 CPU cores; the tables go to the cache
+# folder the server reads by default):
+#   FROM particlepose:0.1.0
+#   COPY my_models /home/particlepose/my_models
+#   RUN particlepose build-tables --model generalist --objects /home/particlepose/my_models
+#   CMD ["--model", "generalist", "--objects", "/home/particlepose/my_models"]
 #
 # The CUDA "base" flavour, not "runtime": the PyTorch CUDA wheel brings its own cuBLAS, cuDNN
 # etc. as nvidia-* wheels, so the runtime image's copies would be gigabytes of dead weight. The base

@@ -3,12 +3,13 @@
 A bundle is a folder with ``bundle.json``::
 
     {"name": "ycbv", "description": "...", "checkpoint": "model", "objects": "objects",
-     "training_data": "...", "figures": {"real YCB-V frames, ACC-0.1 by score": "..."}}
+     "training_data": "...", "figures": {"ACC-0.1 on real YCB-V frames, ..., 2026-12-18": "83.75%"}}
 
 ``checkpoint`` names the weights (``model.safetensors`` + ``model.json``, with the latent tables
 in ``model.latents/``) and ``objects`` a BOP models folder, both relative to the bundle folder
-(a bundle may point at objects or weights outside it, as ``default`` does). ``report.md`` beside
-it holds the bundle's evaluation.
+(a bundle may point at objects or weights outside it, as ``default`` does). ``figures`` holds
+today's figures only, by label; ``report.md`` beside it holds the bundle's evaluation and its
+earlier figures.
 
 Bundled ones live in ``assets/bundles/NAME`` (or ``$PARTICLEPOSE_BUNDLES/NAME``); ``--model NAME|DIR``
 selects one.
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+import textwrap
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -99,19 +101,42 @@ def run(args) -> int:
     bundles = bundled()
     if args.json:
         print(json.dumps([{"name": b.name, "description": b.description, "checkpoint": str(b.checkpoint),
-                           "objects": str(b.objects), "training_data": b.training_data, "figures": b.figures}
+                           "objects": str(b.objects), "training_data": b.training_data, "figures": b.figures,
+                           "report": str(b.report) if b.report.is_file() else None}
                           for b in bundles], indent=2))
         return 0
-    from model.data.objects import read_models_info
-
-    for b in bundles:
-        ids = sorted(read_models_info(b.objects / "models_info.json"))
-        print(f"{b.name}: {b.description}")
-        print(f"  objects: {len(ids)} ({', '.join(map(str, ids))}) in {b.objects}")
-        if b.training_data:
-            print(f"  trained on: {b.training_data}")
-        for label, value in b.figures.items():
-            print(f"  {label}: {value}")
-        if b.report.is_file():
-            print(f"  report: {b.report}")
+    print("\n\n".join(describe(b) for b in bundles))
     return 0
+
+
+def describe(bundle: Bundle) -> str:
+    """The block ``particlepose models`` prints for a bundle: its objects, its training data, the
+    figures of its ``bundle.json`` and where its report is (which keeps the earlier figures)."""
+    names = _object_names(bundle.objects)
+    # A NUL joins each id to its name, so that the wrap (at spaces only) never parts them.
+    objects = ", ".join(f"{i}\0{name}".rstrip("\0") for i, name in names.items())
+    lines = [bundle.name + (f": {bundle.description}" if bundle.description else ""),
+             textwrap.fill(f"objects: {len(names)} ({objects}) in {_shown(bundle.objects)}", width=100,
+                           initial_indent="  ", subsequent_indent="    ", break_long_words=False,
+                           break_on_hyphens=False).replace("\0", " "),
+             f"  training data: {bundle.training_data or 'not recorded'}",
+             "  figures:" if bundle.figures else "  figures: none recorded",
+             *(f"    {label}: {value}" for label, value in bundle.figures.items()),
+             f"  report: {_shown(bundle.report) if bundle.report.is_file() else 'none'}"]
+    return "\n".join(lines)
+
+
+def _object_names(objects: Path) -> dict[int, str]:
+    """Id -> name of every object of a BOP models folder: its models_names.json entry, else its
+    models_info.json ``ycb_name`` (YCB-V's), else empty."""
+    from model.data.objects import MODELS_NAMES, read_models_info
+
+    info = read_models_info(objects / "models_info.json")
+    names_file = objects / MODELS_NAMES
+    names = {int(k): v for k, v in json.loads(names_file.read_text()).items()} if names_file.is_file() else {}
+    return {i: names.get(i, info[i].get("ycb_name", "")) for i in sorted(info)}
+
+
+def _shown(path: Path) -> str:
+    """``path`` relative to the working directory where it lies below it, else as it is."""
+    return str(path.relative_to(Path.cwd())) if path.is_relative_to(Path.cwd()) else str(path)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import sys
 
 # command name -> (module, one-line help)
@@ -18,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": ("model.evaluate", "run the estimator on a BOP split and score it"),
     "fit": ("model.fit", "fit a servable model bundle to a BOP models folder (render, train, tables, evaluate)"),
     "models": ("model.bundle", "list the bundled models with their objects, training data and figures"),
+    "build-tables": ("model.build_tables", "build (or find) the latent tables of a bundle's objects ahead of serving"),
     "serve": ("server.app", "serve the gRPC pose-estimation API"),
     "bench": ("server.bench", "latent cache against k = 1 and k = 10, and server throughput under load"),
     "bench-tracking": ("server.bench_tracking", "compare streaming-as-tracking with per-frame estimation"),
@@ -37,6 +39,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    # Latent table builds report their progress through logging; `serve` replaces this with JSON lines.
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
     return int(args._module.run(args) or 0)
 
 

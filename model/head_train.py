@@ -27,7 +27,9 @@ from safetensors.torch import load_file, save_file
 from .checkpoint import load_checkpoint
 from .diffusion import dsm_loss, perturb, sample_times
 from .engine import ObjectCloud, PoseEstimator
-from .latent_cache import LatentCacheConfig, LatentTable, encoder_digest, posed_latents, table_file, tables_beside
+from .latent_cache import (
+    LatentCacheConfig, LatentTable, encoder_digest, posed_latents, table_file, table_label, tables_beside,
+)
 from .network import ScoreModel
 from .train import band_summary, checkpointed_loop, cosine_lr, has_checkpoint, load_training_state, make_batch
 from .train_data import TrainScene
@@ -209,7 +211,11 @@ def object_tables(estimator: PoseEstimator, models: dict) -> tuple[list[int], li
     same object clouds as inference uses. The tables are inference-mode tensors, as
     :meth:`PoseEstimator.prepare` makes them."""
     ids = sorted(models)
-    return ids, [estimator.prepare(ObjectCloud.of(models[k], estimator.config.cloud.object_points)) for k in ids]
+    tables = []
+    for k in ids:
+        with table_label(f"obj {k}"):
+            tables.append(estimator.prepare(ObjectCloud.of(models[k], estimator.config.cloud.object_points)))
+    return ids, tables
 
 
 def ship_tables(checkpoint: Path, objects: Path, device: str = "cpu", bf16: bool = False,

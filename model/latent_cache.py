@@ -21,6 +21,10 @@ import hashlib
 import json
 import logging
 import math
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
@@ -36,6 +40,11 @@ log = logging.getLogger(__name__)
 # 2: the file holds the latents only; directions are derived from the size. 3: a cloud with a
 # source (a mesh digest) is keyed by it, not by its samples' bytes.
 FORMAT_VERSION = 3
+# Directions rendered and encoded between two progress reports: a multiple of every encoder batch
+# in use (8, 64), so that the encoder meets the same batches as in one pass over all directions.
+CHUNK = 256
+# What the progress lines call the table being built ("obj 3"); see table_label.
+_label: ContextVar[str] = ContextVar("latent_table_label", default="")
 
 
 @dataclass(frozen=True)
@@ -177,20 +186,66 @@ def posed_latents(tables: list[LatentTable], R: torch.Tensor, t: torch.Tensor, c
     return transform_points(R, t, L)
 
 
+@contextmanager
+def table_label(label: str) -> Iterator[None]:
+    """Name the tables built inside the block in their progress lines, e.g. ``"obj 3"``. Without
+    one, :func:`load_or_build` names a table by its key's first digits."""
+    token = _label.set(label)
+    try:
+        yield
+    finally:
+        _label.reset(token)
+
+
+class BuildProgress:
+    """Logs a table build's progress at INFO, every 10% of its ``total`` directions or every 5 s,
+    whichever comes first, with the time so far and an estimate of the time left; then one line
+    when it is done. Each record also carries its figures in ``extra["fields"]`` (the server's
+    JSON log lines show them as keys)."""
+
+    def __init__(self, label: str, total: int, clock: Callable[[], float] = time.monotonic):
+        self.label, self.total, self.clock = label, total, clock
+        self.start = self.reported_at = clock()
+        self.reported = 0
+
+    def update(self, done: int) -> None:
+        """``done`` of the ``total`` directions are encoded."""
+        now = self.clock()
+        elapsed = now - self.start
+        fields = {"table": self.label, "directions_done": done, "directions": self.total,
+                  "elapsed_s": round(elapsed, 1)}
+        if done >= self.total:
+            log.info("latent table %s: %d directions in %.0f s", self.label, done, elapsed, extra={"fields": fields})
+        elif done - self.reported >= self.total / 10 or now - self.reported_at >= 5.0:
+            eta = elapsed / done * (self.total - done)
+            log.info("latent table %s: %d/%d directions, %.0f s elapsed, ETA %.0f s", self.label, done, self.total,
+                     elapsed, eta, extra={"fields": {**fields, "eta_s": round(eta, 1)}})
+        else:
+            return
+        self.reported, self.reported_at = done, now
+
+
 def build_table(
     points: torch.Tensor, normals: torch.Tensor, encode: Callable[[torch.Tensor], torch.Tensor],
     n_points: int, unit_m: float, config: LatentCacheConfig,
 ) -> LatentTable:
-    """Render the object (network units, object frame) from every table direction and encode it.
+    """Render the object (network units, object frame) from every table direction and encode it,
+    :data:`CHUNK` directions at a time, logging the progress (:class:`BuildProgress`).
 
     ``points, normals (M, 3)``; ``encode``: ``(B, N, 3) -> (B, D, 3)``.
     """
     grid = direction_grid(config.directions, points.device)
     n = len(grid.directions)
-    eye = torch.eye(3, device=points.device).expand(n, 3, 3)
-    renders = partial_render(points, normals, eye, torch.zeros(n, 3, device=points.device), n_points,
-                             camera=grid.directions * (config.distance_m / unit_m))
-    return LatentTable(grid, encode(renders), config.neighbours)
+    progress = BuildProgress(_label.get() or "(unnamed)", n)
+    latents = []
+    for start in range(0, n, CHUNK):
+        camera = grid.directions[start:start + CHUNK] * (config.distance_m / unit_m)
+        b = len(camera)
+        renders = partial_render(points, normals, torch.eye(3, device=points.device).expand(b, 3, 3),
+                                 torch.zeros(b, 3, device=points.device), n_points, camera=camera)
+        latents.append(encode(renders))
+        progress.update(start + b)
+    return LatentTable(grid, torch.cat(latents), config.neighbours)
 
 
 def encoder_digest(model: torch.nn.Module, scene: bool = False) -> str:
@@ -227,10 +282,10 @@ def table_file(folder: str | Path, key: str) -> Path:
     return Path(folder) / f"{key[:40]}.safetensors"
 
 
-def load_or_build(key: str, build: Callable[[], LatentTable], config: LatentCacheConfig,
-                  device: torch.device) -> LatentTable:
-    """The table for ``key`` from ``config.cache_dir`` or a read-only folder (onto ``device``) if
-    present there, else built (and saved in ``cache_dir``)."""
+def cached_table(key: str, config: LatentCacheConfig, device: torch.device) -> tuple[LatentTable, Path] | None:
+    """The table for ``key`` (onto ``device``) and its file, from ``config.cache_dir`` or else a
+    read-only folder; ``None`` where none holds it. A file of another key or an unreadable one is
+    logged and passed over."""
     folders = ([Path(config.cache_dir)] if config.cache_dir is not None else []) + [Path(d) for d in config.read_only_dirs]
     for path in (table_file(folder, key) for folder in folders):
         if not path.exists():
@@ -239,11 +294,22 @@ def load_or_build(key: str, build: Callable[[], LatentTable], config: LatentCach
             saved = load_file(str(path))
             if saved["key"].numpy().tobytes().decode() == key:
                 return LatentTable(direction_grid(config.directions, device), saved["latents"].to(device),
-                                   config.neighbours)
+                                   config.neighbours), path
             log.warning("latent cache %s belongs to another model or object; rebuilding it", path)
         except (SafetensorError, KeyError, UnicodeDecodeError, OSError, ValueError) as exc:
             log.warning("latent cache %s is unreadable (%s); rebuilding it", path, exc)
-    table = build()
+    return None
+
+
+def load_or_build(key: str, build: Callable[[], LatentTable], config: LatentCacheConfig,
+                  device: torch.device) -> LatentTable:
+    """The table for ``key`` from ``config.cache_dir`` or a read-only folder (onto ``device``) if
+    present there (:func:`cached_table`), else built (and saved in ``cache_dir``)."""
+    found = cached_table(key, config, device)
+    if found is not None:
+        return found[0]
+    with table_label(_label.get() or key[:12]):
+        table = build()
     if config.cache_dir is not None:
         path = table_file(config.cache_dir, key)
         path.parent.mkdir(parents=True, exist_ok=True)

@@ -32,6 +32,7 @@ from client.stubs import pose_estimator_pb2 as pb
 from client.stubs import pose_estimator_pb2_grpc as pb_grpc
 from model.data.clean import CleanConfig
 from model.engine import InferenceParams
+from model.latent_cache import table_label
 from model.pipeline import pipeline
 
 from . import auth, logs
@@ -141,7 +142,8 @@ class PoseServer:
         )
         servicer = PoseEstimatorServicer(
             objects=self.objects, batcher=self.batcher, metrics=self.metrics, defaults=self._defaults, limits=limits,
-            tracking=TrackingDefaults(config.tracking_start_time, config.tracking_lost_score_ratio),
+            tracking=TrackingDefaults(config.tracking_start_time, config.tracking_lost_score_ratio,
+                                      config.tracking_particles),
             info=self._server_info(model_info, limits), ready=self.ready,
         )
         pb_grpc.add_PoseEstimatorServicer_to_server(servicer, self._server)
@@ -214,8 +216,9 @@ class PoseServer:
     def _warm_up(self, job: Job) -> None:
         self.estimator.warm_up_encoder()
         if self.estimator.latent_cache is not None:
-            for served in self.objects.values():  # tables before SERVING: no request pays for one
-                self.estimator.prepare(served.cloud)
+            for obj_id, served in self.objects.items():  # tables before SERVING: no request pays for one
+                with table_label(f"obj {obj_id}"):
+                    self.estimator.prepare(served.cloud)
         run_jobs(self.estimator, [job])
 
     def _on_ready(self, error: BaseException | None) -> None:

@@ -97,6 +97,7 @@ class ServerConfig:
     default_num_hypotheses: int = _opt(0, "hypotheses returned when a request leaves it unset (0: all)")
     tracking_start_time: float = _opt(0.15, "diffusion time a warm start begins at, in (0, 1]")
     tracking_lost_score_ratio: float = _opt(3.0, "warm-start score norm over last full search's that means lost")
+    tracking_particles: int = _opt(5, "particles of a warm start (tracking), at most the request's own")
     max_receive_message_bytes: int = _opt(64 * MIB, "largest request message")
     max_send_message_bytes: int = _opt(16 * MIB, "largest response message")
     metrics_host: str = _opt("127.0.0.1", "address of the Prometheus metrics endpoint")
@@ -160,6 +161,8 @@ class ServerConfig:
             problems.append(f"tracking_start_time must be in (0, 1], got {self.tracking_start_time}")
         if not self.tracking_lost_score_ratio > 0:
             problems.append(f"tracking_lost_score_ratio must be > 0, got {self.tracking_lost_score_ratio}")
+        if self.tracking_particles < 1:
+            problems.append(f"tracking_particles must be ≥ 1, got {self.tracking_particles}")
         if bool(self.tls_cert) != bool(self.tls_key):
             problems.append("tls_cert and tls_key go together")
         if self.tls_client_ca and not self.tls_cert:
@@ -267,7 +270,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     for name, (kind, f) in _fields().items():
         flag = "--" + name.replace("_", "-")
         default = "the preset's" if f.default is None else f.default
-        help_text = f"{f.metadata['help']} (default: {default})"
+        # argparse expands %-formats in help; these texts are prose ("2% of the cloud"), not formats.
+        help_text = f"{f.metadata['help']} (default: {default})".replace("%", "%%")
         if kind is bool:
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=None, help=help_text)
         else:

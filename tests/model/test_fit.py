@@ -9,7 +9,8 @@ import torch
 import trimesh
 from safetensors.torch import load_file
 
-from model.bundle import BundleError, load_bundle, resolve_bundle
+from model import bundle as bundle_module
+from model.bundle import BundleError, bundled, load_bundle, resolve_bundle
 from model.checkpoint import save_checkpoint
 from model import engine
 from model.cli import main as cli
@@ -155,13 +156,32 @@ def test_bundles_resolve_by_name_or_folder_and_bad_ones_name_the_file(tmp_path, 
         load_bundle(broken)
 
 
-def test_models_lists_the_bundled_ones(capsys):
+def test_models_shows_one_block_per_bundle_with_its_figures_and_report(capsys, monkeypatch):
+    root = Path(__file__).resolve().parents[2]
+    monkeypatch.chdir(root)
     assert cli(["models"]) == 0
-    out = capsys.readouterr().out
-    assert out.startswith("default:") and "objects: 10" in out
+    blocks = capsys.readouterr().out.strip().split("\n\n")
+    bundles = bundled()
+    assert [block.split(":")[0] for block in blocks] == [b.name for b in bundles]
+    for block, bundle in zip(blocks, bundles):
+        assert f"  report: {bundle.report.relative_to(root)}\n" in block + "\n"
+        assert "BOP19 AR on held-out real YCB-V frames" in block
+        for label, value in bundle.figures.items():
+            assert f"    {label}: {value}\n" in block + "\n"
+        assert len(block.splitlines()) < 15  # today's figures, not their history
+    assert "objects: 10 (1 duck, 2 teddy," in blocks[0]
     assert cli(["models", "--json"]) == 0
-    names = [b["name"] for b in json.loads(capsys.readouterr().out)]
-    assert "default" in names and names == sorted(names)
+    listed = json.loads(capsys.readouterr().out)
+    assert [b["name"] for b in listed] == [b.name for b in bundles] and all(b["report"] for b in listed)
+
+
+def test_models_takes_a_bundle_with_no_figures_or_report(capsys, monkeypatch, tiny_bundle, tmp_path):
+    shutil.copytree(tiny_bundle, tmp_path / "tiny")
+    monkeypatch.setattr(bundle_module, "BUNDLES", tmp_path)
+    assert cli(["models"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == "tiny" and lines[1].startswith("  objects: 2 (1 box, 2 cyl) in")
+    assert lines[-3:] == ["  training data: not recorded", "  figures: none recorded", "  report: none"]
 
 
 def test_the_report_leads_with_the_rule_the_bundle_is_served_with():

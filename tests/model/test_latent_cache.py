@@ -1,13 +1,19 @@
 import logging
+import re
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+import trimesh
 
+from model.cli import main as cli
+from model.data.objects import load_models, make_object, save_models
 from model.engine import EstimationRequest, InferenceParams, ObjectCloud, PoseEstimator
 from model.checkpoint import save_checkpoint
-from model.latent_cache import DirectionGrid, LatentCacheConfig, fibonacci_sphere, posed_latents, tables_beside
+from model.latent_cache import (
+    BuildProgress, DirectionGrid, LatentCacheConfig, fibonacci_sphere, posed_latents, tables_beside,
+)
 from model.render import partial_render
 from model.se3 import random_rotation
 
@@ -229,3 +235,45 @@ def test_shipped_cache_stays_near_rendered_latents_at_random_off_grid_poses():
     noise = torch.cat([g["resample"] for g in gaps])
     assert float(cache.mean()) < 11.0 and float(cache.mean()) < 1.5 * float(noise.mean())
     assert float(cache.max()) < 45.0
+
+
+def test_a_table_build_logs_its_progress_every_tenth_or_every_5_s(caplog):
+    now = [0.0]
+    progress = BuildProgress("obj 3", 1000, clock=lambda: now[0])
+    with caplog.at_level(logging.INFO, logger="model.latent_cache"):
+        for done, t in ((50, 1.0), (100, 2.0), (150, 3.0), (160, 8.0), (500, 9.0), (1000, 20.0)):
+            now[0] = t
+            progress.update(done)
+    assert caplog.messages == ["latent table obj 3: 100/1000 directions, 2 s elapsed, ETA 18 s",
+                               "latent table obj 3: 160/1000 directions, 8 s elapsed, ETA 42 s",
+                               "latent table obj 3: 500/1000 directions, 9 s elapsed, ETA 9 s",
+                               "latent table obj 3: 1000 directions in 20 s"]
+    assert caplog.records[0].fields == {"table": "obj 3", "directions_done": 100, "directions": 1000,
+                                        "elapsed_s": 2.0, "eta_s": 18.0}
+
+
+def test_build_tables_builds_each_table_once_where_the_server_looks(tmp_path, tiny_model, capsys, caplog):
+    save_checkpoint(tiny_model, tmp_path / "bundle" / "model")
+    box = trimesh.creation.box((0.06, 0.04, 0.03))
+    save_models(tmp_path / "bundle" / "objects", [make_object(1, "box", box.vertices, box.faces)])
+    (tmp_path / "bundle" / "bundle.json").write_text('{"name": "tiny", "checkpoint": "model", "objects": "objects"}')
+    args = ["build-tables", "--model", str(tmp_path / "bundle"), "--cache-dir", str(tmp_path / "cache"),
+            "--directions", "300"]
+    with caplog.at_level(logging.INFO, logger="model.latent_cache"):
+        assert cli(args) == 0
+    first = capsys.readouterr().out.splitlines()
+    assert first[0].startswith("obj 1 box: built in ") and first[-1].startswith("1 tables, 1 built; serve with ")
+    (table,) = (tmp_path / "cache").glob("*.safetensors")
+    assert first[0].endswith(str(table))
+    assert re.fullmatch(r"latent table obj 1: 256/300 directions, \d+ s elapsed, ETA \d+ s", caplog.messages[0])
+    assert caplog.messages[-1].startswith("latent table obj 1: 300 directions in ")
+
+    assert cli(args) == 0
+    assert capsys.readouterr().out.splitlines()[0] == f"obj 1 box: found {table}"
+    # The server's estimator finds the same table: nothing to encode at its start.
+    served = PoseEstimator.from_checkpoint(tmp_path / "bundle" / "model", latent_cache=LatentCacheConfig(
+        directions=300, cache_dir=tmp_path / "cache"))
+    calls = EncoderCalls(served.model)
+    model = load_models(tmp_path / "bundle" / "objects")[1]
+    served.prepare(ObjectCloud.of(model, served.config.cloud.object_points))
+    assert calls.clouds == 0

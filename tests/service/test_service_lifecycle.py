@@ -120,7 +120,8 @@ def test_serve_process_logs_json_serves_and_stops_on_sigterm(tmp_path, checkpoin
     finally:
         if process.poll() is None:
             process.kill()
-    messages = [entry["msg"] for entry in lines]
+    # Less the progress lines of the latent tables, which a warm-up logs where no earlier test built them.
+    messages = [entry["msg"] for entry in lines if entry["logger"] != "model.latent_cache"]
     assert messages[:2] == ["listening", "serving"] and messages[-2:] == ["stopping", "stopped"]
     frame = next(entry for entry in lines if entry["msg"] == "frame")
     assert frame["method"] == "EstimatePose" and frame["code"] == "OK" and frame["level"] == "INFO"
