@@ -33,6 +33,7 @@ from .latent_cache import (
 from .network import ScoreModel, encoders
 from .pipeline import PRESETS, Pipeline
 from .render import partial_render
+from .nearest import FieldPack, NearestField, nearest_field
 from .residual import DistanceField, distance_field, residual
 from .second_look import SecondLookConfig, second_cloud
 from .refine import RefineConfig, best_of_each, better_than, half_turns, icp, run_starts, turned
@@ -244,6 +245,7 @@ class PoseEstimator:
         self.second_look = second_look
         self._tables: dict[bytes, LatentTable] = {}  # object cloud bytes -> its table
         self._fields: dict[bytes, DistanceField] = {}  # object cloud bytes -> its distance field
+        self._nearest_fields: dict[bytes, NearestField] = {}  # object cloud bytes -> its ICP matches
         self._encoder_hash: str | None = None
 
     @property
@@ -295,11 +297,13 @@ class PoseEstimator:
     @torch.inference_mode()
     def prepare(self, obj: ObjectCloud) -> LatentTable:
         """The object's latent table: from memory, from the disk cache, or encoded now (about
-        ``directions`` encoder passes), and its distance field. A no-op cost after the first call
-        per object."""
+        ``directions`` encoder passes), its distance field and, where ICP is on, its nearest-point
+        field. A no-op cost after the first call per object."""
         points, normals = self._object_tensors(obj)
         memo = cloud_memo(obj)
         self._field(points, memo)
+        if self.refine is not None and self.refine.match == "lookup":
+            self._nearest(points, normals, memo)
         return self._table(points, normals, obj.source, memo)
 
     def _field(self, points: torch.Tensor, memo: bytes) -> DistanceField:
@@ -308,6 +312,13 @@ class PoseEstimator:
         if memo not in self._fields:
             self._fields[memo] = distance_field(points.cpu()).to(points.device)
         return self._fields[memo]
+
+    def _nearest(self, points: torch.Tensor, normals: torch.Tensor, memo: bytes) -> NearestField:
+        """The nearest-facing-point field of a network-unit object cloud (:mod:`model.nearest`),
+        where ICP reads its matches, built once; ``memo``: :func:`cloud_memo` of its object."""
+        if memo not in self._nearest_fields:
+            self._nearest_fields[memo] = nearest_field(points.cpu(), normals.cpu()).to(points.device)
+        return self._nearest_fields[memo]
 
     def _table(self, points: torch.Tensor, normals: torch.Tensor, source: str, memo: bytes) -> LatentTable:
         """:meth:`prepare` for the network-unit cloud of :meth:`_object_tensors`; ``memo``:
@@ -460,17 +471,19 @@ class PoseEstimator:
 
         def refine_fn(R: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
             points, normals, _ = clouds
-            R, t = icp(scene_batch[groups_t], points[groups_t], normals[groups_t], R, t, particle_cameras, self.refine)
+            pack = FieldPack.of([self._nearest(pts, nrm, memo) for (pts, nrm), memo in zip(objects, memos)])
+            R, t = icp(scene_batch[groups_t], points[groups_t], normals[groups_t], R, t, particle_cameras, self.refine,
+                       (pack, groups_t))
             if self.refine.polish or self.refine.flips:
                 fit = torch.cat(self._residuals(objects, memos, scene_batch, R, t, counts))
             if self.refine.flips:
                 R, t, fit = self._half_turns(objects, memos, scene_batch, R, t, fit, counts, groups_t, clouds,
-                                             particle_cameras)
+                                             particle_cameras, pack)
             if self.refine.polish:
                 rows = best_of_each(fit, counts, self.refine.polish)
                 g = groups_t[rows]
                 R[rows], t[rows] = icp(scene_batch[g], points[g], normals[g], R[rows], t[rows], particle_cameras[rows],
-                                       self.refine.polishing())
+                                       self.refine.polishing(), (pack, g))
             return R, t
 
         out = langevin(
@@ -511,7 +524,7 @@ class PoseEstimator:
 
     def _half_turns(self, objects: list[tuple[torch.Tensor, torch.Tensor]], memos: list[bytes], scenes: torch.Tensor,
                     R: torch.Tensor, t: torch.Tensor, fit: torch.Tensor, counts: list[int], groups: torch.Tensor,
-                    clouds: tuple[torch.Tensor, torch.Tensor, torch.Tensor], cameras: torch.Tensor,
+                    clouds: tuple[torch.Tensor, torch.Tensor, torch.Tensor], cameras: torch.Tensor, pack: FieldPack,
                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The refined particles ``R (P, 3, 3), t (P, 3)`` with their residuals ``fit (P,)`` after
         the half turns of :class:`~model.refine.RefineConfig` ``flips``: the best-fitting particles
@@ -523,7 +536,8 @@ class PoseEstimator:
         g = groups[rows]
         F, c = F_all[g, torch.arange(3, device=rows.device).repeat(len(rows) // 3)], c_all[g]
         points, normals, _ = clouds
-        R_c, t_c = icp(scenes[g], points[g], normals[g], *turned(R[rows], t[rows], F, c), cameras[rows], self.refine)
+        R_c, t_c = icp(scenes[g], points[g], normals[g], *turned(R[rows], t[rows], F, c), cameras[rows], self.refine,
+                       (pack, g))
         sizes = torch.bincount(g, minlength=len(counts)).tolist()
         fit_c = self._residuals(objects, memos, scenes, R_c, t_c, sizes)
         R, t, fit = R.clone(), t.clone(), fit.clone()

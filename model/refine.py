@@ -28,15 +28,21 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from itertools import accumulate
+from typing import Literal
 
 import torch
 
 from .render import facing_cosine
-from .se3 import so3_exp
+from .nearest import FieldPack, nearest_points, view_index
+from .se3 import so3_exp, transform_points
 
 
 @dataclass(frozen=True)
 class RefineConfig:
+    # How each observed point finds its model point: 'lookup' reads it from the object's distance
+    # field (model.residual), O(1) a point on any device; 'search' compares it with every
+    # camera-facing model point, exact among them, O(M) a point.
+    match: Literal["lookup", "search"] = "lookup"
     iterations: int = 10
     trim: float = 2.5  # pairs farther than trim × the median pair distance are dropped
     scene_points: int = 256  # observed points matched (the first of the request's random sample)
@@ -71,6 +77,8 @@ class RefineConfig:
     flips: int = 2
 
     def __post_init__(self):
+        if self.match not in ("lookup", "search"):
+            raise ValueError(f"refine match must be 'lookup' or 'search', got '{self.match}'")
         if self.iterations < 1:
             raise ValueError(f"refine iterations must be ≥ 1, got {self.iterations}")
         if self.batch_particles < 1:
@@ -169,61 +177,98 @@ def clamp_norm(x: torch.Tensor, limit: float) -> torch.Tensor:
 
 def icp(
     scene: torch.Tensor, points: torch.Tensor, normals: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
-    camera: torch.Tensor, config: RefineConfig = RefineConfig(),
+    camera: torch.Tensor, config: RefineConfig = RefineConfig(), fields: tuple[FieldPack, torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Refine the poses ``R (P, 3, 3), t (P, 3)`` onto their observed clouds.
 
     ``scene (P, N, 3)`` each pose's observed points and ``camera (P, 3)`` the camera centre, in
     the poses' frame; ``points, normals`` the object cloud, object frame: ``(M, 3)`` for one object,
     or ``(P, M, 3)`` per pose, so that the particles of several requests and objects refine in one
-    batch (a cloud padded with repeats of its own points matches as it would unpadded). Returns
-    refined ``R, t``.
+    batch (a cloud padded with repeats of its own points matches as it would unpadded). ``fields``:
+    the objects' nearest-point fields (:mod:`model.nearest`) and which of them each pose's is,
+    ``(FieldPack, (P,) long)``,
+    needed where ``config.match`` is ``'lookup'``. Returns refined ``R, t``.
     """
-    if len(R) > config.batch_particles:
+    if config.match == "lookup" and fields is None:
+        raise ValueError("icp: match='lookup' needs the objects' distance fields")
+    if config.match == "search" and len(R) > config.batch_particles:
         per_pose = points.dim() == 3
         chunks = [icp(scene[i:j], points[i:j] if per_pose else points, normals[i:j] if per_pose else normals,
                       R[i:j], t[i:j], camera[i:j], config)
                   for i, j in ((i, i + config.batch_particles) for i in range(0, len(R), config.batch_particles))]
         return torch.cat([r for r, _ in chunks]), torch.cat([t for _, t in chunks])
     scene = scene[:, : config.scene_points]
-    points, normals = points[..., : config.model_points, :], normals[..., : config.model_points, :]
+    if config.match == "search":
+        points, normals = points[..., : config.model_points, :], normals[..., : config.model_points, :]
     if points.dim() == 2:
         points, normals = points.expand(len(R), -1, -1), normals.expand(len(R), -1, -1)
     centre = scene.mean(1, keepdim=True)
     R, t = R.clone(), t.clone()
     # Only the particles still moving iterate: most settle in a few steps, a far-off one may need
-    # all of them, and the nearest-point search costs in proportion to the particles it serves.
+    # all of them, and the matching costs in proportion to the particles it serves.
     active = torch.arange(len(R), device=R.device)
     for _ in range(config.iterations):
         if len(active) == 0:
             break
         rows = slice(None) if len(active) == len(R) else active
-        R_a, t_a, step = icp_step(scene[rows], centre[rows], points[rows], normals[rows], R[rows], t[rows],
-                                  camera[rows], config)
+        if config.match == "lookup":
+            pack, which = fields
+            q, m = matches_by_lookup(scene[rows], points[rows], normals[rows], R[rows], t[rows], camera[rows], pack,
+                                     which[rows])
+        else:
+            q, m = matches_by_search(scene[rows], points[rows], normals[rows], R[rows], t[rows], camera[rows])
+        R_a, t_a, step = icp_step(scene[rows], centre[rows], q, m, R[rows], t[rows], camera[rows], config)
         R[rows], t[rows] = R_a, t_a
         moving = (step[:, :3].norm(dim=-1) > config.settled_turn) | (step[:, 3:].norm(dim=-1) > config.settled_shift)
         active = active[moving]
     return R, t
 
 
-def icp_step(
-    scene: torch.Tensor, centre: torch.Tensor, points: torch.Tensor, normals: torch.Tensor, R: torch.Tensor,
-    t: torch.Tensor, camera: torch.Tensor, config: RefineConfig,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """One Gauss-Newton step of every pose: ``scene (P, N, 3)`` and its centroid ``centre (P, 1, 3)``,
-    ``points, normals (P, M, 3)``, ``R (P, 3, 3), t (P, 3), camera (P, 3)`` -> the moved ``R, t``
-    and the twist taken ``(P, 6)`` (turn, shift)."""
+def matches_by_search(
+    scene: torch.Tensor, points: torch.Tensor, normals: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
+    camera: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each observed point's nearest camera-facing model point, by exhaustive search:
+    ``scene (P, N, 3)``, ``points, normals (P, M, 3)``, ``R (P, 3, 3), t (P, 3), camera (P, 3)`` ->
+    the posed points ``q (P, N, 3)`` and their normals ``m (P, N, 3)``."""
     posed, cos = facing_cosine(points, normals, R, t, camera)
     # Squared distances as ‖q‖² − 2 s·q (+‖s‖², the same for a row), back-facing points pushed
     # out of reach: one batched matmul, some 2× faster than cdist and a mask.
     reach = (posed * posed).sum(-1) + (cos > 0).to(posed.dtype) * 1e6
-    partial = torch.baddbmm(reach[:, None, :], scene, posed.transpose(1, 2), alpha=-2.0)
-    nearest, index = partial.min(-1)  # (P, N)
-    nearest = (nearest + (scene * scene).sum(-1)).clamp_min(0.0)
-    weight = (nearest <= config.trim**2 * nearest.median(-1, keepdim=True).values).to(scene.dtype)
+    index = torch.baddbmm(reach[:, None, :], scene, posed.transpose(1, 2), alpha=-2.0).argmin(-1)  # (P, N)
     pick = index[..., None].expand(-1, -1, 3)
-    q = posed.gather(1, pick)
-    m = (normals @ R.transpose(1, 2)).gather(1, pick)
+    return posed.gather(1, pick), (normals @ R.transpose(1, 2)).gather(1, pick)
+
+
+def matches_by_lookup(
+    scene: torch.Tensor, points: torch.Tensor, normals: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
+    camera: torch.Tensor, pack: FieldPack, which: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each observed point's nearest camera-facing model point, read from its object's field
+    (:mod:`model.nearest`): O(1) a point where the search is O(M). Shapes as
+    :func:`matches_by_search`, ``which (P,)`` long each pose's field in ``pack``."""
+    view = view_index(((camera - t)[:, None] @ R)[:, 0])  # R^T (c - t): the camera seen from the object
+    index = nearest_points(pack, which, view, (scene - t[:, None]) @ R)  # the points in object coordinates
+    pick = index[..., None].expand(-1, -1, 3)
+    return transform_points(R, t, points.gather(1, pick)), normals.gather(1, pick) @ R.transpose(1, 2)
+
+
+def icp_step(
+    scene: torch.Tensor, centre: torch.Tensor, q: torch.Tensor, m: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
+    camera: torch.Tensor, config: RefineConfig,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One Gauss-Newton step of every pose: ``scene (P, N, 3)`` and its centroid ``centre (P, 1, 3)``,
+    each observed point's matched posed model point ``q (P, N, 3)`` and normal ``m (P, N, 3)``,
+    ``R (P, 3, 3), t (P, 3), camera (P, 3)`` -> the moved ``R, t`` and the twist taken ``(P, 6)``
+    (turn, shift). Pairs farther apart than ``trim`` times the median do not count, nor, where
+    most of a pose's pairs face the camera, those whose model point faces away."""
+    gap = ((q - scene) ** 2).sum(-1)  # (P, N)
+    facing = ((q - camera[:, None]) * m).sum(-1) <= 0
+    # A pose far in front of its points, or turned away, meets them with its back: then every
+    # pair counts, so that it moves toward them at all; once near, the back-facing ones drop out.
+    facing = facing | (facing.sum(-1, keepdim=True) < 0.25 * facing.shape[-1])
+    typical = torch.where(facing, gap, torch.full_like(gap, float("nan"))).nanmedian(-1, keepdim=True).values
+    weight = (facing & (gap <= config.trim**2 * typical)).to(scene.dtype)
     residual = ((q - scene) * m).sum(-1)  # (P, N)
     # The twist turns about the observed centroid c, so that a turn needs no shift to go with
     # it: d residual / d (ω, v), the normal turning too, is ((s − c)×m, m).
@@ -233,7 +278,7 @@ def icp_step(
     # Damping holds still what the visible surface does not constrain (a plane's slide, a
     # sphere's spin), and a trust region keeps a far-off start from one wild step.
     diag = A.diagonal(dim1=1, dim2=2)
-    A = A + torch.diag_embed(1e-4 * diag + 1e-6 * diag.mean(-1, keepdim=True))
+    A = A + torch.diag_embed(1e-4 * diag + 1e-6 * diag.mean(-1, keepdim=True) + 1e-12)
     step = -torch.linalg.solve(A.double(), b.double()).to(b.dtype)
     step = torch.cat([clamp_norm(step[:, :3], config.max_turn), clamp_norm(step[:, 3:], config.max_shift)], dim=-1)
     turn = so3_exp(step[:, :3])

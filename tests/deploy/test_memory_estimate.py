@@ -50,6 +50,7 @@ def test_batch_peak_covers_one_encoder_chunk_and_grows_with_particles(one_thread
     config = tiny()
     estimator = PoseEstimator(ScoreModel(config), device="cpu", encoder_batch=4)
     obj = tool.sphere_object(points=512)
+    tool.batch_peak(estimator, 2, obj)  # the object's one-off distance field stays out, as in the tool's table
     small, large = tool.batch_peak(estimator, 1, obj), tool.batch_peak(estimator, 32, obj)
     # The stem's output for one chunk, (chunk, N, k, 3, stem) float32, is alive all at once.
     e = config.encoder
