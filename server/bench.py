@@ -31,6 +31,7 @@ from client.bop import read_scene
 from client.types import Frame, Timing
 from model.data.objects import load_models
 from model.engine import InferenceParams, ObjectCloud, PoseEstimator
+from model.latent_cache import with_shipped_tables
 from model.pipeline import PRESETS, pipeline
 from model.evaluate import (
     DEFAULT_CHECKPOINT, add_cache_arguments, add_pipeline_arguments, cache_config, pipeline_of, run_evaluation, summarise,
@@ -98,7 +99,7 @@ def accuracy_rows(args: argparse.Namespace) -> list[dict]:
         estimator = base
         build_s = 0.0
         if k is None:
-            estimator = base.with_latent_cache(cache_config(args))
+            estimator = base.with_latent_cache(with_shipped_tables(cache_config(args), args.checkpoint))
             start = time.perf_counter()
             models = load_models(args.data / "models")
             for m in models.values():
@@ -215,10 +216,28 @@ def drive(target: str, frames: list[Frame], clients: int, requests: int) -> dict
     # Where a request's time goes: the server's own stages, and the rest of the client's wall time
     # (gRPC, encoding and decoding the messages, the thread hand-offs).
     return {"clients": clients, "requests": len(lat), "poses_per_s": len(lat) / wall,
+            "mean_ms": float(lat.mean() * 1e3),
             "p50_ms": float(np.percentile(lat, 50) * 1e3), "p99_ms": float(np.percentile(lat, 99) * 1e3),
             "mean_batch_requests": float(batch), "preprocess_ms": float(preprocess),
             "queue_ms": float(queue), "inference_ms": float(inference),
             "outside_ms": float(lat.mean() * 1e3 - total)}
+
+
+def server_overhead(rows: list[dict]) -> dict:
+    """What the server adds to the engine, from the rows of :func:`drive`: with the fewest clients
+    (one request in flight), the share of a call's mean latency beyond the engine's own time
+    (decoding, validation, mask cleaning, the queue, the messages), and the engine's own rate,
+    one pose per ``inference_ms``; with the most, the throughput against that rate."""
+    alone, busiest = rows[0], rows[-1]
+    engine_rate = 1e3 / alone["inference_ms"]
+    return {"server_overhead": alone["mean_ms"] / alone["inference_ms"] - 1.0, "engine_poses_per_s": engine_rate,
+            "throughput_vs_engine": busiest["poses_per_s"] / engine_rate, "busiest_clients": busiest["clients"]}
+
+
+def format_overhead(report: dict) -> str:
+    return (f"the server adds {100 * report['server_overhead']:.0f}% to the engine's time with one request in flight; "
+            f"{report['busiest_clients']} clients: {report['throughput_vs_engine']:.2f}× the engine's own rate "
+            f"({report['engine_poses_per_s']:.2f} poses/s)")
 
 
 def format_accuracy(rows: list[dict], header: bool = True) -> str:
@@ -273,10 +292,9 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as e:
         print(f"bench: cannot start the server: {e}", file=sys.stderr)
         return 2
-    if len(report["server"]) > 1:
-        first, last = report["server"][0], report["server"][-1]
-        report["throughput_ratio"] = last["poses_per_s"] / first["poses_per_s"]
-        print(f"{last['clients']} clients vs {first['clients']}: {report['throughput_ratio']:.1f}× the throughput")
+    if report["server"]:
+        report.update(server_overhead(report["server"]))
+        print(format_overhead(report))
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "bench.json").write_text(json.dumps(report, indent=2))
     return 0

@@ -10,7 +10,7 @@ import threading
 import time
 from concurrent.futures import CancelledError
 from concurrent.futures import TimeoutError as FutureTimeout
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import grpc
 from grpc_status import rpc_status
@@ -48,6 +48,8 @@ _STREAM_FATAL = (grpc.StatusCode.CANCELLED, grpc.StatusCode.DEADLINE_EXCEEDED, g
 class TrackingDefaults:
     start_time: float
     lost_score_ratio: float
+    # A warm start begins near the answer: a few particles cover where the object can have moved.
+    particles: int = 5
 
 
 def _tracking_state(warm: bool, job: Job, lost: bool) -> int:
@@ -192,7 +194,9 @@ class PoseEstimatorServicer(pb_grpc.PoseEstimatorServicer):
         for o in ready:
             track = tracks.get(o.key) if warm else None
             start = WarmStart(track.R, track.t, tracking.start_time, tracking.steps) if track else None
-            jobs.append(Job(EstimationRequest(o.scene_points, o.served.cloud, frame.params, view=frame.view), start))
+            params = replace(frame.params, particles=min(frame.params.particles, self._tracking.particles)) if track \
+                else frame.params
+            jobs.append(Job(EstimationRequest(o.scene_points, o.served.cloud, params, view=frame.view), start))
         results, stats = self._run(jobs, context, watch) if jobs else ([], [])
         renders = sum(r.object_encodes for r in results)
         lost: list[int] = []
@@ -200,7 +204,8 @@ class PoseEstimatorServicer(pb_grpc.PoseEstimatorServicer):
             lost = [i for i, job in enumerate(jobs)
                     if job.warm_start is not None and is_lost(results[i], tracks[ready[i].key], tracking.lost_score_ratio)]
             if lost:
-                redo, more = self._run([Job(jobs[i].request) for i in lost], context, watch)
+                # A full search again, with the request's own particles.
+                redo, more = self._run([Job(replace(jobs[i].request, params=frame.params)) for i in lost], context, watch)
                 renders += sum(r.object_encodes for r in redo)
                 for i, result in zip(lost, redo):
                     results[i] = result

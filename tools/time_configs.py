@@ -1,18 +1,22 @@
-"""Seconds per target of several steps × particles × ICP settings, timed one after another on the
-same targets, each image's targets in one batch, as ``evaluate`` runs them (so that the
-accuracy of a sweep's runs, made side by side under other load, can be set against times taken
-alike).
+"""Seconds per target of several pipeline settings, timed on the same targets in one process, each
+image's targets in one batch, as ``evaluate`` runs them, with the time of each stage. The settings
+take turns over ``--rounds`` passes, so that load from other jobs falls on all of them alike:
+compare their ratios, not their absolute times across runs.
 
-    python tools/time_configs.py --data DATA/eval_hemi --images 12 --config 100,20, --config 50,20,iterations=5 ...
+    python tools/time_configs.py --data DATA --model ycbv --config 40,20,, --config 25,20,match=search,rank_draws=2
+
+A config is ``STEPS,PARTICLES,ICP_SETTINGS,SAMPLER_SETTINGS``, each list of settings
+``FIELD=VALUE;FIELD=VALUE`` (as ``evaluate --icp`` and ``--sampler`` take them, ``;`` for ``,``).
 """
 from __future__ import annotations
 
 import argparse
-import time
+from collections import defaultdict
 from pathlib import Path
 
 import torch
 
+from model.bundle import checkpoint_of
 from model.engine import InferenceParams, PoseEstimator
 from model.evaluate import DEFAULT_CHECKPOINT, run_evaluation
 from model.latent_cache import LatentCacheConfig, default_cache_dir
@@ -22,21 +26,35 @@ from model.pipeline import pipeline
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--model", default=None, help="a model bundle (default: the default model)")
     p.add_argument("--targets", type=int, default=48)
+    p.add_argument("--rounds", type=int, default=2)
     p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--config", action="append", required=True, metavar="STEPS,PARTICLES,ICP_SETTINGS")
+    p.add_argument("--config", action="append", required=True, metavar="STEPS,PARTICLES,ICP,SAMPLER")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
-    base = PoseEstimator.from_checkpoint(DEFAULT_CHECKPOINT, latent_cache=LatentCacheConfig(cache_dir=default_cache_dir()))
-    run_evaluation(base, args.data, "test", InferenceParams(steps=2), limit=4, progress=False)  # tables, warm-up
+    checkpoint = checkpoint_of(args.model, DEFAULT_CHECKPOINT)
+    base = PoseEstimator.from_checkpoint(checkpoint, latent_cache=LatentCacheConfig(cache_dir=default_cache_dir()))
+    run_evaluation(base, args.data, "test", InferenceParams(steps=2), limit=args.targets, progress=False)  # tables, warm-up
+    runs = []
     for text in args.config:
-        steps, particles, icp = text.split(",", 2)
-        estimator = base.with_pipeline(pipeline(icp=icp.replace(";", ",")))
-        start = time.perf_counter()
-        results = run_evaluation(estimator, args.data, "test", InferenceParams(steps=int(steps), particles=int(particles)),
-                                 limit=args.targets, progress=False)
-        seconds = (time.perf_counter() - start) / len(results)
-        print(f"{steps:>5} × {particles:<3} icp '{icp}': {seconds:.3f} s/target ({len(results)} targets)", flush=True)
+        steps, particles, icp, sampler = (text.split(",", 3) + [""])[:4]
+        runs.append((text, base.with_pipeline(pipeline(icp=icp.replace(";", ","), sampler=sampler.replace(";", ","))),
+                     InferenceParams(steps=int(steps), particles=int(particles))))
+    totals: dict[str, dict[str, float]] = {text: defaultdict(float) for text, _, _ in runs}
+    for _ in range(args.rounds):
+        for text, estimator, params in runs:
+            results = run_evaluation(estimator, args.data, "test", params, limit=args.targets, progress=False)
+            images = {(r.scene_id, r.im_id): r for r in results}
+            for r in images.values():
+                totals[text]["total"] += r.seconds / len(results) / args.rounds
+                for stage, s in r.stages.items():
+                    totals[text][stage] += s / len(results) / args.rounds
+    stages = sorted({s for t in totals.values() for s in t if s != "total"})
+    print(f"| config | s/target | {' | '.join(stages)} |")
+    print(f"|---|---|{'---|' * len(stages)}")
+    for text, t in totals.items():
+        print(f"| `{text}` | {t['total']:.3f} | {' | '.join(f'{t[s]:.3f}' for s in stages)} |", flush=True)
     return 0
 
 
