@@ -5,8 +5,10 @@ t in mm, one row per target for the hypothesis chosen by ``--selection``), ``sum
 (ACC-0.1 and AUC per object and on average, for five selection rules: score, latent, joint, single
 particle, oracle; plus each rule's rank correlation with the true ranking of the particles, and its
 ACC-0.1 up to the symmetries of each object's shape, :mod:`model.shape_symmetry`), and
-``recall.png`` (recall against threshold). Each finished image's targets are also kept under
-``targets/`` (:func:`save_records`), so ``--resume`` carries an interrupted run on where it stopped.
+``recall.png`` (recall against threshold). summary.json's ``bop19`` holds BOP19's AR of
+results.csv (:mod:`model.evaluation.bop19`: VSD, MSSD, MSPD, overall and per object). Each
+finished image's targets are also kept under ``targets/`` (:func:`save_records`), so
+``--resume`` carries an interrupted run on where it stopped.
 """
 from __future__ import annotations
 
@@ -370,7 +372,30 @@ def format_table(summary: dict) -> str:
     if summary["second_look"]["share_of_targets"]:
         lines.append(f"second look on {100 * summary['second_look']['share_of_targets']:.1f}% of the targets, "
                      f"leaving out {100 * summary['second_look']['mean_dropped']:.1f}% of their clouds on average")
+    if "bop19" in summary:
+        b = summary["bop19"]
+        lines.append(f"BOP19 AR {b['ar']:.3f} (VSD {b['ar_vsd']:.3f}, MSSD {b['ar_mssd']:.3f}, "
+                     f"MSPD {b['ar_mspd']:.3f}) of results.csv, {b['targets']} targets, {b['instances']} instances")
+        lines.append("  AR per object: " + ", ".join(f"{o} {v['ar']:.3f}" for o, v in b["per_object"].items()))
     return "\n".join(lines)
+
+
+def bop19_summary(data: Path, split: str, csv_path: Path, results: list[TargetResult], limited: bool) -> dict:
+    """BOP19's scores of the results CSV (the pick of each target, scored by its ranking),
+    for summary.json. The targets are the split's (:func:`model.evaluation.bop19.split_targets`);
+    a run cut short by ``--limit`` is scored on the targets it estimated only, since the rest
+    would count as misses."""
+    from .evaluation import bop19
+
+    split_data = bop19.Split(data, split)
+    targets, source = bop19.split_targets(split_data)
+    if limited:
+        estimated = {(r.scene_id, r.im_id, r.obj_id) for r in results}
+        targets = [t for t in targets if (t.scene_id, t.im_id, t.obj_id) in estimated]
+        source += ", only those the run estimated (--limit)"
+    scores = bop19.score(data, split, bop19.read_estimates(csv_path), targets)
+    scores.targets_source = source
+    return scores.as_dict()
 
 
 # ------------------------------------------------------------------------------------- command
@@ -379,6 +404,11 @@ def format_table(summary: dict) -> str:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", type=Path, required=True, help="BOP dataset root (with models/ and the split)")
     p.add_argument("--split", default="test")
+    p.add_argument("--method", choices=("particles", "classical"), default="particles",
+                   help="'particles': the learned model (the default); 'classical': the registration baseline with "
+                        "no training, FPFH + RANSAC + point-to-plane ICP (model.evaluation.classical, needs "
+                        "pip install .[baseline]), one pose per target; the model, pipeline and cache flags are "
+                        "then ignored")
     p.add_argument("--checkpoint", type=Path, default=DEFAULT_CHECKPOINT)
     p.add_argument("--model", default=None, metavar="NAME|DIR",
                    help="a model bundle (particlepose models lists the bundled ones); sets --checkpoint")
@@ -399,6 +429,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--clean-settings", type=settings_of(CleanConfig), default="", metavar="FIELD=VALUE,...",
                    help="mask-cleaning settings over the defaults, e.g. 'rim_ratio=0' (model.data.clean)")
     p.add_argument("--limit", type=int, default=None, help="evaluate only the first N targets")
+    p.add_argument("--bop19", action=argparse.BooleanOptionalAction, default=True,
+                   help="score results.csv by BOP19's AR (VSD, MSSD, MSPD) into summary.json (the default; "
+                        "model.evaluation.bop19)")
     p.add_argument("--resume", action="store_true",
                    help="carry on an interrupted run into the same --out with the same settings: the images it "
                         "finished (OUT/targets) are read back, not estimated again")
@@ -496,6 +529,10 @@ def start_records(out: Path, settings: dict, resume: bool) -> Path:
 def run(args: argparse.Namespace) -> int:
     from .bundle import checkpoint_of
 
+    if args.method == "classical":
+        from .evaluation import classical
+
+        return classical.run(args)
     args.checkpoint = checkpoint_of(args.model, args.checkpoint)
     if args.threads:
         import torch
@@ -528,7 +565,11 @@ def run(args: argparse.Namespace) -> int:
     summary = summarise(results)
     summary["settings"] = settings
     write_csv(args.out / "results.csv", results, params.selection)
+    if args.bop19:
+        summary["bop19"] = bop19_summary(args.data, args.split, args.out / "results.csv", results,
+                                         limited=args.limit is not None)
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
     plot_recall(args.out / "recall.png", results)
     print(format_table(summary))
     return 0
+

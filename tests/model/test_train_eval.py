@@ -91,6 +91,14 @@ def test_evaluate_writes_a_csv_whose_rows_recompute_the_summary(dataset, tmp_pat
         assert v["shape"]["per_object"]["1"] == pytest.approx(v["per_object"]["1"]["acc"])
     assert summary["settings"]["latent_cache_directions"] == 64  # the cache is the default
     assert summary["settings"]["verify"] == asdict(VerifyConfig())  # and so is the depth check
+    # BOP19's AR of the same CSV; make-dataset writes no test_targets_bop19.json, so the targets
+    # are bop_toolkit's rule for it, which is evaluate's: every instance at least 10% visible.
+    bop = summary["bop19"]
+    assert bop["targets_source"].startswith("instances with visib_fract >= 0.1")
+    assert bop["instances"] == len(truth) and bop["estimates"] == len(rows)
+    assert 0.0 <= bop["ar"] <= 1.0
+    assert bop["ar"] == pytest.approx((bop["ar_vsd"] + bop["ar_mssd"] + bop["ar_mspd"]) / 3)
+    assert set(bop["per_object"]) == {str(o) for o in errors}
 
 
 def test_an_interrupted_evaluation_resumes_where_it_stopped_with_the_same_results(dataset, tmp_path, monkeypatch):
@@ -246,6 +254,10 @@ def test_bench_compares_modes_and_drives_the_server(dataset, tmp_path):
         # The server's own stages are inside what the client waited for.
         assert r["inference_ms"] > 0 and r["preprocess_ms"] > 0 and r["queue_ms"] >= 0 and r["outside_ms"] >= 0
         assert r["preprocess_ms"] + r["queue_ms"] + r["inference_ms"] <= r["p99_ms"]
+    # The overhead is the single client's latency beyond the engine's time, the rate the engine's alone.
+    alone, busiest = report["server"]
+    assert report["server_overhead"] == pytest.approx(alone["mean_ms"] / alone["inference_ms"] - 1) and report["server_overhead"] > 0
+    assert report["throughput_vs_engine"] == pytest.approx(busiest["poses_per_s"] * alone["inference_ms"] / 1e3)
     # One table per object, built in part 1 and loaded by the server in part 2.
     assert len(list((tmp_path / "cache").glob("*.safetensors"))) == len(load_models(dataset / "models"))
 

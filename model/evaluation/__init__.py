@@ -1,0 +1,1 @@
+"""How estimates are scored: BOP19's pose errors and recalls."""
