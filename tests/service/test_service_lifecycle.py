@@ -46,6 +46,7 @@ def test_config_file_then_flags(tmp_path):
     ({"max_particles": 512}, "exceeds max_batch_particles"),
     ({"tls_cert": "c.pem"}, "tls_cert and tls_key go together"),
     ({"tracking_start_time": 0.0}, "tracking_start_time must be in (0, 1]"),
+    ({"tracking_particles": 0}, "tracking_particles must be ≥ 1"),
 ])
 def test_bad_settings_are_refused_with_the_reason(values, message):
     with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(")", r"\)").replace("[", r"\[")):

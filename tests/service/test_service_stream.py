@@ -5,7 +5,7 @@ import grpc
 import numpy as np
 import pytest
 
-from client import Frame, InferenceParams, TrackingOptions
+from client import Frame, InferenceParams, PoseClient, TrackingOptions
 from client.convert import frame_to_proto, tracking_to_proto
 from client.stubs import pose_estimator_pb2 as pb
 from model.data.pointcloud import backproject
@@ -58,6 +58,16 @@ def test_warm_start_tracks_from_the_previous_pose(server, client):
     for prev, cur in zip(results, results[1:]):
         # One small step from particles drawn around the previous pose stays near it.
         assert np.linalg.norm(cur.objects[0].best.t - prev.objects[0].best.t) < 0.1
+
+
+def test_a_warm_start_runs_the_servers_tracking_particles_and_a_lost_one_the_requests_own(make_server):
+    server = make_server(tracking_particles=2)
+    with PoseClient(f"127.0.0.1:{server.port}", timeout=30) as c:
+        tracked = list(c.stream(sequence(server, 3), TrackingOptions()))
+        lost = list(c.stream(sequence(server, 2), TrackingOptions(lost_score_ratio=1e-9)))
+    assert [len(r.objects[0].hypotheses) for r in tracked] == [PARAMS.particles, 2, 2]
+    assert [r.objects[0].tracking for r in lost] == ["initialised", "recovered"]
+    assert len(lost[1].objects[0].hypotheses) == PARAMS.particles
 
 
 def test_a_lost_track_falls_back_to_a_full_search(server, client):
