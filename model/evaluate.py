@@ -418,7 +418,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--render-interval", type=int, default=1)
     p.add_argument("--particles", type=int, default=20)
     p.add_argument("--steps", type=int, default=None, help="Langevin steps of a full search (default: the preset's, "
-                   "40 for default and 100 for paper)")
+                   "25 for default and 100 for paper)")
     p.add_argument("--seed", type=int, default=0)
     add_pipeline_arguments(p)
     p.add_argument("--mask-noise", type=mask_noise, default=None, metavar="KIND=PX",
@@ -551,15 +551,24 @@ def run(args: argparse.Namespace) -> int:
                 "second_look": asdict(pipe.second_look) if pipe.second_look else None,
                 "mask_noise": asdict(args.mask_noise) if args.mask_noise else None,
                 "clean": asdict(clean) if clean else None}
+    return evaluate_into(args, lambda: PoseEstimator.from_checkpoint(
+        args.checkpoint, device=args.device, bf16=args.bf16, compile=args.compile,
+        latent_cache=cache_config(args) if args.latent_cache else None).with_pipeline(pipe), params, clean, settings)
+
+
+def evaluate_into(args: argparse.Namespace, make_estimator, params: InferenceParams, clean: CleanConfig | None,
+                  settings: dict) -> int:
+    """Start (or resume) the records of ``settings`` in ``args.out``, run the estimator that
+    ``make_estimator()`` gives (a :class:`PoseEstimator` or anything with its ``estimate_batch``)
+    over the split of ``args``, and write ``results.csv``, ``summary.json`` (with the BOP19 scores
+    unless ``--no-bop19``) and ``recall.png``; print the table. A refused resume returns 2 before
+    any estimator is made (no model loaded, no table built)."""
     try:
         records = start_records(args.out, settings, args.resume)
     except ValueError as e:
         print(f"evaluate: {e}", file=sys.stderr)
         return 2
-    # After the records: a refused resume loads no model and builds no table.
-    estimator = PoseEstimator.from_checkpoint(args.checkpoint, device=args.device, bf16=args.bf16, compile=args.compile,
-                                              latent_cache=cache_config(args) if args.latent_cache else None
-                                              ).with_pipeline(pipe)
+    estimator = make_estimator()
     results = run_evaluation(estimator, args.data, args.split, params, limit=args.limit, mask_noise=args.mask_noise,
                              clean=clean, records=records)
     summary = summarise(results)

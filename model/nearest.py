@@ -5,10 +5,11 @@ pose. A search for it compares every observed point with every model point of ev
 which on two CPU cores cost more than the whole Langevin run. Here that search is done once per
 object, ahead of time: for each of 14 viewing directions (the cube's 6 faces and 8 corners), a grid
 over the object's box, grown by a margin, holds in each cell the index of the nearest cloud point
-whose normal faces that direction. A pose reads its matches from the grid of the direction nearest
-its own view of the object, one gather per observed point, on a CPU or a GPU alike. What the
-nearest direction gets wrong is at the silhouette, where a point may face one and not the other;
-ICP's step (:func:`~model.refine.icp_step`) drops the pairs that do not face the camera.
+that can face a camera seen in about that direction. A pose reads its matches from the grid of the direction nearest
+its own view of the object, one gather per observed point, on a CPU or a GPU alike. A grid keeps
+every point that faces some view nearer its direction than any other, so a point the camera sees
+is never left out; a matched point the camera does not see at the pose is dropped by ICP's step
+(:func:`~model.refine.icp_step`).
 
 Example:
     >>> points = torch.tensor([[0.0, 0, 0], [0.0, 0, 1]])      # a thin plate's two sides, 1 apart
@@ -31,15 +32,19 @@ from scipy.spatial import cKDTree
 
 MARGIN = 0.25  # diameters the grid reaches beyond the object's box, so a pose a few cm off still reads it
 RESOLUTION = 64  # cells along the longest side of the grid
-# The cube's 6 face and 8 corner directions: every viewing direction is within 55° of one.
+# The cube's 6 face and 8 corner directions: every viewing direction is within 36.2° of one.
 VIEWS = torch.nn.functional.normalize(torch.tensor(
     [v for v in itertools.product((-1.0, 0.0, 1.0), repeat=3) if sum(map(abs, v)) in (1.0, 3.0)]), dim=-1)
+# A direction's grid holds every point that faces some view nearer it than any other direction:
+# n·v > −sin 36.2°. Leaving out a point the camera sees would pair its observed points with the
+# wrong surface; a point kept that the camera does not see only loses its pairs (icp_step drops them).
+REACH = float(np.sin(np.radians(36.2)))
 
 
 @dataclass(frozen=True)
 class NearestField:
     """``index (V, D, H, W)`` int: for each of :data:`VIEWS` and each cell centre ``lo + i × step``
-    (z, y, x order), the cloud point nearest it among those facing that view; ``lo, hi (3,)`` bound
+    (z, y, x order), the cloud point nearest it among those that can face that view (:data:`REACH`); ``lo, hi (3,)`` bound
     the grid in object coordinates (x, y, z)."""
 
     index: torch.Tensor
@@ -65,7 +70,7 @@ def nearest_field(points: torch.Tensor, normals: torch.Tensor, margin: float = M
     dtype = torch.int16 if len(pts) <= torch.iinfo(torch.int16).max else torch.int32
     grids = []
     for view in VIEWS.double().numpy():
-        facing = np.flatnonzero(nrm @ view > 0)
+        facing = np.flatnonzero(nrm @ view > -REACH)
         if len(facing) == 0:  # a cloud with no point facing this way (an open sheet): its nearest of all
             facing = np.arange(len(pts))
         _, nearest = cKDTree(pts[facing]).query(cells, workers=-1)

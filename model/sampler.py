@@ -77,7 +77,8 @@ class SamplerConfig:
     # ``rank_times``, a Monte-Carlo bound on the pose's negative log-likelihood under the model.
     rank_units: Literal["score", "noise", "denoising"] = "denoising"
     rank_times: tuple[float, ...] = (0.02, 0.05, 0.1)
-    rank_draws: int = 4
+    # 2 since 2026-12-21 (4 before), chosen with the default pipeline's 25 steps (model.pipeline).
+    rank_draws: int = 2
 
     def __post_init__(self):
         if self.steps < 1:

@@ -90,7 +90,7 @@ class ServerConfig:
     min_scene_points: int = _opt(16, "fewer valid depth pixels under a mask fail that object")
     default_particles: int = _opt(20, "particles when a request leaves it unset")
     default_steps: int | None = _opt(None, "Langevin steps when a request leaves it unset (unset: the preset's, "
-                                           "40 for default and 100 for paper)")
+                                           "25 for default and 100 for paper)")
     default_render_interval: int = _opt(1, "rendering interval k when a request leaves it unset")
     default_selection: str | None = _opt(None, "selection rule when a request leaves it unset: score, latent or "
                                                "joint (unset: the preset's, joint for default and score for paper)")

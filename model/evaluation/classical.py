@@ -35,7 +35,6 @@ Open3D is an optional dependency (``pip install .[baseline]``), imported when fi
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -264,12 +263,11 @@ class ClassicalEstimator:
 
 def run(args: argparse.Namespace) -> int:
     """``--method classical``: the registration baseline (:mod:`model.evaluation.classical`) through
-    :func:`run_evaluation`, scored and written as the learned model's runs are."""
+    :func:`~model.evaluate.evaluate_into`, scored and written as the learned model's runs are."""
     from model.config import from_settings
     from model.data.clean import CleanConfig
     from model.engine import InferenceParams
-    from model.evaluate import (bop19_summary, format_table, plot_recall, run_evaluation, start_records, summarise,
-                                write_csv)
+    from model.evaluate import evaluate_into
 
     try:
         estimator = ClassicalEstimator(ClassicalConfig(), seed=args.seed)
@@ -284,20 +282,4 @@ def run(args: argparse.Namespace) -> int:
                 "selection": params.selection, "data": str(args.data), "split": args.split,
                 "mask_noise": asdict(args.mask_noise) if args.mask_noise else None,
                 "clean": asdict(clean) if clean else None}
-    try:
-        records = start_records(args.out, settings, args.resume)
-    except ValueError as e:
-        print(f"evaluate: {e}", file=sys.stderr)
-        return 2
-    results = run_evaluation(estimator, args.data, args.split, params, limit=args.limit, mask_noise=args.mask_noise,
-                             clean=clean, records=records)
-    summary = summarise(results)
-    summary["settings"] = settings
-    write_csv(args.out / "results.csv", results, params.selection)
-    if args.bop19:
-        summary["bop19"] = bop19_summary(args.data, args.split, args.out / "results.csv", results,
-                                         limited=args.limit is not None)
-    (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
-    plot_recall(args.out / "recall.png", results)
-    print(format_table(summary))
-    return 0
+    return evaluate_into(args, lambda: estimator, params, clean, settings)

@@ -249,3 +249,41 @@ def test_a_handle_beside_the_body_stays_and_a_blob_farther_off_goes():
     result = clean_mask(depth, mask, CAM, diameter_m=0.3, config=CleanConfig(plane_min_inliers=1.1))
     assert result.mask[55:61, 83:89].all()
     assert not result.mask[55:61, 110:116].any()
+
+
+def test_the_support_planes_ransac_is_the_loop_it_replaces():
+    """All hypotheses are counted at once; a loop over the same draws, keeping only a strictly
+    better plane, must find the same one. The crafted ring: a floor of grid points (its hypotheses
+    all tie: the first of them wins), a wall with fewer, and more points exactly at their tolerance
+    of it (not within it: the wall would win if they were), a repeated point (degenerate triples)
+    and outliers."""
+    from model.data.clean import _ransac
+
+    def loop(points, tolerance, rng, iterations):
+        best, best_count = None, 0
+        for _ in range(iterations):
+            p = points[rng.choice(len(points), 3, replace=False)]
+            n = np.cross(p[1] - p[0], p[2] - p[0])
+            norm = np.linalg.norm(n)
+            if norm < 1e-12:
+                continue
+            n /= norm
+            inliers = int((np.abs((points - p[0]) @ n) < tolerance).sum())
+            if inliers > best_count:
+                best, best_count = (n, p[0]), inliers
+        return best
+
+    rng = np.random.default_rng(1)
+    u, v = np.meshgrid(np.linspace(-0.2, 0.2, 15), np.linspace(-0.1, 0.1, 10))
+    floor = np.column_stack([u.ravel(), v.ravel(), np.full(u.size, 0.75)])  # 150 points
+    wall = np.column_stack([np.full(130, 0.5), rng.uniform(-0.1, 0.1, 130), rng.uniform(0.8, 1.0, 130)])
+    edge = wall[:40].copy()
+    edge[:, 0] += rng.uniform(0.001, 0.004, len(edge))
+    outliers = rng.uniform([-0.2, -0.1, 0.5], [0.2, 0.1, 1.0], (40, 3))
+    points = np.concatenate([floor, wall, edge, np.repeat(outliers[:1], 20, axis=0), outliers])
+    tolerance = np.full(len(points), 0.005)
+    tolerance[len(floor) + len(wall):][:len(edge)] = edge[:, 0] - 0.5  # the wall's distance, exactly
+    for seed in range(20):
+        got = _ransac(points, tolerance, np.random.default_rng(seed), 64)
+        want = loop(points, tolerance, np.random.default_rng(seed), 64)
+        assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])

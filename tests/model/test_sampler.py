@@ -36,7 +36,7 @@ def test_latent_transform_equals_reencoding_while_visible_set_is_unchanged(tiny_
     assert (moved - z2).norm() / z2.norm() < 1e-5
 
 
-@pytest.mark.parametrize("k, expected", [(1, 101 + 1 + 12), (10, 11 + 1), (7, 15 + 1)])
+@pytest.mark.parametrize("k, expected", [(1, 101 + 1 + 6), (10, 11 + 1), (7, 15 + 1)])
 def test_render_interval_sets_the_number_of_encoder_calls(estimator, box_object, box_scene, k, expected):
     calls = []
     estimator.model.encoder.register_forward_hook(lambda module, args, out: calls.append(len(args[0])))
@@ -44,7 +44,7 @@ def test_render_interval_sets_the_number_of_encoder_calls(estimator, box_object,
     result = estimator.estimate(EstimationRequest(box_scene, box_object, params))
     # One scene encode plus ⌊100/k⌋ + 1 object renders of all 3 particles, and the refined poses
     # once more (ICP moved them off the last render); at k = 1 the denoising ranking renders its
-    # 3 × 4 draws too, at k > 1 it moves the refined poses' render.
+    # 3 × 2 draws too, at k > 1 it moves the refined poses' render.
     assert calls == [1] + [3] * expected
     assert result.object_encodes == expected
 
@@ -227,7 +227,7 @@ def test_at_k_above_one_the_refined_poses_are_rendered_again():
 def test_presets_set_their_full_search_steps():
     from model.pipeline import pipeline
 
-    assert pipeline("default").steps == InferenceParams().steps == 40
+    assert pipeline("default").steps == InferenceParams().steps == 25
     assert pipeline("paper").steps == 100  # the paper's standard inference configuration
     assert pipeline("paper", sampler="noise_scale=0.1").steps == 100
 

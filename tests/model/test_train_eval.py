@@ -242,8 +242,8 @@ def test_bench_compares_modes_and_drives_the_server(dataset, tmp_path):
         assert sum(stages.values()) <= r["seconds_per_pose"]
     assert modes["cache"]["stage_seconds_per_pose"]["icp"] > 0
     # Object encodes per pose: ⌊L/k⌋ + 1 when rendering, the refined poses once more, and at k = 1
-    # the ranking's 12 draws; none with the cache.
-    assert modes["k1"]["encodes_per_pose"] == 13 + 1 + 12 and modes["k10"]["encodes_per_pose"] == 2 + 1
+    # the ranking's 6 draws; none with the cache.
+    assert modes["k1"]["encodes_per_pose"] == 13 + 1 + 6 and modes["k10"]["encodes_per_pose"] == 2 + 1
     assert modes["cache"]["encodes_per_pose"] == 0 and modes["cache"]["table_build_s_per_object"] > 0
     assert all(r["targets"] == 2 and 0 <= r["acc_score"] <= r["acc_oracle"] <= 1 for r in modes.values())
     assert report["cache_speedup_vs_k1"] == pytest.approx(

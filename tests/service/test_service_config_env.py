@@ -70,7 +70,7 @@ def test_refine_and_verify_are_the_presets_unless_set_by_flag_file_or_environmen
 def test_unset_default_steps_are_the_presets_and_bounded_by_max_steps():
     from server.config import ServerConfig
 
-    assert ServerConfig().full_search_steps == 40 and ServerConfig(preset="paper").full_search_steps == 100
+    assert ServerConfig().full_search_steps == 25 and ServerConfig(preset="paper").full_search_steps == 100
     assert ServerConfig(preset="paper", default_steps=7).full_search_steps == 7
     with pytest.raises(ConfigError, match="default_steps 100 exceeds max_steps 60"):
         ServerConfig(preset="paper", max_steps=60)

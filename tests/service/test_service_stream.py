@@ -53,8 +53,8 @@ def test_warm_start_tracks_from_the_previous_pose(server, client):
     assert [r.objects[0].tracking for r in results] == ["initialised", "tracked", "tracked", "tracked"]
     # Render interval 1: the full search encodes at each of its 6 steps and at the end (7); each
     # warm start runs ceil(0.15 × 6) = 1 step, so 2 encodes; each run renders its refined poses
-    # once more, and its ranking renders 3 × 4 draws.
-    assert server.estimator.object_encodes - encodes_before == (7 + 1 + 12) + 3 * (2 + 1 + 12)
+    # once more, and its ranking renders 3 × 2 draws.
+    assert server.estimator.object_encodes - encodes_before == (7 + 1 + 6) + 3 * (2 + 1 + 6)
     for prev, cur in zip(results, results[1:]):
         # One small step from particles drawn around the previous pose stays near it.
         assert np.linalg.norm(cur.objects[0].best.t - prev.objects[0].best.t) < 0.1
