@@ -5,8 +5,9 @@ pose. A search for it compares every observed point with every model point of ev
 which on two CPU cores cost more than the whole Langevin run. Here that search is done once per
 object, ahead of time: for each of 14 viewing directions (the cube's 6 faces and 8 corners), a grid
 over the object's box, grown by a margin, holds in each cell the index of the nearest cloud point
-that can face a camera seen in about that direction. A pose reads its matches from the grid of the direction nearest
-its own view of the object, one gather per observed point, on a CPU or a GPU alike. A grid keeps
+that can face a camera seen in about that direction. A pose reads its matches from the grid of the
+direction nearest its own view of the object, one gather per observed point, on a CPU or a GPU
+alike. A grid keeps
 every point that faces some view nearer its direction than any other, so a point the camera sees
 is never left out; a matched point the camera does not see at the pose is dropped by ICP's step
 (:func:`~model.refine.icp_step`).
@@ -44,8 +45,8 @@ REACH = float(np.sin(np.radians(36.2)))
 @dataclass(frozen=True)
 class NearestField:
     """``index (V, D, H, W)`` int: for each of :data:`VIEWS` and each cell centre ``lo + i × step``
-    (z, y, x order), the cloud point nearest it among those that can face that view (:data:`REACH`); ``lo, hi (3,)`` bound
-    the grid in object coordinates (x, y, z)."""
+    (z, y, x order), the cloud point nearest it among those that can face that view
+    (:data:`REACH`); ``lo, hi (3,)`` bound the grid in object coordinates (x, y, z)."""
 
     index: torch.Tensor
     lo: torch.Tensor
@@ -109,8 +110,8 @@ def view_index(toward_camera: torch.Tensor) -> torch.Tensor:
 
 
 def nearest_points(pack: FieldPack, which: torch.Tensor, view: torch.Tensor, local: torch.Tensor) -> torch.Tensor:
-    """The index of the cloud point nearest each point ``local (P, N, 3)`` among those facing
-    ``view (P,)`` long (:func:`view_index`), in the object ``which (P,)`` long of the pack, object
+    """The index of the cloud point nearest each point ``local (P, N, 3)`` among those that can
+    face ``view (P,)`` long (:func:`view_index`), in the object ``which (P,)`` long of the pack, object
     coordinates, read from the grid cell the point falls in. A point outside the grid reads its
     nearest border cell. ``-> (P, N)`` long."""
     lo, hi, size = pack.lo[which][:, None], pack.hi[which][:, None], pack.size[which][:, None]

@@ -39,9 +39,11 @@ from .se3 import so3_exp, transform_points
 
 @dataclass(frozen=True)
 class RefineConfig:
-    # How each observed point finds its model point: 'lookup' reads it from the object's distance
-    # field (model.residual), O(1) a point on any device; 'search' compares it with every
-    # camera-facing model point, exact among them, O(M) a point.
+    # How each observed point finds its model point: 'lookup' reads it from the object's
+    # nearest-point field (model.nearest), O(1) a point on any device; 'search' compares it with
+    # every camera-facing model point, exact among them, O(M) a point. model_points,
+    # polish_model_points and batch_particles apply to the search only: a lookup reads the whole
+    # object cloud and holds no particles × points matrix.
     match: Literal["lookup", "search"] = "lookup"
     iterations: int = 10
     trim: float = 2.5  # pairs farther than trim × the median pair distance are dropped
@@ -186,11 +188,11 @@ def icp(
     or ``(P, M, 3)`` per pose, so that the particles of several requests and objects refine in one
     batch (a cloud padded with repeats of its own points matches as it would unpadded). ``fields``:
     the objects' nearest-point fields (:mod:`model.nearest`) and which of them each pose's is,
-    ``(FieldPack, (P,) long)``,
-    needed where ``config.match`` is ``'lookup'``. Returns refined ``R, t``.
+    ``(FieldPack, (P,) long)``, needed where ``config.match`` is ``'lookup'``. Returns refined
+    ``R, t``.
     """
     if config.match == "lookup" and fields is None:
-        raise ValueError("icp: match='lookup' needs the objects' distance fields")
+        raise ValueError("icp: match='lookup' needs the objects' nearest-point fields (model.nearest)")
     if config.match == "search" and len(R) > config.batch_particles:
         per_pose = points.dim() == 3
         chunks = [icp(scene[i:j], points[i:j] if per_pose else points, normals[i:j] if per_pose else normals,

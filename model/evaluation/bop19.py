@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image as PILImage
 
+from ..data.objects import MODELS_INFO, model_filename, read_models_info
 from .raster import render_depths, window_of
 
 VSD_DELTA = 15.0  # mm: the visibility tolerance of BOP19 (5 for ITODD, which this project does not use)
@@ -324,7 +325,7 @@ def load_model(folder: Path, obj_id: int, info: dict) -> Model:
     """One object of a BOP models folder (``obj_XXXXXX.ply`` in mm) with its checked symmetries."""
     import trimesh
 
-    path = folder / f"obj_{obj_id:06d}.ply"
+    path = folder / model_filename(obj_id)
     if not path.is_file():
         raise ValueError(f"mesh {path} of object {obj_id} is missing")
     mesh = trimesh.load(path, file_type="ply", process=False, force="mesh")
@@ -452,10 +453,10 @@ class Split:
         self.dir = self.root / split
         folder = models_folder(self.root)
         self._models_dir = folder
-        info_path = folder / "models_info.json"
+        info_path = folder / MODELS_INFO
         if not info_path.is_file():
             raise ValueError(f"{info_path} is missing")
-        self._info = {int(k): v for k, v in json.loads(info_path.read_text()).items()}
+        self._info = read_models_info(info_path)
         self._models: dict[int, Model] = {}
         self._scenes: dict[int, tuple[dict, dict, dict | None]] = {}
 
@@ -467,7 +468,7 @@ class Split:
     def model(self, obj_id: int) -> Model:
         if obj_id not in self._models:
             if obj_id not in self._info:
-                raise ValueError(f"object {obj_id} is not in {self._models_dir / 'models_info.json'}")
+                raise ValueError(f"object {obj_id} is not in {self._models_dir / MODELS_INFO}")
             self._models[obj_id] = load_model(self._models_dir, obj_id, self._info[obj_id])
         return self._models[obj_id]
 
