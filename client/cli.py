@@ -33,11 +33,14 @@ def _add_params(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--selection", choices=tuple(SELECTIONS))
     group.add_argument("--hypotheses", type=int, help="hypotheses per object (0: all particles)")
     group.add_argument("--seed", type=int)
+    group.add_argument("--modes", type=int, default=0,
+                       help="modes per object: the poses the depth tells apart (0: the server's default)")
 
 
 def _params(args: argparse.Namespace) -> InferenceParams:
     return InferenceParams(particles=args.particles, steps=args.steps, render_interval=args.render_interval,
-                           selection=args.selection, num_hypotheses=args.hypotheses, seed=args.seed)
+                           selection=args.selection, num_hypotheses=args.hypotheses, seed=args.seed,
+                           max_modes=args.modes)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -168,6 +171,8 @@ def main(argv: list[str] | None = None) -> int:
                               "model_version": info.model_version, "device": info.device,
                               "limits": info.limits.__dict__, "defaults": info.defaults.__dict__,
                               "tracking_defaults": info.tracking_defaults.__dict__,
+                              "protocol_revision": info.protocol_revision,
+                              "mode_tolerances": info.mode_tolerances.__dict__ if info.mode_tolerances else None,
                               "objects": [o.name for o in info.objects]}, indent=2))
             return 0
     except PoseServiceError as e:

@@ -20,6 +20,8 @@ from .types import (
     FrameResult,
     Hypothesis,
     InferenceParams,
+    Mode,
+    ModeTolerances,
     ObjectInfo,
     ObjectResult,
     ServerInfo,
@@ -31,7 +33,7 @@ from .types import (
 MaskEncoding = Literal["png", "raw"]
 
 # The protocol revision this package speaks (ServerInfo.protocol_revision; the .proto's notes).
-PROTOCOL_REVISION = 4
+PROTOCOL_REVISION = 5
 SELECTIONS: dict[str, int] = {"score": pb.SELECTION_RULE_SCORE, "latent": pb.SELECTION_RULE_LATENT,
                               "joint": pb.SELECTION_RULE_JOINT}
 RANK_KEY_KINDS: dict[str, int] = {
@@ -46,6 +48,7 @@ TRACKING_STATES: dict[int, str] = {
     pb.TRACKING_STATE_INITIALISED: "initialised",
     pb.TRACKING_STATE_TRACKED: "tracked",
     pb.TRACKING_STATE_RECOVERED: "recovered",
+    pb.TRACKING_STATE_RESET: "reset",
 }
 _STATUS_CODES = {code.value[0]: code for code in grpc.StatusCode}
 
@@ -90,6 +93,7 @@ def params_to_proto(params: InferenceParams) -> pb.InferenceParams:
         msg.num_hypotheses = params.num_hypotheses
     if params.seed is not None:
         msg.seed = params.seed
+    msg.max_modes = params.max_modes
     return msg
 
 
@@ -102,6 +106,7 @@ def params_from_proto(msg: pb.InferenceParams) -> InferenceParams:
         selection=selection,  # type: ignore[arg-type]
         num_hypotheses=msg.num_hypotheses if msg.HasField("num_hypotheses") else None,
         seed=msg.seed if msg.HasField("seed") else None,
+        max_modes=msg.max_modes,
     )
 
 
@@ -165,6 +170,14 @@ def _hypothesis(msg: pb.Hypothesis) -> Hypothesis:
                       fit_residual=msg.fit_residual)
 
 
+def _mode(msg: pb.Mode) -> Mode:
+    R, t = pose_from_proto(msg.pose)
+    return Mode(R=R, t=t, rank=msg.rank, rank_key=msg.rank_key, hypothesis_rank=msg.hypothesis_rank,
+                support=msg.support, fit_residual=msg.fit_residual,
+                free_space_violation=msg.free_space_violation if msg.HasField("free_space_violation") else None,
+                indistinguishable_from=tuple(msg.indistinguishable_from))
+
+
 def object_result_from_proto(msg: pb.ObjectResult) -> ObjectResult:
     return ObjectResult(
         object_id=msg.object_id,
@@ -177,6 +190,7 @@ def object_result_from_proto(msg: pb.ObjectResult) -> ObjectResult:
         violations=violations_from_status(msg.status),
         object_renders=msg.object_renders,
         second_look_dropped=msg.second_look_dropped,
+        modes=[_mode(m) for m in msg.modes],
     )
 
 
@@ -223,6 +237,9 @@ def server_info_from_proto(msg: pb.ServerInfo) -> ServerInfo:
         tracking_defaults=tracking_from_proto(msg.tracking_defaults),
         protocol_revision=msg.protocol_revision,
         preset=msg.preset,
+        mode_tolerances=ModeTolerances(msg.mode_tolerances.rotation_deg, msg.mode_tolerances.translation,
+                                       msg.mode_tolerances.residual, msg.mode_tolerances.violation)
+        if msg.HasField("mode_tolerances") else None,
     )
 
 
@@ -234,6 +251,12 @@ def result_to_dict(result: FrameResult) -> dict:
                 "denoising_error": h.denoising_error, "latent_distance": h.latent_distance,
                 "free_space_violation": h.free_space_violation, "fit_residual": h.fit_residual}
 
+    def mode(m: Mode) -> dict:
+        return {"rank": m.rank, "R": m.R.reshape(9).tolist(), "t": m.t.tolist(), "rank_key": m.rank_key,
+                "hypothesis_rank": m.hypothesis_rank, "support": m.support, "fit_residual": m.fit_residual,
+                "free_space_violation": m.free_space_violation,
+                "indistinguishable_from": list(m.indistinguishable_from)}
+
     def obj(o: ObjectResult) -> dict:
         return {
             "object_id": o.object_id, "instance": o.instance,
@@ -242,6 +265,7 @@ def result_to_dict(result: FrameResult) -> dict:
             "tracking": o.tracking, "scene_points": o.scene_points, "second_look_dropped": o.second_look_dropped,
             "selected": hyp(o.best) if o.best else None,
             "hypotheses": [hyp(h) for h in o.hypotheses],
+            "modes": [mode(m) for m in o.modes],
         }
 
     return {

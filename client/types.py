@@ -16,7 +16,8 @@ import numpy as np
 DepthUnit = Literal["m", "mm"]
 Selection = Literal["score", "latent", "joint"]
 # "" when the frame was not tracked (EstimatePose, or a stream without warm start).
-TrackingState = Literal["", "initialised", "tracked", "recovered"]
+# "reset": the frame's image size or intrinsics changed, the track started again with a full search.
+TrackingState = Literal["", "initialised", "tracked", "recovered", "reset"]
 # What Hypothesis.rank_key is (the proto's RankKeyKind).
 RankKeyKind = Literal["", "denoising_error", "score_norm", "noise_norm", "latent_distance", "joint"]
 
@@ -66,6 +67,7 @@ class InferenceParams:
     selection: Selection | None = None
     num_hypotheses: int | None = None  # 0 returns every particle
     seed: int | None = None
+    max_modes: int = 0  # modes returned per object; 0: the server's default
 
 
 @dataclass(frozen=True)
@@ -126,6 +128,32 @@ class Hypothesis:
 
 
 @dataclass(frozen=True)
+class Mode:
+    """Hypotheses within the server's tolerances of each other (ServerInfo.mode_tolerances), up to
+    the object's symmetries: one pose as far as the depth goes."""
+
+    R: np.ndarray  # (3, 3), the pose of the mode's best-ranked hypothesis
+    t: np.ndarray  # (3,), metres
+    rank: int  # 1 for the first mode, whose pose is the selected one
+    rank_key: float  # its pose's Hypothesis.rank_key
+    hypothesis_rank: int  # its pose's Hypothesis.rank
+    support: int  # particles in the mode
+    fit_residual: float  # metres
+    free_space_violation: float | None
+    # The ranks of the other modes that fit the depth as well within the sensor's noise: only
+    # another cue (colour, a grasp that works for all) can choose between them.
+    indistinguishable_from: tuple[int, ...] = ()
+
+
+@dataclass(frozen=True)
+class ModeTolerances:
+    rotation_deg: float  # one mode within this rotation, up to the object's symmetries ...
+    translation: float  # ... and this distance between object centres, in diameters
+    residual: float  # indistinguishable: fit residuals within this share of the smaller ...
+    violation: float  # ... and free-space violations within this much
+
+
+@dataclass(frozen=True)
 class ObjectResult:
     object_id: int
     instance: int
@@ -138,6 +166,7 @@ class ObjectResult:
     object_renders: int = 0  # render-and-encode passes over this object's particles (0 with the latent cache)
     # Share of the scene cloud the server's second look left out before estimating again (0: none)
     second_look_dropped: float = 0.0
+    modes: list[Mode] = field(default_factory=list)  # best first; empty from a server before revision 5
 
     @property
     def ok(self) -> bool:
@@ -216,3 +245,4 @@ class ServerInfo:
     tracking_defaults: TrackingOptions
     protocol_revision: int = 0  # 0: a server from before revision 2 (score_norm held the ranking key)
     preset: str = ""
+    mode_tolerances: ModeTolerances | None = None  # None from a server before revision 5

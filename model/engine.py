@@ -30,6 +30,7 @@ from .latent_cache import (
     LatentCacheConfig, LatentTable, build_table, encoder_digest, load_or_build, posed_latents, table_key,
     with_shipped_tables,
 )
+from .modes import ModeConfig, ModeShape, find_modes, first
 from .network import ScoreModel, encoders
 from .pipeline import PRESETS, Pipeline
 from .render import partial_render
@@ -50,13 +51,15 @@ class InferenceParams:
     selection: str = "joint"
     num_hypotheses: int = 0  # 0 returns every particle
     seed: int = 0
+    max_modes: int = 0  # 0 returns every mode (model.modes)
 
     def __post_init__(self):
         for name in ("particles", "steps", "render_interval"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be ≥ 1, got {getattr(self, name)}")
-        if self.num_hypotheses < 0:
-            raise ValueError(f"num_hypotheses must be ≥ 0, got {self.num_hypotheses}")
+        for name in ("num_hypotheses", "max_modes"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be ≥ 0, got {getattr(self, name)}")
         if self.selection not in RULES:
             raise ValueError(f"selection must be one of {RULES}, got '{self.selection}'")
 
@@ -65,11 +68,14 @@ class InferenceParams:
 class ObjectCloud:
     """An object's surface samples in its own frame, metres. ``points, normals (M, 3)``.
     ``source`` names what they were sampled from (:meth:`of`); latent tables are keyed by it where
-    it is set, by the samples' bytes where not."""
+    it is set, by the samples' bytes where not. ``shape``: its centre, diameter and symmetries, by
+    which the particles are grouped into modes (:mod:`model.modes`); ``None`` takes them from the
+    samples, without symmetries."""
 
     points: np.ndarray
     normals: np.ndarray
     source: str = ""
+    shape: ModeShape | None = None
 
     @classmethod
     def of(cls, model: ObjectModel, max_points: int) -> "ObjectCloud":
@@ -79,7 +85,7 @@ class ObjectCloud:
         points, normals = object_cloud(model, max_points)
         # Tables of a coarse mesh's face centroids, cached before 2026-12-18, must not be reused.
         drawn = "/surface" if is_coarse(model, max_points) else ""
-        return cls(points, normals, source=f"{model.digest}/{max_points}{drawn}")
+        return cls(points, normals, source=f"{model.digest}/{max_points}{drawn}", shape=ModeShape.of(model))
 
     def __post_init__(self):
         for name in ("points", "normals"):
@@ -94,12 +100,16 @@ class ObjectCloud:
 class WarmStart:
     """Start the diffusion at ``start_time`` around a known pose ``(R (3, 3), t (3,) m)`` (camera
     frame) and run ``steps`` steps from there, instead of the full search from the prior (tracking:
-    the noise level then matches how far the object can have moved since the last frame)."""
+    the noise level then matches how far the object can have moved since the last frame).
+    ``others``: more poses ``(R, t)`` the particles start around, in turn after the first (the
+    modes the last frame could not tell from the first), so that a frame that does tell them
+    apart can switch; the first pose takes the remainder."""
 
     R: np.ndarray
     t: np.ndarray
     start_time: float
     steps: int
+    others: tuple[tuple[np.ndarray, np.ndarray], ...] = ()
 
     def __post_init__(self):
         if not 0.0 < self.start_time <= 1.0:
@@ -148,6 +158,15 @@ class Hypothesis:
     fit_residual: float = 0.0  # observed points to the posed model, capped mean, metres (model.residual)
 
 
+@dataclass(frozen=True)
+class PoseMode:
+    """A group of near-identical hypotheses (:mod:`model.modes`)."""
+
+    hypothesis: Hypothesis  # the mode's pose: its best-ranked particle
+    support: int  # particles in the mode
+    indistinguishable_from: tuple[int, ...]  # indices in EstimationResult.modes of the modes that fit as well
+
+
 @dataclass
 class EstimationResult:
     """``object_encodes`` counts the render-and-encode passes over the request's particles that it
@@ -165,6 +184,8 @@ class EstimationResult:
     # Share of the scene cloud the second look left out (model.second_look); 0.0 where the first
     # estimate stood or there was no second look.
     second_look_dropped: float = 0.0
+    # Every particle's pose grouped into modes, best first, at most the request's max_modes
+    modes: list[PoseMode] = field(default_factory=list)
 
     @property
     def rank_key_kind(self) -> str:
@@ -215,6 +236,11 @@ class PoseEstimator:
         second_look: estimate again on the points the first estimate's best poses explain, where
             it leaves enough of the cloud unexplained (:mod:`model.second_look`). ``None``
             answers with the first estimate.
+        modes: the tolerances by which the ranked particles are grouped into modes, and modes
+            told indistinguishable (:mod:`model.modes`).
+        light_warm_starts: a warm start (tracking) leaves out the polish and the second look: its
+            particles start around the last frame's modes, refined by then, and a lost track
+            falls back to a full search with both.
     """
 
     def __init__(
@@ -229,6 +255,8 @@ class PoseEstimator:
         refine: RefineConfig | None = RefineConfig(),
         verify: VerifyConfig | None = VerifyConfig(),
         second_look: SecondLookConfig | None = None,
+        modes: ModeConfig = ModeConfig(),
+        light_warm_starts: bool = True,
     ):
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
@@ -243,6 +271,8 @@ class PoseEstimator:
         self.refine = refine
         self.verify = verify
         self.second_look = second_look
+        self.modes = modes
+        self.light_warm_starts = light_warm_starts
         self._tables: dict[bytes, LatentTable] = {}  # object cloud bytes -> its table
         self._fields: dict[bytes, DistanceField] = {}  # object cloud bytes -> its distance field
         self._nearest_fields: dict[bytes, NearestField] = {}  # object cloud bytes -> its ICP matches
@@ -369,11 +399,13 @@ class PoseEstimator:
             return results
         again, where = [], []
         for i, (req, res) in enumerate(zip(requests, results)):
+            if req.warm_start is not None and self.light_warm_starts:
+                continue
             keep = self._second_cloud(req, res)
             if keep is not None:
                 again.append(dataclasses.replace(req, scene_points=np.asarray(req.scene_points)[keep]))
                 where.append((i, 1.0 - float(keep.mean())))
-        for (i, dropped), res in zip(where, self._estimate_batch(again)):
+        for (i, dropped), res in zip(where, self._estimate_batch(again) if again else []):
             first = results[i]
             res.seconds += first.seconds
             res.stage_seconds = {k: v + first.stage_seconds.get(k, 0.0) for k, v in res.stage_seconds.items()}
@@ -404,7 +436,10 @@ class PoseEstimator:
             start = time.perf_counter()
             sampler = dataclasses.replace(self.sampler, steps=steps, render_interval=k)
             diffusion = dataclasses.replace(self.config.diffusion, t_max=start_time)
-            outputs = self._run([requests[i] for i in indices], sampler, diffusion)
+            refine = self.refine
+            if refine is not None and self.light_warm_starts and requests[indices[0]].warm_start is not None:
+                refine = dataclasses.replace(refine, polish=0)  # a lost track gets the full search
+            outputs = self._run([requests[i] for i in indices], sampler, diffusion, refine)
             seconds = time.perf_counter() - start
             for i, out in zip(indices, outputs):
                 out.seconds = seconds
@@ -412,7 +447,8 @@ class PoseEstimator:
         return results  # type: ignore[return-value]
 
     def _run(
-        self, requests: list[EstimationRequest], sampler: SamplerConfig, diffusion: DiffusionConfig
+        self, requests: list[EstimationRequest], sampler: SamplerConfig, diffusion: DiffusionConfig,
+        refine: RefineConfig | None,
     ) -> list[EstimationResult]:
         cfg = self.config
         unit = cfg.cloud.unit_m
@@ -428,10 +464,12 @@ class PoseEstimator:
             if req.warm_start is None:
                 R, t = initial_particles(n, sampler, diffusion, gen)
             else:
-                # Forward-noised copies of the given pose at the start time.
+                # Forward-noised copies of the given poses at the start time.
                 ws = req.warm_start
-                R_prior = torch.as_tensor(ws.R, dtype=torch.float32).expand(n, 3, 3)
-                t_prior = (torch.as_tensor(ws.t, dtype=torch.float32) / unit - centroid).expand(n, 3)
+                poses = [(ws.R, ws.t), *ws.others]
+                pick = torch.arange(n) % len(poses)
+                R_prior = torch.as_tensor(np.stack([R for R, _ in poses]), dtype=torch.float32)[pick]
+                t_prior = torch.as_tensor(np.stack([t for _, t in poses]), dtype=torch.float32)[pick] / unit - centroid
                 R, t, _ = perturb(R_prior, t_prior, torch.full((n,), diffusion.t_max), diffusion, gen)
             R0.append(R)
             t0.append(t)
@@ -453,7 +491,7 @@ class PoseEstimator:
         particle_cameras = -centroid_t[groups_t]
         # Every particle's own object cloud, padded to one size, so that ICP and the depth check
         # run once for the whole batch instead of once per request.
-        clouds = padded_clouds(objects) if self.refine is not None or self.verify is not None else None
+        clouds = padded_clouds(objects) if refine is not None or self.verify is not None else None
 
         def latent_fn(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
             if tables is not None:
@@ -472,24 +510,24 @@ class PoseEstimator:
         def refine_fn(R: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
             points, normals, _ = clouds
             pack = FieldPack.of([self._nearest(pts, nrm, memo) for (pts, nrm), memo in zip(objects, memos)])
-            R, t = icp(scene_batch[groups_t], points[groups_t], normals[groups_t], R, t, particle_cameras, self.refine,
+            R, t = icp(scene_batch[groups_t], points[groups_t], normals[groups_t], R, t, particle_cameras, refine,
                        (pack, groups_t))
-            if self.refine.polish or self.refine.flips:
+            if refine.polish or refine.flips:
                 fit = torch.cat(self._residuals(objects, memos, scene_batch, R, t, counts))
-            if self.refine.flips:
+            if refine.flips:
                 R, t, fit = self._half_turns(objects, memos, scene_batch, R, t, fit, counts, groups_t, clouds,
-                                             particle_cameras, pack)
-            if self.refine.polish:
-                rows = best_of_each(fit, counts, self.refine.polish)
+                                             particle_cameras, pack, refine)
+            if refine.polish:
+                rows = best_of_each(fit, counts, refine.polish)
                 g = groups_t[rows]
                 R[rows], t[rows] = icp(scene_batch[g], points[g], normals[g], R[rows], t[rows], particle_cameras[rows],
-                                       self.refine.polishing(), (pack, g))
+                                       refine.polishing(), (pack, g))
             return R, t
 
         out = langevin(
             score_fn, latent_fn, torch.cat(R0).to(dev), torch.cat(t0).to(dev),
             torch.cat(noise, dim=1), groups_t, sampler, diffusion,
-            refine_fn=refine_fn if self.refine is not None else None,
+            refine_fn=refine_fn if refine is not None else None,
         )
         latent_dist = latent_distance(z_s, out.z_o) * unit
         t_cam = (out.t + centroid_t[groups_t]) * unit
@@ -506,7 +544,6 @@ class PoseEstimator:
             rule = req.params.selection
             key = rank_key(rule, out.rank_key[sl], latent_dist[sl], violation, weight, residuals[g])
             order = torch.sort(key, stable=True).indices
-            keep = order[: req.params.num_hypotheses or len(order)]
             R_g, t_g = out.R[sl].cpu().numpy(), t_cam[sl].cpu().numpy()
             hyps = [
                 Hypothesis(
@@ -516,27 +553,40 @@ class PoseEstimator:
                     free_space_violation=None if violation is None else float(violation[i]),
                     fit_residual=float(residuals[g][i]),
                 )
-                for r, i in enumerate(keep.tolist())
+                for r, i in enumerate(order.tolist())
             ]
-            results.append(EstimationResult(hyps, rule, SCORE_KEY_KINDS[sampler.rank_units],
-                                            0 if tables is not None else out.encodes, 0.0, stages))
+            result = EstimationResult(hyps[: req.params.num_hypotheses or len(hyps)], rule,
+                                      SCORE_KEY_KINDS[sampler.rank_units], 0 if tables is not None else out.encodes,
+                                      0.0, stages)
+            result.modes = self._modes(hyps, req)
+            results.append(result)
         return results
+
+    def _modes(self, ranked: list[Hypothesis], request: EstimationRequest) -> list[PoseMode]:
+        """The request's ``ranked`` hypotheses (every particle, best first) grouped into modes."""
+        checked = ranked[0].free_space_violation is not None
+        shape = request.obj.shape or ModeShape.of_points(request.obj.points)
+        found = find_modes(np.stack([h.R for h in ranked]), np.stack([h.t for h in ranked]),
+                           np.array([h.fit_residual for h in ranked]),
+                           np.array([h.free_space_violation for h in ranked]) if checked else None, shape, self.modes)
+        return [PoseMode(ranked[m.members[0]], m.support, m.indistinguishable_from)
+                for m in first(found, request.params.max_modes)]
 
     def _half_turns(self, objects: list[tuple[torch.Tensor, torch.Tensor]], memos: list[bytes], scenes: torch.Tensor,
                     R: torch.Tensor, t: torch.Tensor, fit: torch.Tensor, counts: list[int], groups: torch.Tensor,
                     clouds: tuple[torch.Tensor, torch.Tensor, torch.Tensor], cameras: torch.Tensor, pack: FieldPack,
-                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                    refine: RefineConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The refined particles ``R (P, 3, 3), t (P, 3)`` with their residuals ``fit (P,)`` after
         the half turns of :class:`~model.refine.RefineConfig` ``flips``: the best-fitting particles
         of each request turned about each principal axis of its object, refined by ICP, and put in
         place of the particles they fit better than."""
         turns = [half_turns(points) for points, _ in objects]
         F_all, c_all = torch.stack([F for F, _ in turns]), torch.stack([c for _, c in turns])  # (G, 3, 3, 3), (G, 3)
-        rows = best_of_each(fit, counts, self.refine.flips).repeat_interleave(3)
+        rows = best_of_each(fit, counts, refine.flips).repeat_interleave(3)
         g = groups[rows]
         F, c = F_all[g, torch.arange(3, device=rows.device).repeat(len(rows) // 3)], c_all[g]
         points, normals, _ = clouds
-        R_c, t_c = icp(scenes[g], points[g], normals[g], *turned(R[rows], t[rows], F, c), cameras[rows], self.refine,
+        R_c, t_c = icp(scenes[g], points[g], normals[g], *turned(R[rows], t[rows], F, c), cameras[rows], refine,
                        (pack, g))
         sizes = torch.bincount(g, minlength=len(counts)).tolist()
         fit_c = self._residuals(objects, memos, scenes, R_c, t_c, sizes)

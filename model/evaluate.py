@@ -5,7 +5,9 @@ t in mm, one row per target for the hypothesis chosen by ``--selection``), ``sum
 (ACC-0.1 and AUC per object and on average, for five selection rules: score, latent, joint, single
 particle, oracle; plus each rule's rank correlation with the true ranking of the particles, and its
 ACC-0.1 up to the symmetries of each object's shape, :mod:`model.shape_symmetry`), and
-``recall.png`` (recall against threshold). summary.json's ``bop19`` holds BOP19's AR of
+``recall.png`` (recall against threshold), and ``modes.csv`` (the same format, one row per mode of
+:mod:`model.modes`, best first; summary.json's ``modes`` has their recall@1-3,
+:mod:`model.evaluation.modes`). summary.json's ``bop19`` holds BOP19's AR of
 results.csv (:mod:`model.evaluation.bop19`: VSD, MSSD, MSPD, overall and per object). Each
 finished image's targets are also kept under ``targets/`` (:func:`save_records`), so
 ``--resume`` carries an interrupted run on where it stopped.
@@ -325,9 +327,13 @@ def write_csv(path: Path, results: list[TargetResult], rule: str) -> None:
             key = 0.0
             if rule in SELECTION_RULES:
                 key = r.ranking_key(rule)[i] * (MM if rule == "latent" else 1.0)
-            w.writerow([r.scene_id, r.im_id, r.obj_id, f"{1.0 / (1.0 + float(key)):.6g}",
-                        " ".join(f"{v:.8f}" for v in r.R[i].reshape(-1)),
-                        " ".join(f"{v:.4f}" for v in r.t[i] * MM), f"{r.seconds:.4f}"])
+            w.writerow(csv_row(r, i, float(key)))
+
+
+def csv_row(r: TargetResult, i: int, key: float) -> list:
+    """The BOP results row of particle ``i`` of a target, scored 1 / (1 + ``key``)."""
+    return [r.scene_id, r.im_id, r.obj_id, f"{1.0 / (1.0 + key):.6g}", " ".join(f"{v:.8f}" for v in r.R[i].reshape(-1)),
+            " ".join(f"{v:.4f}" for v in r.t[i] * MM), f"{r.seconds:.4f}"]
 
 
 def read_csv(path: Path) -> list[dict]:
@@ -372,12 +378,30 @@ def format_table(summary: dict) -> str:
     if summary["second_look"]["share_of_targets"]:
         lines.append(f"second look on {100 * summary['second_look']['share_of_targets']:.1f}% of the targets, "
                      f"leaving out {100 * summary['second_look']['mean_dropped']:.1f}% of their clouds on average")
+    if "modes" in summary:
+        from .evaluation.modes import format_modes
+
+        lines.append(format_modes(summary["modes"]))
     if "bop19" in summary:
         b = summary["bop19"]
         lines.append(f"BOP19 AR {b['ar']:.3f} (VSD {b['ar_vsd']:.3f}, MSSD {b['ar_mssd']:.3f}, "
                      f"MSPD {b['ar_mspd']:.3f}) of results.csv, {b['targets']} targets, {b['instances']} instances")
         lines.append("  AR per object: " + ", ".join(f"{o} {v['ar']:.3f}" for o, v in b["per_object"].items()))
     return "\n".join(lines)
+
+
+def modes_into(path: Path, data: Path, results: list[TargetResult], rule: str) -> dict:
+    """Write ``modes.csv`` and return summary.json's ``modes`` (:mod:`model.evaluation.modes`)."""
+    from model.data.objects import load_models
+
+    from .evaluation.modes import mode_summary, without_near_symmetry, write_modes_csv
+    from .modes import ModeShape
+
+    ids = {r.obj_id for r in results}
+    models = load_models(data / "models", sorted(ids))
+    shapes = {k: ModeShape.of(m) for k, m in models.items()}
+    write_modes_csv(path, results, shapes, rule)
+    return mode_summary(results, shapes, without_near_symmetry(models, ids), rule)
 
 
 def bop19_summary(data: Path, split: str, csv_path: Path, results: list[TargetResult], limited: bool) -> dict:
@@ -574,6 +598,7 @@ def evaluate_into(args: argparse.Namespace, make_estimator, params: InferencePar
     summary = summarise(results)
     summary["settings"] = settings
     write_csv(args.out / "results.csv", results, params.selection)
+    summary["modes"] = modes_into(args.out / "modes.csv", args.data, results, params.selection)
     if args.bop19:
         summary["bop19"] = bop19_summary(args.data, args.split, args.out / "results.csv", results,
                                          limited=args.limit is not None)

@@ -1,6 +1,6 @@
 """Named pipelines: the sampler, the ICP refinement, the depth check and the second look, chosen together.
 
-``default`` is the service's pipeline: 40 Langevin steps of the sampler of
+``default`` is the service's pipeline: 25 Langevin steps of the sampler of
 :class:`~model.sampler.SamplerConfig`'s defaults (η = 1, its score key the denoising error), ICP
 onto the depth before the ranking, with half turns of the best-fitting particles and their polish
 (:mod:`model.refine`), the depth check weighing it (:mod:`model.verify`), and the ranking by the

@@ -101,7 +101,8 @@ class PoseServer:
             torch.set_num_threads(config.torch_threads)
         self.estimator, model_info = load_estimator(
             config.checkpoint, resolve_device(config.device), config.bf16, latent_cache_config(config), config.compile,
-            pipeline(config.preset, config.sampler, config.refine, config.verify, config.icp, config.second_look))
+            pipeline(config.preset, config.sampler, config.refine, config.verify, config.icp, config.second_look),
+            config.modes, config.tracking_light)
         self.objects = load_objects(config.objects, self.estimator.config.cloud.object_points)
         self.metrics = Metrics()
         self.batcher = Batcher(
@@ -119,7 +120,7 @@ class PoseServer:
             experimental_non_blocking=True, experimental_thread_pool=futures.ThreadPoolExecutor(max_workers=1)
         )
         self._defaults = Defaults(config.default_particles, config.full_search_steps, config.default_render_interval,
-                                  config.selection, config.default_num_hypotheses,
+                                  config.selection, config.default_num_hypotheses, config.default_max_modes,
                                   latent_cache=self.estimator.latent_cache is not None)
         limits = Limits(config.max_particles, config.max_steps, config.max_objects_per_request,
                         config.max_batch_particles, config.min_scene_points,
@@ -167,12 +168,14 @@ class PoseServer:
             defaults=pb.InferenceParams(
                 particles=d.particles, steps=d.steps, render_interval=echoed_render_interval(d.render_interval, d.latent_cache),
                 selection=SELECTIONS[d.selection],
-                num_hypotheses=d.num_hypotheses,
+                num_hypotheses=d.num_hypotheses, max_modes=d.max_modes,
             ),
             tracking_defaults=pb.TrackingOptions(start_time=c.tracking_start_time,
                                                  lost_score_ratio=c.tracking_lost_score_ratio),
             protocol_revision=PROTOCOL_REVISION,
             preset=c.preset,
+            mode_tolerances=pb.ModeTolerances(rotation_deg=c.mode_rotation_deg, translation=c.mode_translation,
+                                              residual=c.mode_residual, violation=c.mode_violation),
         )
 
     def _bind(self) -> int:

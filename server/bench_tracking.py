@@ -61,6 +61,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--start-time", type=float, default=0.15, help="warm start's diffusion time")
     parser.add_argument("--tracking-steps", type=int, default=0, help="warm start's steps (0: start time × steps)")
     parser.add_argument("--lost-score-ratio", type=float, default=3.0)
+    parser.add_argument("--tracking-light", action=argparse.BooleanOptionalAction, default=True,
+                        help="a warm start leaves out the polish and the second look (the server's tracking_light)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--rounds", type=int, default=1,
                         help="run both modes this often, in alternating order, so that a machine whose load "
@@ -125,7 +127,7 @@ def server_config(args: argparse.Namespace) -> ServerConfig:
         objects = str(DEFAULT_OBJECTS)
     return ServerConfig(port=0, metrics_port=-1, checkpoint=str(checkpoint), objects=objects, device=args.device,
                         torch_threads=args.torch_threads, max_steps=max(args.steps, ServerConfig.max_steps),
-                        log_level="WARNING")
+                        tracking_light=args.tracking_light, log_level="WARNING")
 
 
 def tracking_options(args: argparse.Namespace) -> TrackingOptions:

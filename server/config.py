@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from model.config import from_settings
+from model.modes import ModeConfig
 from model.pipeline import pipeline
 from model.refine import RefineConfig
 from model.sampler import SamplerConfig
@@ -95,9 +96,19 @@ class ServerConfig:
     default_selection: str | None = _opt(None, "selection rule when a request leaves it unset: score, latent or "
                                                "joint (unset: the preset's, joint for default and score for paper)")
     default_num_hypotheses: int = _opt(0, "hypotheses returned when a request leaves it unset (0: all)")
+    default_max_modes: int = _opt(0, "modes returned when a request leaves it unset (0: all)")
+    mode_rotation_deg: float = _opt(ModeConfig.rotation_deg, "hypotheses within this rotation (degrees, up to the "
+                                                              "object's symmetries) of each other are one mode")
+    mode_translation: float = _opt(ModeConfig.translation, "... and within this distance between their object "
+                                                           "centres, in object diameters")
+    mode_residual: float = _opt(ModeConfig.residual, "modes whose fit residuals differ by at most this share of the "
+                                                     "smaller are indistinguishable ...")
+    mode_violation: float = _opt(ModeConfig.violation, "... if their free-space violations differ by at most this")
     tracking_start_time: float = _opt(0.15, "diffusion time a warm start begins at, in (0, 1]")
     tracking_lost_score_ratio: float = _opt(3.0, "warm-start score norm over last full search's that means lost")
     tracking_particles: int = _opt(5, "particles of a warm start (tracking), at most the request's own")
+    tracking_light: bool = _opt(True, "a warm start leaves out the polish of the best-fitting particles and the "
+                                      "second look (a lost track's full search has both)")
     max_receive_message_bytes: int = _opt(64 * MIB, "largest request message")
     max_send_message_bytes: int = _opt(16 * MIB, "largest response message")
     metrics_host: str = _opt("127.0.0.1", "address of the Prometheus metrics endpoint")
@@ -141,8 +152,12 @@ class ServerConfig:
                 problems.append(f"{name}: {e}")
         if self.torch_threads < 0:
             problems.append(f"torch_threads must be ≥ 0, got {self.torch_threads}")
-        if self.default_num_hypotheses < 0:
-            problems.append(f"default_num_hypotheses must be ≥ 0, got {self.default_num_hypotheses}")
+        for name in ("default_num_hypotheses", "default_max_modes"):
+            if getattr(self, name) < 0:
+                problems.append(f"{name} must be ≥ 0, got {getattr(self, name)}")
+        for name in ("mode_rotation_deg", "mode_translation", "mode_residual", "mode_violation"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                problems.append(f"{name} must be a finite number > 0, got {getattr(self, name)}")
         if self.default_selection is not None and self.default_selection not in RULES:
             problems.append(f"default_selection must be one of {RULES}, got {self.default_selection!r}")
         if self.default_steps is not None and self.default_steps < 1:
@@ -183,6 +198,11 @@ class ServerConfig:
     def selection(self) -> str:
         """``default_selection``, else the preset's rule."""
         return self.default_selection if self.default_selection is not None else pipeline(self.preset).selection
+
+    @property
+    def modes(self) -> ModeConfig:
+        """The mode tolerances (model.modes)."""
+        return ModeConfig(self.mode_rotation_deg, self.mode_translation, self.mode_residual, self.mode_violation)
 
     @property
     def tls(self) -> bool:

@@ -14,6 +14,7 @@ from client.stubs import pose_estimator_pb2 as pb
 from model.checkpoint import CheckpointError, checkpoint_paths, load_checkpoint
 from model.engine import EstimationRequest, EstimationResult, InferenceParams, PoseEstimator, WarmStart
 from model.latent_cache import LatentCacheConfig, default_cache_dir, with_shipped_tables
+from model.modes import ModeConfig
 from model.pipeline import PRESETS, Pipeline
 
 from .config import ConfigError, ServerConfig
@@ -60,7 +61,8 @@ def latent_cache_config(config: ServerConfig) -> LatentCacheConfig | None:
 
 def load_estimator(
     checkpoint: str | Path, device: str, bf16: bool, latent_cache: LatentCacheConfig | None = None,
-    compile: bool = False, pipeline: Pipeline = PRESETS["default"],
+    compile: bool = False, pipeline: Pipeline = PRESETS["default"], modes: ModeConfig = ModeConfig(),
+    light_warm_starts: bool = True,
 ) -> tuple[PoseEstimator, pb.ModelInfo]:
     """The estimator and what GetServerInfo says of its model. Raises ConfigError with the reason
     when the checkpoint cannot be loaded."""
@@ -75,7 +77,8 @@ def load_estimator(
         _require_finite(model, weights)
     except CheckpointError as e:
         raise ConfigError(str(e)) from e
-    estimator = PoseEstimator(model, device=device, bf16=bf16, compile=compile,
+    estimator = PoseEstimator(model, device=device, bf16=bf16, compile=compile, modes=modes,
+                              light_warm_starts=light_warm_starts,
                               latent_cache=with_shipped_tables(latent_cache, weights)).with_pipeline(pipeline)
     info = pb.ModelInfo(
         name=model.config.name,

@@ -25,7 +25,7 @@ from .inference import Job
 from .logs import event
 from .metrics import Metrics
 from .objects import ServedObject
-from .tracking import Track, is_lost
+from .tracking import Track, camera_of, is_lost
 from .validation import (
     Defaults,
     Limits,
@@ -52,11 +52,11 @@ class TrackingDefaults:
     particles: int = 5
 
 
-def _tracking_state(warm: bool, job: Job, lost: bool) -> int:
+def _tracking_state(warm: bool, job: Job, lost: bool, reset: bool) -> int:
     if not warm:
         return pb.TRACKING_STATE_UNSPECIFIED
     if job.warm_start is None:
-        return pb.TRACKING_STATE_INITIALISED
+        return pb.TRACKING_STATE_RESET if reset else pb.TRACKING_STATE_INITIALISED
     return pb.TRACKING_STATE_RECOVERED if lost else pb.TRACKING_STATE_TRACKED
 
 
@@ -190,10 +190,15 @@ class PoseEstimatorServicer(pb_grpc.PoseEstimatorServicer):
         preprocess_s = time.monotonic() - received
         ready = [o for o in frame.objects if o.error is None]
         warm = tracks is not None and tracking is not None and tracking.warm_start
+        camera = camera_of(request.intrinsics)
+        reset: set[tuple[int, int]] = set()
+        if tracks and any(track.camera != camera for track in tracks.values()):
+            reset = set(tracks)  # poses seen through another camera: every track starts again
+            tracks.clear()
         jobs = []
         for o in ready:
             track = tracks.get(o.key) if warm else None
-            start = WarmStart(track.R, track.t, tracking.start_time, tracking.steps) if track else None
+            start = WarmStart(track.R, track.t, tracking.start_time, tracking.steps, track.others) if track else None
             params = replace(frame.params, particles=min(frame.params.particles, self._tracking.particles)) if track \
                 else frame.params
             jobs.append(Job(EstimationRequest(o.scene_points, o.served.cloud, params, view=frame.view), start))
@@ -212,11 +217,11 @@ class PoseEstimatorServicer(pb_grpc.PoseEstimatorServicer):
                 stats += more
         states = {}
         for i, o in enumerate(ready):
-            states[o.key] = _tracking_state(warm, jobs[i], i in lost)
+            states[o.key] = _tracking_state(warm, jobs[i], i in lost, o.key in reset)
             if warm:
                 self._metrics.tracking.labels(pb.TrackingState.Name(states[o.key])).inc()
         if tracks is not None:
-            self._update_tracks(tracks, ready, jobs, results, lost)
+            self._update_tracks(tracks, ready, jobs, results, lost, camera)
         by_key = {o.key: r for o, r in zip(ready, results)}
         response = pb.EstimatePoseResponse(
             request_id=request.request_id,
@@ -264,15 +269,15 @@ class PoseEstimatorServicer(pb_grpc.PoseEstimatorServicer):
 
     @staticmethod
     def _update_tracks(tracks: dict[tuple[int, int], Track], ready: list[PreparedObject], jobs: list[Job],
-                       results: list[EstimationResult], lost: list[int]) -> None:
-        """Each estimated object's track restarts from its selected pose; a full search also
-        sets the score yardstick. Objects missing or failed in this frame lose their track."""
+                       results: list[EstimationResult], lost: list[int], camera: tuple) -> None:
+        """Each estimated object's track restarts from its selected pose (and the modes
+        indistinguishable from it); a full search also sets the score yardstick. Objects missing
+        or failed in this frame lose their track."""
         new = {}
         for i, o in enumerate(ready):
-            best = results[i].best
             full = jobs[i].warm_start is None or i in lost
-            reference = best.score_key if full else tracks[o.key].reference_score
-            new[o.key] = Track(best.R, best.t, reference)
+            reference = results[i].best.score_key if full else tracks[o.key].reference_score
+            new[o.key] = Track.of(results[i], reference, camera)
         tracks.clear()
         tracks.update(new)
 
@@ -295,4 +300,10 @@ class PoseEstimatorServicer(pb_grpc.PoseEstimatorServicer):
                                                 denoising_error=h.score_key if denoising else None,
                                                 fit_residual=h.fit_residual))
         msg.selected_pose.CopyFrom(msg.hypotheses[0].pose)
+        for rank, m in enumerate(result.modes, start=1):
+            h = m.hypothesis
+            msg.modes.append(pb.Mode(pose=pose_to_proto(h.R, h.t), rank=rank, rank_key=h.rank_key,
+                                     hypothesis_rank=h.rank, support=m.support, fit_residual=h.fit_residual,
+                                     free_space_violation=h.free_space_violation,
+                                     indistinguishable_from=[j + 1 for j in m.indistinguishable_from]))
         return msg

@@ -8,6 +8,11 @@ can have moved since the last frame, not how far it can be anywhere in the scene
 
 When the warm start's best score norm exceeds ``lost_score_ratio`` times the score norm that the
 track's last full search reached, the track counts as lost and the caller runs a full search.
+
+A track follows the first mode (:mod:`model.modes`) and keeps the modes the depth could not tell
+from it alive: the next warm start puts particles around each of them as well, so that a frame
+that does tell them apart can switch. A frame whose image size or intrinsics differ from the
+track's drops every track of the stream: the poses were in another camera's frame.
 """
 from __future__ import annotations
 
@@ -20,12 +25,32 @@ from model.engine import EstimationResult
 
 @dataclass
 class Track:
-    """One tracked object of a stream: its last selected pose, and the score-rule key (by default
-    the denoising error) its last full search reached: the yardstick of :func:`is_lost`."""
+    """One tracked object of a stream: its last selected pose, the score-rule key (by default
+    the denoising error) its last full search reached (the yardstick of :func:`is_lost`), the
+    poses of the modes indistinguishable from the selected one, and the camera it was seen by
+    (:func:`camera_of`)."""
 
     R: np.ndarray
     t: np.ndarray
     reference_score: float
+    others: tuple[tuple[np.ndarray, np.ndarray], ...] = ()
+    camera: tuple = ()
+
+    @classmethod
+    def of(cls, result: EstimationResult, reference_score: float, camera: tuple) -> "Track":
+        """The track a frame's result leaves: its best pose and the modes indistinguishable from
+        its first mode."""
+        best = result.best
+        first = result.modes[0].indistinguishable_from if result.modes else ()
+        others = tuple((result.modes[j].hypothesis.R, result.modes[j].hypothesis.t) for j in first)
+        return cls(best.R, best.t, reference_score, others, camera)
+
+
+def camera_of(intrinsics) -> tuple:
+    """What must stay the same for a track to go on: a frame's ``CameraIntrinsics`` message as
+    ``(fx, fy, cx, cy, width, height)``."""
+    i = intrinsics
+    return (i.fx, i.fy, i.cx, i.cy, i.width, i.height)
 
 
 def is_lost(result: EstimationResult, track: Track, lost_score_ratio: float) -> bool:

@@ -92,6 +92,7 @@ class Defaults:
     render_interval: int
     selection: str
     num_hypotheses: int
+    max_modes: int = 0  # 0: every mode
     latent_cache: bool = False  # the estimator looks object latents up: k does not apply
 
 
@@ -142,12 +143,14 @@ def resolve_params(msg: pb.InferenceParams, defaults: Defaults, limits: Limits) 
         problems.append(("params.selection", f"unknown rule {msg.selection}"))
     if hypotheses > particles:
         problems.append(("params.num_hypotheses", f"{hypotheses} exceeds particles {particles}"))
+    if msg.max_modes < 0:
+        problems.append(("params.max_modes", f"{msg.max_modes} is negative: ask for 0 (the server's default) or more"))
     if problems:
         raise RequestError.invalid(problems)
     selection = _SELECTION_NAMES.get(msg.selection, defaults.selection)
     seed = msg.seed if msg.HasField("seed") else secrets.randbits(63)
     return InferenceParams(particles=particles, steps=steps, render_interval=k, selection=selection,
-                           num_hypotheses=hypotheses, seed=seed)
+                           num_hypotheses=hypotheses, seed=seed, max_modes=msg.max_modes or defaults.max_modes)
 
 
 def echoed_render_interval(k: int, latent_cache: bool) -> int:
@@ -160,7 +163,8 @@ def params_to_proto(params: InferenceParams, latent_cache: bool) -> pb.Inference
     """The parameters a frame ran with, as its response echoes them (see :func:`echoed_render_interval`)."""
     return pb.InferenceParams(particles=params.particles, steps=params.steps,
                               render_interval=echoed_render_interval(params.render_interval, latent_cache),
-                              selection=SELECTIONS[params.selection], num_hypotheses=params.num_hypotheses, seed=params.seed)
+                              selection=SELECTIONS[params.selection], num_hypotheses=params.num_hypotheses, seed=params.seed,
+                              max_modes=params.max_modes)
 
 
 def resolve_tracking(msg: pb.TrackingOptions, params: InferenceParams, start_time: float,

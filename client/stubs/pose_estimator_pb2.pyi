@@ -42,6 +42,7 @@ class TrackingState(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     TRACKING_STATE_INITIALISED: _ClassVar[TrackingState]
     TRACKING_STATE_TRACKED: _ClassVar[TrackingState]
     TRACKING_STATE_RECOVERED: _ClassVar[TrackingState]
+    TRACKING_STATE_RESET: _ClassVar[TrackingState]
 DEPTH_ENCODING_UNSPECIFIED: DepthEncoding
 DEPTH_ENCODING_UINT16: DepthEncoding
 DEPTH_ENCODING_FLOAT32: DepthEncoding
@@ -62,6 +63,7 @@ TRACKING_STATE_UNSPECIFIED: TrackingState
 TRACKING_STATE_INITIALISED: TrackingState
 TRACKING_STATE_TRACKED: TrackingState
 TRACKING_STATE_RECOVERED: TrackingState
+TRACKING_STATE_RESET: TrackingState
 
 class CameraIntrinsics(_message.Message):
     __slots__ = ("fx", "fy", "cx", "cy", "width", "height")
@@ -110,20 +112,22 @@ class ObjectQuery(_message.Message):
     def __init__(self, object_id: _Optional[int] = ..., instance: _Optional[int] = ..., mask: _Optional[_Union[Mask, _Mapping]] = ...) -> None: ...
 
 class InferenceParams(_message.Message):
-    __slots__ = ("particles", "steps", "render_interval", "selection", "num_hypotheses", "seed")
+    __slots__ = ("particles", "steps", "render_interval", "selection", "num_hypotheses", "seed", "max_modes")
     PARTICLES_FIELD_NUMBER: _ClassVar[int]
     STEPS_FIELD_NUMBER: _ClassVar[int]
     RENDER_INTERVAL_FIELD_NUMBER: _ClassVar[int]
     SELECTION_FIELD_NUMBER: _ClassVar[int]
     NUM_HYPOTHESES_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
+    MAX_MODES_FIELD_NUMBER: _ClassVar[int]
     particles: int
     steps: int
     render_interval: int
     selection: SelectionRule
     num_hypotheses: int
     seed: int
-    def __init__(self, particles: _Optional[int] = ..., steps: _Optional[int] = ..., render_interval: _Optional[int] = ..., selection: _Optional[_Union[SelectionRule, str]] = ..., num_hypotheses: _Optional[int] = ..., seed: _Optional[int] = ...) -> None: ...
+    max_modes: int
+    def __init__(self, particles: _Optional[int] = ..., steps: _Optional[int] = ..., render_interval: _Optional[int] = ..., selection: _Optional[_Union[SelectionRule, str]] = ..., num_hypotheses: _Optional[int] = ..., seed: _Optional[int] = ..., max_modes: _Optional[int] = ...) -> None: ...
 
 class EstimatePoseRequest(_message.Message):
     __slots__ = ("request_id", "depth", "intrinsics", "objects", "params")
@@ -189,8 +193,28 @@ class Hypothesis(_message.Message):
     fit_residual: float
     def __init__(self, pose: _Optional[_Union[Pose, _Mapping]] = ..., score_norm: _Optional[float] = ..., latent_distance: _Optional[float] = ..., rank: _Optional[int] = ..., free_space_violation: _Optional[float] = ..., rank_key: _Optional[float] = ..., rank_key_kind: _Optional[_Union[RankKeyKind, str]] = ..., denoising_error: _Optional[float] = ..., fit_residual: _Optional[float] = ...) -> None: ...
 
+class Mode(_message.Message):
+    __slots__ = ("pose", "rank", "rank_key", "hypothesis_rank", "support", "fit_residual", "free_space_violation", "indistinguishable_from")
+    POSE_FIELD_NUMBER: _ClassVar[int]
+    RANK_FIELD_NUMBER: _ClassVar[int]
+    RANK_KEY_FIELD_NUMBER: _ClassVar[int]
+    HYPOTHESIS_RANK_FIELD_NUMBER: _ClassVar[int]
+    SUPPORT_FIELD_NUMBER: _ClassVar[int]
+    FIT_RESIDUAL_FIELD_NUMBER: _ClassVar[int]
+    FREE_SPACE_VIOLATION_FIELD_NUMBER: _ClassVar[int]
+    INDISTINGUISHABLE_FROM_FIELD_NUMBER: _ClassVar[int]
+    pose: Pose
+    rank: int
+    rank_key: float
+    hypothesis_rank: int
+    support: int
+    fit_residual: float
+    free_space_violation: float
+    indistinguishable_from: _containers.RepeatedScalarFieldContainer[int]
+    def __init__(self, pose: _Optional[_Union[Pose, _Mapping]] = ..., rank: _Optional[int] = ..., rank_key: _Optional[float] = ..., hypothesis_rank: _Optional[int] = ..., support: _Optional[int] = ..., fit_residual: _Optional[float] = ..., free_space_violation: _Optional[float] = ..., indistinguishable_from: _Optional[_Iterable[int]] = ...) -> None: ...
+
 class ObjectResult(_message.Message):
-    __slots__ = ("object_id", "instance", "status", "hypotheses", "selected_pose", "tracking", "scene_points", "object_renders", "second_look_dropped")
+    __slots__ = ("object_id", "instance", "status", "hypotheses", "selected_pose", "tracking", "scene_points", "object_renders", "second_look_dropped", "modes")
     OBJECT_ID_FIELD_NUMBER: _ClassVar[int]
     INSTANCE_FIELD_NUMBER: _ClassVar[int]
     STATUS_FIELD_NUMBER: _ClassVar[int]
@@ -200,6 +224,7 @@ class ObjectResult(_message.Message):
     SCENE_POINTS_FIELD_NUMBER: _ClassVar[int]
     OBJECT_RENDERS_FIELD_NUMBER: _ClassVar[int]
     SECOND_LOOK_DROPPED_FIELD_NUMBER: _ClassVar[int]
+    MODES_FIELD_NUMBER: _ClassVar[int]
     object_id: int
     instance: int
     status: _status_pb2.Status
@@ -209,7 +234,8 @@ class ObjectResult(_message.Message):
     scene_points: int
     object_renders: int
     second_look_dropped: float
-    def __init__(self, object_id: _Optional[int] = ..., instance: _Optional[int] = ..., status: _Optional[_Union[_status_pb2.Status, _Mapping]] = ..., hypotheses: _Optional[_Iterable[_Union[Hypothesis, _Mapping]]] = ..., selected_pose: _Optional[_Union[Pose, _Mapping]] = ..., tracking: _Optional[_Union[TrackingState, str]] = ..., scene_points: _Optional[int] = ..., object_renders: _Optional[int] = ..., second_look_dropped: _Optional[float] = ...) -> None: ...
+    modes: _containers.RepeatedCompositeFieldContainer[Mode]
+    def __init__(self, object_id: _Optional[int] = ..., instance: _Optional[int] = ..., status: _Optional[_Union[_status_pb2.Status, _Mapping]] = ..., hypotheses: _Optional[_Iterable[_Union[Hypothesis, _Mapping]]] = ..., selected_pose: _Optional[_Union[Pose, _Mapping]] = ..., tracking: _Optional[_Union[TrackingState, str]] = ..., scene_points: _Optional[int] = ..., object_renders: _Optional[int] = ..., second_look_dropped: _Optional[float] = ..., modes: _Optional[_Iterable[_Union[Mode, _Mapping]]] = ...) -> None: ...
 
 class Timing(_message.Message):
     __slots__ = ("queue_ms", "preprocess_ms", "inference_ms", "total_ms", "batch_requests", "batch_particles", "object_renders")
@@ -319,7 +345,7 @@ class ServerLimits(_message.Message):
     def __init__(self, max_particles: _Optional[int] = ..., max_steps: _Optional[int] = ..., max_objects_per_request: _Optional[int] = ..., max_batch_particles: _Optional[int] = ..., max_queue_delay_ms: _Optional[float] = ..., max_queue_size: _Optional[int] = ..., max_receive_message_bytes: _Optional[int] = ..., max_send_message_bytes: _Optional[int] = ..., min_scene_points: _Optional[int] = ...) -> None: ...
 
 class ServerInfo(_message.Message):
-    __slots__ = ("server_version", "model", "objects", "limits", "defaults", "tracking_defaults", "protocol_revision", "preset")
+    __slots__ = ("server_version", "model", "objects", "limits", "defaults", "tracking_defaults", "protocol_revision", "preset", "mode_tolerances")
     SERVER_VERSION_FIELD_NUMBER: _ClassVar[int]
     MODEL_FIELD_NUMBER: _ClassVar[int]
     OBJECTS_FIELD_NUMBER: _ClassVar[int]
@@ -328,6 +354,7 @@ class ServerInfo(_message.Message):
     TRACKING_DEFAULTS_FIELD_NUMBER: _ClassVar[int]
     PROTOCOL_REVISION_FIELD_NUMBER: _ClassVar[int]
     PRESET_FIELD_NUMBER: _ClassVar[int]
+    MODE_TOLERANCES_FIELD_NUMBER: _ClassVar[int]
     server_version: str
     model: ModelInfo
     objects: _containers.RepeatedCompositeFieldContainer[ObjectInfo]
@@ -336,4 +363,17 @@ class ServerInfo(_message.Message):
     tracking_defaults: TrackingOptions
     protocol_revision: int
     preset: str
-    def __init__(self, server_version: _Optional[str] = ..., model: _Optional[_Union[ModelInfo, _Mapping]] = ..., objects: _Optional[_Iterable[_Union[ObjectInfo, _Mapping]]] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ..., defaults: _Optional[_Union[InferenceParams, _Mapping]] = ..., tracking_defaults: _Optional[_Union[TrackingOptions, _Mapping]] = ..., protocol_revision: _Optional[int] = ..., preset: _Optional[str] = ...) -> None: ...
+    mode_tolerances: ModeTolerances
+    def __init__(self, server_version: _Optional[str] = ..., model: _Optional[_Union[ModelInfo, _Mapping]] = ..., objects: _Optional[_Iterable[_Union[ObjectInfo, _Mapping]]] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ..., defaults: _Optional[_Union[InferenceParams, _Mapping]] = ..., tracking_defaults: _Optional[_Union[TrackingOptions, _Mapping]] = ..., protocol_revision: _Optional[int] = ..., preset: _Optional[str] = ..., mode_tolerances: _Optional[_Union[ModeTolerances, _Mapping]] = ...) -> None: ...
+
+class ModeTolerances(_message.Message):
+    __slots__ = ("rotation_deg", "translation", "residual", "violation")
+    ROTATION_DEG_FIELD_NUMBER: _ClassVar[int]
+    TRANSLATION_FIELD_NUMBER: _ClassVar[int]
+    RESIDUAL_FIELD_NUMBER: _ClassVar[int]
+    VIOLATION_FIELD_NUMBER: _ClassVar[int]
+    rotation_deg: float
+    translation: float
+    residual: float
+    violation: float
+    def __init__(self, rotation_deg: _Optional[float] = ..., translation: _Optional[float] = ..., residual: _Optional[float] = ..., violation: _Optional[float] = ...) -> None: ...

@@ -49,7 +49,10 @@ VSD_THRESHOLDS = np.arange(1, 11) * 0.05  # on the VSD error itself
 MSSD_THRESHOLDS = np.arange(1, 11) * 0.05  # × diameter
 MSPD_THRESHOLDS = np.arange(1, 11) * 5.0  # px, for a 640 px wide image
 MSPD_WIDTH = 640.0
-SYMMETRY_STEP = 0.01  # × diameter: the farthest point's travel between sampled continuous rotations
+# × diameter: a point half the diameter from the axis travels at most this between sampled
+# continuous rotations (bop_toolkit's max_sym_disc_step, whose ⌈π / step⌉ samples these are: a
+# rule of the mesh's own farthest point gave object 1 of YCB-V another MSPD at one threshold).
+SYMMETRY_STEP = 0.01
 MIN_TARGET_VISIB = 0.1  # bop_toolkit's enumerate_test_targets, for splits without a targets file
 TARGETS_FILE = "test_targets_bop19.json"
 # A symmetry's rotation is taken as orthonormal within this (models_info.json rounds to ~6 digits).
@@ -90,12 +93,11 @@ def discrete_symmetry(flat: Sequence[float], diameter: float, where: str) -> np.
     return out
 
 
-def continuous_rotations(axis: Sequence[float], offset: Sequence[float], vertices: np.ndarray, diameter: float,
-                         where: str, step: float = SYMMETRY_STEP) -> np.ndarray:
+def continuous_rotations(axis: Sequence[float], offset: Sequence[float], where: str,
+                         step: float = SYMMETRY_STEP) -> np.ndarray:
     """The sampled rotations of one ``symmetries_continuous`` entry, identity first.
-    ``-> (n, 4, 4)``, the rotation about ``axis`` through ``offset`` (mm) by 2π i / n, with n the
-    fewest steps at which the vertex farthest from the axis travels at most ``step`` × diameter
-    between neighbours (bop_toolkit assumes that vertex at half the diameter, n = ⌈π / step⌉)."""
+    ``-> (n, 4, 4)``, the rotation about ``axis`` through ``offset`` (mm) by 2π i / n, n = ⌈π / step⌉
+    as bop_toolkit samples them."""
     axis = np.asarray(axis, dtype=np.float64).reshape(-1)
     offset = np.asarray(offset, dtype=np.float64).reshape(-1)
     if axis.size != 3 or not np.isfinite(axis).all() or np.linalg.norm(axis) == 0:
@@ -103,9 +105,7 @@ def continuous_rotations(axis: Sequence[float], offset: Sequence[float], vertice
     if offset.size != 3 or not np.isfinite(offset).all():
         raise ValueError(f"{where}: offset must be a 3-vector, got {offset.tolist()}")
     axis = axis / np.linalg.norm(axis)
-    rel = np.asarray(vertices, dtype=np.float64) - offset
-    radius = float(np.linalg.norm(rel - np.outer(rel @ axis, axis), axis=1).max()) if len(rel) else 0.0
-    n = max(1, math.ceil(2.0 * math.pi * radius / (step * diameter)))
+    n = math.ceil(math.pi / step)
     angles = 2.0 * math.pi * np.arange(n) / n
     k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
     R = np.eye(3) + np.sin(angles)[:, None, None] * k + (1 - np.cos(angles))[:, None, None] * (k @ k)
@@ -115,9 +115,9 @@ def continuous_rotations(axis: Sequence[float], offset: Sequence[float], vertice
     return T
 
 
-def symmetries(info: dict, vertices: np.ndarray, obj_id: int, step: float = SYMMETRY_STEP) -> np.ndarray:
+def symmetries(info: dict, obj_id: int, step: float = SYMMETRY_STEP) -> np.ndarray:
     """Every symmetry transform of one object, identity first. ``info``: its ``models_info.json``
-    entry (diameter and symmetries in mm); ``vertices (V, 3)`` mm. ``-> (S, 4, 4)``: each sampled
+    entry (diameter and symmetries in mm). ``-> (S, 4, 4)``: each sampled
     continuous rotation after each discrete symmetry (identity among both), as bop_toolkit
     combines them. Raises ValueError naming the object and the field of a bad entry."""
     if "diameter" not in info:
@@ -130,7 +130,7 @@ def symmetries(info: dict, vertices: np.ndarray, obj_id: int, step: float = SYMM
         where = f"obj {obj_id}: symmetries_continuous[{i}]"
         if not isinstance(sym, dict) or "axis" not in sym or "offset" not in sym:
             raise ValueError(f"{where}: needs 'axis' and 'offset'")
-        continuous.append(continuous_rotations(sym["axis"], sym["offset"], vertices, diameter, where, step)[1:])
+        continuous.append(continuous_rotations(sym["axis"], sym["offset"], where, step)[1:])
     C = np.concatenate(continuous)
     return np.einsum("cij,djk->dcik", C, np.stack(discrete)).reshape(-1, 4, 4)
 
@@ -332,7 +332,7 @@ def load_model(folder: Path, obj_id: int, info: dict) -> Model:
     vertices = np.asarray(mesh.vertices, dtype=np.float64)
     faces = np.asarray(mesh.faces, dtype=np.int64)
     closed = bool(mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0)
-    return Model(vertices, faces, float(info["diameter"]), symmetries(info, vertices, obj_id), closed)
+    return Model(vertices, faces, float(info["diameter"]), symmetries(info, obj_id), closed)
 
 
 def models_folder(root: Path) -> Path:

@@ -170,9 +170,9 @@ def test_a_continuous_symmetry_is_sampled_finely_enough():
     cylinder = trimesh.creation.cylinder(radius=30.0, height=100.0, sections=48)
     d = diameter(cylinder.vertices)
     info = {"diameter": d, "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}
-    syms = bop19.symmetries(info, cylinder.vertices, obj_id=3)
-    # The rim (30 mm from the axis) may travel at most 1% of the diameter between samples.
-    assert len(syms) == int(np.ceil(2 * np.pi * 30.0 / (0.01 * d))) and np.allclose(syms[0], np.eye(4))
+    syms = bop19.symmetries(info, obj_id=3)
+    # bop_toolkit's sampling: a point half the diameter from the axis travels at most 1% of it.
+    assert len(syms) == int(np.ceil(np.pi / 0.01)) and np.allclose(syms[0], np.eye(4))
     turned = Rotation.from_rotvec([0, 0, 0.7]).as_matrix()
     t = np.array([0, 0, 600.0])
     assert bop19.mssd(turned, t, I3, t, cylinder.vertices, syms) < 0.005 * d
@@ -189,13 +189,13 @@ def test_a_symmetry_that_is_not_rigid_is_refused_naming_the_object_and_field(T, 
     good = np.diag([1.0, -1, -1, 1]).ravel().tolist()
     info = {"diameter": 150.0, "symmetries_discrete": [good, T.ravel().tolist()]}
     with pytest.raises(ValueError, match=re.escape(f"obj 5: {field}: ") + f".*{words}"):
-        bop19.symmetries(info, BOX.vertices, obj_id=5)
+        bop19.symmetries(info, obj_id=5)
 
 
 def test_a_bad_continuous_axis_is_refused_and_so_is_scoring_with_it(tmp_path):
     with pytest.raises(ValueError, match=r"obj 2: symmetries_continuous\[0\]: axis"):
         bop19.symmetries({"diameter": 1.0, "symmetries_continuous": [{"axis": [0, 0, 0], "offset": [0, 0, 0]}]},
-                         BOX.vertices, obj_id=2)
+                         obj_id=2)
     bad = {"symmetries_discrete": [np.diag([2.0, 1, 1, 1]).ravel().tolist()]}
     root = write_dataset(tmp_path / "bad", {1: (BOX.vertices, BOX.faces, bad)}, [[(1, ALONG_X, [0, 0, 500.0])]])
     with pytest.raises(ValueError, match=r"obj 1: symmetries_discrete\[0\]: rotation not orthonormal"):

@@ -165,9 +165,10 @@ def test_the_polish_iterates_again_on_the_best_fitting_particles_of_each_request
                      start_time=0.05, steps=2)
     requests = [EstimationRequest(box_scene, box_object, InferenceParams(particles=n, steps=8, seed=s, selection="score"),
                                   warm_start=near) for n, s in ((6, 3), (4, 5))]
-    plain = PoseEstimator(tiny_model, refine=coarse, verify=None).estimate_batch(requests)
+    # A warm start only to begin near the pose: a light one (tracking's) would leave the polish out.
+    plain = PoseEstimator(tiny_model, refine=coarse, verify=None, light_warm_starts=False).estimate_batch(requests)
     polished = PoseEstimator(tiny_model, refine=dataclasses.replace(coarse, polish=2, polish_iterations=20),
-                             verify=None).estimate_batch(requests)
+                             verify=None, light_warm_starts=False).estimate_batch(requests)
     assert [n for n, _ in calls] == [10, 10, 4]
     fine = calls[2][1]
     assert (fine.iterations, fine.scene_points, fine.model_points, fine.polish) == (20, 512, 1024, 0)

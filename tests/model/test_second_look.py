@@ -101,3 +101,34 @@ def test_without_a_second_look_the_estimator_runs_once(tiny_model, box_object, b
     far = np.concatenate([box_scene, box_scene[:150] + np.float32(0.3)])
     result = estimator.estimate(EstimationRequest(far, box_object, InferenceParams(particles=4, steps=3)))
     assert calls == [1] and result.second_look_dropped == 0.0
+
+
+@pytest.mark.parametrize("light", [True, False])
+def test_a_light_warm_start_leaves_out_the_second_look_and_the_polish(tiny_model, box_object, box_scene, monkeypatch,
+                                                                      light):
+    import model.engine as engine
+
+    truth = np.eye(3), np.array([0.01, -0.02, 0.7])
+    background = box_scene[:150] + np.array([0.0, 0.0, 0.3], dtype=np.float32)
+    estimator = PoseEstimator(tiny_model, second_look=SecondLookConfig(), light_warm_starts=light)
+    polishes, runs = [], []
+    icp = engine.icp
+    monkeypatch.setattr(engine, "icp", lambda *a: polishes.append(a[6].iterations == a[6].polish_iterations
+                                                                   and a[6].scene_points == a[6].polish_scene_points)
+                        or icp(*a))
+    run = estimator._estimate_batch
+
+    def at_the_truth(batch):
+        runs.append(len(batch))
+        results = run(batch)
+        for res in results:  # as if the first estimate were right: the background is left unexplained
+            res.hypotheses = [dataclasses.replace(h, R=truth[0], t=truth[1]) for h in res.hypotheses]
+        return results
+
+    monkeypatch.setattr(estimator, "_estimate_batch", at_the_truth)
+    request = EstimationRequest(np.concatenate([box_scene, background]), box_object,
+                                InferenceParams(particles=4, steps=3, seed=1),
+                                warm_start=engine.WarmStart(truth[0], truth[1], 0.15, 1))
+    result = estimator.estimate(request)
+    assert (runs, result.second_look_dropped == 0.0) == (([1], True) if light else ([1, 1], False))
+    assert any(polishes) is not light  # the polish's own settings reached ICP only for the full warm start

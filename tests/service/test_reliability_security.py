@@ -204,7 +204,7 @@ def test_a_pickle_checkpoint_is_refused_at_start_up_without_being_run(name, chec
 
 # -- message size caps -------------------------------------------------------------------------
 def test_responses_over_the_send_cap_are_not_sent(make_server):
-    server = make_server(max_send_message_bytes=600)  # about 10 hypotheses' worth
+    server = make_server(max_send_message_bytes=1500)  # about 10 hypotheses and their modes
     stub = pb_grpc.PoseEstimatorStub(grpc.insecure_channel(f"127.0.0.1:{server.port}"))
     small = frame_to_proto(frame_of(render(server)))
     small.params.particles = 2

@@ -24,7 +24,7 @@ def test_estimate_writes_json_and_an_overlay(server, tmp_path, capsys):
     code = main(["--target", f"127.0.0.1:{server.port}", "estimate", "--depth", str(tmp_path / "depth.png"),
                  "--mask", str(tmp_path / "mask.png"), "--object", str(BOX), "--intrinsics", "150,150,80,60",
                  "--output", str(tmp_path / "out.json"), "--overlay", str(tmp_path / "overlay.png"),
-                 "--particles", "5", "--steps", "3", "--seed", "4", "--request-id", "cli"])
+                 "--particles", "5", "--steps", "3", "--seed", "4", "--request-id", "cli", "--modes", "2"])
     assert code == 0
     doc = json.loads((tmp_path / "out.json").read_text())
     assert doc["request_id"] == "cli" and doc["params"]["seed"] == 4
@@ -32,6 +32,8 @@ def test_estimate_writes_json_and_an_overlay(server, tmp_path, capsys):
     assert obj["object_id"] == BOX and obj["status"]["code"] == "OK"
     assert [h["rank"] for h in obj["hypotheses"]] == [1, 2, 3, 4, 5]
     assert obj["selected"] == obj["hypotheses"][0] and len(obj["selected"]["R"]) == 9
+    assert 1 <= len(obj["modes"]) <= 2 and doc["params"]["max_modes"] == 2
+    assert obj["modes"][0]["R"] == obj["selected"]["R"] and obj["modes"][0]["rank"] == 1
     overlay = Image.open(tmp_path / "overlay.png")
     assert overlay.size == (160, 120) and overlay.mode == "RGB"
 
@@ -98,3 +100,4 @@ def test_objects_and_info_commands(server, capsys):
     assert main(["--target", f"127.0.0.1:{server.port}", "info"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["model"] == "tiny" and info["limits"]["max_particles"] == 256
+    assert info["protocol_revision"] == 5 and info["mode_tolerances"]["residual"] == server.config.mode_residual

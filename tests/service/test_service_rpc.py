@@ -162,7 +162,7 @@ def test_list_objects_and_server_info(server, client):
     assert info.limits.max_batch_particles == 256 and info.limits.max_queue_size == 64
     assert info.tracking_defaults.start_time == pytest.approx(0.15)
     assert [o.object_id for o in info.objects] == [BOX, CYLINDER]
-    assert info.protocol_revision == 4 and info.preset == "default"
+    assert info.protocol_revision == 5 and info.preset == "default"
     assert info.defaults.render_interval == 1  # this server renders (no latent cache)
 
 
