@@ -101,9 +101,10 @@ class WarmStart:
     """Start the diffusion at ``start_time`` around a known pose ``(R (3, 3), t (3,) m)`` (camera
     frame) and run ``steps`` steps from there, instead of the full search from the prior (tracking:
     the noise level then matches how far the object can have moved since the last frame).
-    ``others``: more poses ``(R, t)`` the particles start around, in turn after the first (the
-    modes the last frame could not tell from the first), so that a frame that does tell them
-    apart can switch; the first pose takes the remainder."""
+    ``others``: more poses ``(R (3, 3), t (3,))`` the particles start around (the modes the last
+    frame could not tell from the first), so that a frame that does tell them apart can switch:
+    one particle each, for at most half the particles, in the order given; the first pose takes
+    the rest."""
 
     R: np.ndarray
     t: np.ndarray
@@ -186,6 +187,9 @@ class EstimationResult:
     second_look_dropped: float = 0.0
     # Every particle's pose grouped into modes, best first, at most the request's max_modes
     modes: list[PoseMode] = field(default_factory=list)
+    # The poses of every mode indistinguishable from the first, however many modes max_modes kept:
+    # what a track keeps alive
+    twins: list[Hypothesis] = field(default_factory=list)
 
     @property
     def rank_key_kind(self) -> str:
@@ -256,7 +260,7 @@ class PoseEstimator:
         verify: VerifyConfig | None = VerifyConfig(),
         second_look: SecondLookConfig | None = None,
         modes: ModeConfig = ModeConfig(),
-        light_warm_starts: bool = True,
+        light_warm_starts: bool = False,
     ):
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
@@ -426,18 +430,19 @@ class PoseEstimator:
 
     def _estimate_batch(self, requests: list[EstimationRequest]) -> list[EstimationResult]:
         results: list[EstimationResult | None] = [None] * len(requests)
-        by_schedule: dict[tuple[int, int, float], list[int]] = defaultdict(list)
+        # A warm start never shares a run with a full search: a light one refines otherwise.
+        by_schedule: dict[tuple[int, int, float, bool], list[int]] = defaultdict(list)
         for i, r in enumerate(requests):
             ws = r.warm_start
             k = 1 if self.latent_cache else r.params.render_interval
-            key = (ws.steps, k, ws.start_time) if ws else (r.params.steps, k, self.config.diffusion.t_max)
+            key = (ws.steps, k, ws.start_time, True) if ws else (r.params.steps, k, self.config.diffusion.t_max, False)
             by_schedule[key].append(i)
-        for (steps, k, start_time), indices in by_schedule.items():
+        for (steps, k, start_time, warm), indices in by_schedule.items():
             start = time.perf_counter()
             sampler = dataclasses.replace(self.sampler, steps=steps, render_interval=k)
             diffusion = dataclasses.replace(self.config.diffusion, t_max=start_time)
             refine = self.refine
-            if refine is not None and self.light_warm_starts and requests[indices[0]].warm_start is not None:
+            if refine is not None and self.light_warm_starts and warm:
                 refine = dataclasses.replace(refine, polish=0)  # a lost track gets the full search
             outputs = self._run([requests[i] for i in indices], sampler, diffusion, refine)
             seconds = time.perf_counter() - start
@@ -466,8 +471,8 @@ class PoseEstimator:
             else:
                 # Forward-noised copies of the given poses at the start time.
                 ws = req.warm_start
-                poses = [(ws.R, ws.t), *ws.others]
-                pick = torch.arange(n) % len(poses)
+                poses = [(ws.R, ws.t), *ws.others[: n // 2]]
+                pick = torch.cat([torch.zeros(n - len(poses) + 1, dtype=torch.long), torch.arange(1, len(poses))])
                 R_prior = torch.as_tensor(np.stack([R for R, _ in poses]), dtype=torch.float32)[pick]
                 t_prior = torch.as_tensor(np.stack([t for _, t in poses]), dtype=torch.float32)[pick] / unit - centroid
                 R, t, _ = perturb(R_prior, t_prior, torch.full((n,), diffusion.t_max), diffusion, gen)
@@ -558,19 +563,21 @@ class PoseEstimator:
             result = EstimationResult(hyps[: req.params.num_hypotheses or len(hyps)], rule,
                                       SCORE_KEY_KINDS[sampler.rank_units], 0 if tables is not None else out.encodes,
                                       0.0, stages)
-            result.modes = self._modes(hyps, req)
+            result.modes, result.twins = self._modes(hyps, req)
             results.append(result)
         return results
 
-    def _modes(self, ranked: list[Hypothesis], request: EstimationRequest) -> list[PoseMode]:
-        """The request's ``ranked`` hypotheses (every particle, best first) grouped into modes."""
+    def _modes(self, ranked: list[Hypothesis], request: EstimationRequest) -> tuple[list[PoseMode], list[Hypothesis]]:
+        """The request's ``ranked`` hypotheses (every particle, best first) grouped into modes, at
+        most its ``max_modes``, and the poses of all the modes indistinguishable from the first."""
         checked = ranked[0].free_space_violation is not None
         shape = request.obj.shape or ModeShape.of_points(request.obj.points)
         found = find_modes(np.stack([h.R for h in ranked]), np.stack([h.t for h in ranked]),
                            np.array([h.fit_residual for h in ranked]),
                            np.array([h.free_space_violation for h in ranked]) if checked else None, shape, self.modes)
-        return [PoseMode(ranked[m.members[0]], m.support, m.indistinguishable_from)
+        kept = [PoseMode(ranked[m.members[0]], m.support, m.indistinguishable_from)
                 for m in first(found, request.params.max_modes)]
+        return kept, [ranked[found[j].members[0]] for j in found[0].indistinguishable_from]
 
     def _half_turns(self, objects: list[tuple[torch.Tensor, torch.Tensor]], memos: list[bytes], scenes: torch.Tensor,
                     R: torch.Tensor, t: torch.Tensor, fit: torch.Tensor, counts: list[int], groups: torch.Tensor,

@@ -33,6 +33,7 @@ from .config import from_settings
 from .engine import EstimationRequest, InferenceParams, ObjectCloud, PoseEstimator
 from .latent_cache import LatentCacheConfig, default_cache_dir
 from .metrics import ACC_THRESHOLD, AUC_THRESHOLDS, auc, pose_error, rank_correlation, recall, recall_curve
+from .modes import ModeConfig
 from .pipeline import PRESETS, Pipeline, pipeline
 from .refine import RefineConfig
 from .sampler import SamplerConfig
@@ -390,8 +391,9 @@ def format_table(summary: dict) -> str:
     return "\n".join(lines)
 
 
-def modes_into(path: Path, data: Path, results: list[TargetResult], rule: str) -> dict:
-    """Write ``modes.csv`` and return summary.json's ``modes`` (:mod:`model.evaluation.modes`)."""
+def modes_into(path: Path, data: Path, results: list[TargetResult], rule: str, config: ModeConfig = ModeConfig()) -> dict:
+    """Write ``modes.csv`` and return summary.json's ``modes`` (:mod:`model.evaluation.modes`),
+    with the estimator's tolerances ``config``."""
     from model.data.objects import load_models
 
     from .evaluation.modes import mode_summary, without_near_symmetry, write_modes_csv
@@ -400,8 +402,8 @@ def modes_into(path: Path, data: Path, results: list[TargetResult], rule: str) -
     ids = {r.obj_id for r in results}
     models = load_models(data / "models", sorted(ids))
     shapes = {k: ModeShape.of(m) for k, m in models.items()}
-    write_modes_csv(path, results, shapes, rule)
-    return mode_summary(results, shapes, without_near_symmetry(models, ids), rule)
+    write_modes_csv(path, results, shapes, rule, config)
+    return mode_summary(results, shapes, without_near_symmetry(models, ids), rule, config)
 
 
 def bop19_summary(data: Path, split: str, csv_path: Path, results: list[TargetResult], limited: bool) -> dict:
@@ -598,7 +600,8 @@ def evaluate_into(args: argparse.Namespace, make_estimator, params: InferencePar
     summary = summarise(results)
     summary["settings"] = settings
     write_csv(args.out / "results.csv", results, params.selection)
-    summary["modes"] = modes_into(args.out / "modes.csv", args.data, results, params.selection)
+    summary["modes"] = modes_into(args.out / "modes.csv", args.data, results, params.selection,
+                                  getattr(estimator, "modes", ModeConfig()))
     if args.bop19:
         summary["bop19"] = bop19_summary(args.data, args.split, args.out / "results.csv", results,
                                          limited=args.limit is not None)

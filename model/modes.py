@@ -26,10 +26,9 @@ Example:
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 import numbers
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
@@ -79,7 +78,7 @@ class ModeShape:
         if model.symmetries_continuous:
             axis = np.asarray(model.symmetries_continuous[0].axis, dtype=np.float64)
             axis = axis / np.linalg.norm(axis)
-            model = dataclasses.replace(model, symmetries_continuous=model.symmetries_continuous[1:])
+            model = replace(model, symmetries_continuous=model.symmetries_continuous[1:])
         return cls(centre, float(model.diameter), symmetry_transformations(model, math.radians(0.5))[:, :3, :3], axis)
 
     @classmethod
@@ -104,20 +103,19 @@ class Mode:
         return len(self.members)
 
 
-def rotation_gaps(R: np.ndarray, rotations: np.ndarray, axis: np.ndarray | None = None) -> np.ndarray:
-    """Angle between every two rotations ``R (P, 3, 3)``, the smallest over the symmetries applied
-    to the second: each of ``rotations (S, 3, 3)``, after any turn about ``axis (3,)`` where given.
-    ``-> (P, P)`` radians."""
-    relative = np.einsum("pki,qkj->pqij", R, R)  # R_pᵀ R_q
-    N = np.einsum("sij,pqjk->pqsik", rotations, relative)  # D_s R_pᵀ R_q: tr(R_pᵀ R_q C D_s) = tr(N C)
-    trace = np.einsum("pqsii->pqs", N)
+def rotation_gaps(R: np.ndarray, others: np.ndarray, rotations: np.ndarray, axis: np.ndarray | None = None) -> np.ndarray:
+    """Angle between a rotation ``R (3, 3)`` and each of ``others (P, 3, 3)``, the smallest over
+    the symmetries applied to the other: each of ``rotations (S, 3, 3)``, after any turn about the
+    unit ``axis (3,)`` where given. ``-> (P,)`` radians."""
+    N = np.einsum("sij,kj,pkl->psil", rotations, R, others)  # D_s Rᵀ R_p: tr(Rᵀ R_p C D_s) = tr(N C)
+    trace = np.einsum("psii->ps", N)
     if axis is not None:
         # tr(N C(θ)) for the turn C(θ) about a is aᵀNa + cos θ (tr N − aᵀNa) + sin θ tr(N [a]×),
         # whose largest value over θ is aᵀNa + the norm of the two coefficients.
         a = np.asarray(axis, dtype=np.float64)
         cross = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-        along = np.einsum("i,pqsij,j->pqs", a, N, a)
-        twist = np.einsum("pqsij,ji->pqs", N, cross)
+        along = np.einsum("i,psij,j->ps", a, N, a)
+        twist = np.einsum("psij,ji->ps", N, cross)
         trace = along + np.hypot(trace - along, twist)
     return np.arccos(np.clip((trace.max(-1) - 1.0) / 2.0, -1.0, 1.0))
 
@@ -133,13 +131,15 @@ def group(R: np.ndarray, t: np.ndarray, shape: ModeShape, config: ModeConfig = M
     """Particles ``R (P, 3, 3), t (P, 3)`` (metres), best-ranked first, into modes: the best
     particle left seeds a mode, and takes every particle left within both tolerances of it.
     ``-> [members]``, each ascending, the seed first, the modes in the order of their seeds."""
-    near = (rotation_gaps(R, shape.rotations, shape.axis) <= math.radians(config.rotation_deg)) & (
-        centre_gaps(R, t, shape.centre) <= config.translation * shape.diameter)
+    close = centre_gaps(R, t, shape.centre) <= config.translation * shape.diameter
     left = np.ones(len(R), dtype=bool)
     out = []
     for seed in range(len(R)):
         if left[seed]:
-            members = np.flatnonzero(left & near[seed])
+            # The rotations only of the particles left and near: a seed costs P · S, not P² · S.
+            ask = np.flatnonzero(left & close[seed])
+            turned = rotation_gaps(R[seed], R[ask], shape.rotations, shape.axis) <= math.radians(config.rotation_deg)
+            members = ask[turned]
             left[members] = False
             out.append(tuple(int(m) for m in members))
     return out

@@ -25,7 +25,7 @@ from .inference import Job
 from .logs import event
 from .metrics import Metrics
 from .objects import ServedObject
-from .tracking import Track, camera_of, is_lost
+from .tracking import Track, camera_of, is_lost, restart_on_camera_change
 from .validation import (
     Defaults,
     Limits,
@@ -191,10 +191,7 @@ class PoseEstimatorServicer(pb_grpc.PoseEstimatorServicer):
         ready = [o for o in frame.objects if o.error is None]
         warm = tracks is not None and tracking is not None and tracking.warm_start
         camera = camera_of(request.intrinsics)
-        reset: set[tuple[int, int]] = set()
-        if tracks and any(track.camera != camera for track in tracks.values()):
-            reset = set(tracks)  # poses seen through another camera: every track starts again
-            tracks.clear()
+        reset = restart_on_camera_change(tracks, camera) if tracks else set()
         jobs = []
         for o in ready:
             track = tracks.get(o.key) if warm else None

@@ -30,20 +30,29 @@ class Track:
     poses of the modes indistinguishable from the selected one, and the camera it was seen by
     (:func:`camera_of`)."""
 
-    R: np.ndarray
-    t: np.ndarray
+    R: np.ndarray  # (3, 3)
+    t: np.ndarray  # (3,) metres
     reference_score: float
-    others: tuple[tuple[np.ndarray, np.ndarray], ...] = ()
+    others: tuple[tuple[np.ndarray, np.ndarray], ...] = ()  # ((3, 3), (3,)) each, best-ranked first
     camera: tuple = ()
 
     @classmethod
     def of(cls, result: EstimationResult, reference_score: float, camera: tuple) -> "Track":
         """The track a frame's result leaves: its best pose and the modes indistinguishable from
-        its first mode."""
+        its first mode (all of them, whatever the request's max_modes returned)."""
         best = result.best
-        first = result.modes[0].indistinguishable_from if result.modes else ()
-        others = tuple((result.modes[j].hypothesis.R, result.modes[j].hypothesis.t) for j in first)
-        return cls(best.R, best.t, reference_score, others, camera)
+        return cls(best.R, best.t, reference_score, tuple((h.R, h.t) for h in result.twins), camera)
+
+
+def restart_on_camera_change(tracks: dict[tuple[int, int], Track], camera: tuple) -> set[tuple[int, int]]:
+    """Drop every track of a stream seen through another camera than ``camera`` (its poses are in
+    that camera's frame; intrinsics compare exactly, as a client sends the same numbers for one
+    camera). ``-> the keys of the tracks dropped``, all of them or none."""
+    if not any(track.camera != camera for track in tracks.values()):
+        return set()
+    dropped = set(tracks)
+    tracks.clear()
+    return dropped
 
 
 def camera_of(intrinsics) -> tuple:

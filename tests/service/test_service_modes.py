@@ -3,6 +3,7 @@ request's max_modes, the server's tolerances, and tracks that keep indistinguish
 or restart when the camera changes."""
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 
@@ -14,10 +15,12 @@ from client import InferenceParams, PoseClient, TrackingOptions
 from client.api import PoseServiceError
 from client.convert import result_to_dict
 from client.types import Frame, Intrinsics, ObjectQuery
-from model.engine import EstimationResult, Hypothesis, PoseMode
+from model.data.pointcloud import backproject
+from model.engine import EstimationRequest, EstimationResult, Hypothesis, PoseMode, WarmStart
+from model.engine import InferenceParams as EngineParams
 from server.config import ConfigError, ServerConfig
 from server.tracking import Track
-from service_helpers import BOX, CYLINDER, INTRINSICS, frame_of, render, two_objects
+from service_helpers import BOX, CAMERA, CYLINDER, INTRINSICS, box_pose, frame_of, render, two_objects
 
 PARAMS = InferenceParams(particles=12, steps=6, seed=3)
 
@@ -81,14 +84,41 @@ def test_a_tolerance_not_finite_or_not_positive_stops_the_server_naming_it(base_
         dataclasses.replace(base_config, **{name: value})
 
 
-def test_a_track_keeps_the_modes_indistinguishable_from_the_first():
+def test_a_track_keeps_the_modes_indistinguishable_from_the_first_whatever_max_modes_returned():
     def hyp(z: float) -> Hypothesis:
         return Hypothesis(np.eye(3), np.array([0.0, 0.0, z]), 1.0, 1.0, 0.01, 3.0, 1, 0)
 
-    modes = [PoseMode(hyp(0.5), 3, (2,)), PoseMode(hyp(0.6), 2, ()), PoseMode(hyp(0.7), 1, (0,))]
-    result = EstimationResult([hyp(0.5)], "joint", "denoising_error", 0, 0.0, modes=modes)
+    # max_modes = 1 returned the first mode alone; its twin at z = 0.7 was found all the same.
+    result = EstimationResult([hyp(0.5)], "joint", "denoising_error", 0, 0.0, modes=[PoseMode(hyp(0.5), 3, ())],
+                              twins=[hyp(0.7)])
     track = Track.of(result, 1.0, (1.0,))
-    assert track.t[2] == 0.5 and [t[2] for _, t in track.others] == [0.7]
+    assert track.t[2] == 0.5 and [t[2] for _, t in track.others] == [0.7] and track.camera == (1.0,)
+
+
+def test_the_engine_finds_the_twins_of_the_first_mode_beyond_max_modes(server):
+    view = render(server)
+    scene = backproject(view.depth_mm.astype(np.float32) / 1000, view.mask, CAMERA)
+    every, one = (server.estimator.estimate(EstimationRequest(scene, server.objects[BOX].cloud,
+                                                              EngineParams(particles=12, steps=6, seed=3, max_modes=m)))
+                  for m in (0, 1))
+    assert len(one.modes) == 1 and one.modes[0].indistinguishable_from == ()
+    twins = [every.modes[j].hypothesis for j in every.modes[0].indistinguishable_from]
+    assert [h.particle for h in one.twins] == [h.particle for h in twins] == [h.particle for h in every.twins]
+
+
+def test_a_warm_start_gives_the_twins_one_particle_each_for_at_most_half_the_particles(server):
+    view = render(server)
+    scene = backproject(view.depth_mm.astype(np.float32) / 1000, view.mask, CAMERA)
+    R, t = box_pose()
+    twins = tuple((R, t + np.array([dx, 0.0, 0.0])) for dx in (0.05, 0.10, 0.15, 0.20))
+    # At t_start = t_min the particles stay where they start: 3 at the pose, one at each of 2 twins.
+    request = EstimationRequest(scene, server.objects[BOX].cloud, EngineParams(particles=5, steps=1, seed=0),
+                                warm_start=WarmStart(R, t, start_time=1e-5, steps=1, others=twins))
+    raw = copy.copy(server.estimator)  # the same model and tables, without ICP: the starts themselves
+    raw.refine = None
+    (result,) = raw.estimate_batch([request])
+    shifts = sorted(round(float(h.t[0] - t[0]), 2) for h in result.hypotheses)
+    assert shifts == [0.0, 0.0, 0.0, 0.05, 0.1]
 
 
 def test_warm_starts_put_particles_around_the_indistinguishable_modes_too(server, client):
