@@ -3,7 +3,8 @@
 After the Langevin steps and ICP, most of a request's particles are near-copies of a few poses.
 A mode is one such pose: the best-ranked particle not yet in a mode, with every other particle
 within ``rotation_deg`` and ``translation`` of it, up to the object's declared symmetries
-(models_info.json). Modes come out in rank order, so the first mode's pose is the best particle.
+(models_info.json; a continuous one in closed form, :func:`rotation_gaps`). Modes come out in
+rank order, so the first mode's pose is the best particle.
 
 Depth shows shape, not print: a box turned half a turn, or a mug turned about its axis with the
 handle out of sight, casts the same depth. Two modes are *indistinguishable* when they fit the depth
@@ -12,7 +13,8 @@ observed points' distance to the posed surface) differ by at most ``residual`` t
 (the residual of a right pose is the sensor's noise floor, so the tolerance is in units of the
 noise), and their free-space violations (:mod:`model.verify`) by at most ``violation``. A mode
 that fits clearly better than the first is not flagged: the depth does tell them apart, and the
-ranking weighed it against the model's own keys. No list of near-symmetries is consulted: they are found in each image.
+ranking weighed it against the model's own keys. No list of near-symmetries is consulted: they are
+found in each image.
 
 Example:
     >>> import numpy as np
