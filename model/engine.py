@@ -30,7 +30,7 @@ from .latent_cache import (
     LatentCacheConfig, LatentTable, build_table, encoder_digest, load_or_build, posed_latents, table_key,
     with_shipped_tables,
 )
-from .modes import ModeConfig, ModeShape, find_modes, first
+from .modes import ModeConfig, ModeShape, find_modes, first_modes
 from .network import ScoreModel, encoders
 from .pipeline import PRESETS, Pipeline
 from .render import partial_render
@@ -576,7 +576,7 @@ class PoseEstimator:
                            np.array([h.fit_residual for h in ranked]),
                            np.array([h.free_space_violation for h in ranked]) if checked else None, shape, self.modes)
         kept = [PoseMode(ranked[m.members[0]], m.support, m.indistinguishable_from)
-                for m in first(found, request.params.max_modes)]
+                for m in first_modes(found, request.params.max_modes)]
         return kept, [ranked[found[j].members[0]] for j in found[0].indistinguishable_from]
 
     def _half_turns(self, objects: list[tuple[torch.Tensor, torch.Tensor]], memos: list[bytes], scenes: torch.Tensor,

@@ -73,9 +73,7 @@ class ModeShape:
     def of(cls, model: ObjectModel) -> "ModeShape":
         """From a mesh and its models_info symmetries. A second continuous symmetry (a sphere's)
         is sampled every degree into the discrete rotations; the first is met exactly."""
-        tri = model.vertices[model.faces]
-        area = model.face_areas
-        centre = (area[:, None] * tri.mean(1)).sum(0) / area.sum()
+        centre = model.surface_centroid
         axis = None
         if model.symmetries_continuous:
             axis = np.asarray(model.symmetries_continuous[0].axis, dtype=np.float64)
@@ -174,7 +172,7 @@ def find_modes(R: np.ndarray, t: np.ndarray, residual: np.ndarray, violation: np
     return [Mode(m, tuple(int(j) for j in np.flatnonzero(row))) for m, row in zip(members, same)]
 
 
-def first(modes: list[Mode], n: int) -> list[Mode]:
+def first_modes(modes: list[Mode], n: int) -> list[Mode]:
     """The first ``n`` modes (all where ``n`` is 0 or more than there are), their
     ``indistinguishable_from`` keeping only the modes kept."""
     kept = modes[: n or len(modes)]

@@ -77,7 +77,7 @@ def principal_axes(obj: ObjectModel) -> tuple[np.ndarray, np.ndarray, np.ndarray
     axes ``(3, 3)`` as columns: exact over the triangles, so that a box's axes are its edges'."""
     tri = obj.vertices[obj.faces]  # (F, 3, 3)
     area = obj.face_areas
-    centre = (area[:, None] * tri.mean(1)).sum(0) / area.sum()
+    centre = obj.surface_centroid
     rel = tri - centre
     s = rel.sum(1)  # ∫ x xᵀ over a triangle = area / 12 (Σ vᵢ vᵢᵀ + (Σ vᵢ)(Σ vᵢ)ᵀ)
     second = np.einsum("f,fvi,fvj->ij", area, rel, rel) + np.einsum("f,fi,fj->ij", area, s, s)

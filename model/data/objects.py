@@ -10,7 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -84,6 +84,13 @@ class ObjectModel:
         return 0.5 * np.linalg.norm(self._face_cross, axis=1)
 
     @cached_property
+    def surface_centroid(self) -> np.ndarray:
+        """(3,) the area-weighted centroid of the surface, m: a symmetry of the surface leaves it
+        in place."""
+        tri = self.vertices[self.faces]
+        return (self.face_areas[:, None] * tri.mean(1)).sum(0) / self.face_areas.sum()
+
+    @cached_property
     def face_normals(self) -> np.ndarray:
         """(F,) x 3 unit outward normals (zero for degenerate faces)."""
         n = self._face_cross
@@ -151,23 +158,33 @@ def _surface_draw(obj: ObjectModel, count: int, rng: np.random.Generator) -> tup
 
 
 def symmetry_transformations(obj: ObjectModel, max_step: float = 0.01) -> np.ndarray:
-    """(S, 4, 4) all symmetry transforms, identity first, t in m.
+    """(S, 4, 4) all symmetry transforms, identity first, t in m (:func:`expand_symmetries`)."""
+    return expand_symmetries(obj.symmetries_discrete, [(s.axis, s.offset) for s in obj.symmetries_continuous],
+                             max_step)
 
-    A continuous symmetry becomes ceil(pi / max_step) rotations, so that no surface point moves
-    more than about max_step x diameter between neighbours; each is combined with every
-    discrete one. This follows the BOP toolkit's ``get_symmetry_transformations``.
+
+def expand_symmetries(discrete: np.ndarray, continuous: Sequence[tuple[np.ndarray, np.ndarray]],
+                      max_step: float = 0.01) -> np.ndarray:
+    """Every symmetry transform, identity first, in the unit of the translations given:
+    ``discrete (S, 4, 4)`` the listed transforms (identity not among them), ``continuous`` the
+    ``(unit axis (3,), offset (3,))`` of each continuous symmetry. ``-> (N, 4, 4)``.
+
+    A continuous symmetry becomes ceil(pi / max_step) rotations about its axis through its offset,
+    so that no surface point moves more than about max_step x diameter between neighbours; each
+    is combined with every discrete one, as the BOP toolkit's ``get_symmetry_transformations``
+    does (continuous after discrete, discrete-major).
     """
-    discrete = [np.eye(4)] + [np.asarray(T, dtype=np.float64) for T in obj.symmetries_discrete]
-    continuous = [np.eye(4)]
-    for sym in obj.symmetries_continuous:
+    listed = [np.eye(4)] + [np.asarray(T, dtype=np.float64) for T in discrete]
+    turns = [np.eye(4)]
+    for axis, offset in continuous:
         steps = int(math.ceil(math.pi / max_step))
         for i in range(1, steps):
-            R = _axis_angle_matrix(sym.axis, 2.0 * math.pi * i / steps)
+            R = _axis_angle_matrix(axis, 2.0 * math.pi * i / steps)
             T = np.eye(4)
             T[:3, :3] = R
-            T[:3, 3] = sym.offset - R @ sym.offset
-            continuous.append(T)
-    return np.stack([c @ d for d in discrete for c in continuous])
+            T[:3, 3] = offset - R @ offset
+            turns.append(T)
+    return np.stack([c @ d for d in listed for c in turns])
 
 
 def mesh_info(vertices_mm: np.ndarray) -> dict[str, float]:

@@ -31,7 +31,6 @@ Example:
 from __future__ import annotations
 
 import json
-import math
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -40,7 +39,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image as PILImage
 
-from ..data.objects import MODELS_INFO, model_filename, read_models_info
+from ..data.objects import MODELS_INFO, expand_symmetries, model_filename, read_models_info
 from .raster import render_depths, window_of
 
 VSD_DELTA = 15.0  # mm: the visibility tolerance of BOP19 (5 for ITODD, which this project does not use)
@@ -93,46 +92,36 @@ def discrete_symmetry(flat: Sequence[float], diameter: float, where: str) -> np.
     return out
 
 
-def continuous_rotations(axis: Sequence[float], offset: Sequence[float], where: str,
-                         step: float = SYMMETRY_STEP) -> np.ndarray:
-    """The sampled rotations of one ``symmetries_continuous`` entry, identity first.
-    ``-> (n, 4, 4)``, the rotation about ``axis`` through ``offset`` (mm) by 2π i / n, n = ⌈π / step⌉
-    as bop_toolkit samples them."""
+def continuous_symmetry(axis: Sequence[float], offset: Sequence[float], where: str) -> tuple[np.ndarray, np.ndarray]:
+    """One ``symmetries_continuous`` entry as a checked ``(unit axis (3,), offset (3,) mm)``;
+    ``where`` names it in errors."""
     axis = np.asarray(axis, dtype=np.float64).reshape(-1)
     offset = np.asarray(offset, dtype=np.float64).reshape(-1)
     if axis.size != 3 or not np.isfinite(axis).all() or np.linalg.norm(axis) == 0:
         raise ValueError(f"{where}: axis must be a non-zero 3-vector, got {axis.tolist()}")
     if offset.size != 3 or not np.isfinite(offset).all():
         raise ValueError(f"{where}: offset must be a 3-vector, got {offset.tolist()}")
-    axis = axis / np.linalg.norm(axis)
-    n = math.ceil(math.pi / step)
-    angles = 2.0 * math.pi * np.arange(n) / n
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    R = np.eye(3) + np.sin(angles)[:, None, None] * k + (1 - np.cos(angles))[:, None, None] * (k @ k)
-    T = np.tile(np.eye(4), (n, 1, 1))
-    T[:, :3, :3] = R
-    T[:, :3, 3] = offset - R @ offset  # turn about the axis through offset, not through the origin
-    return T
+    return axis / np.linalg.norm(axis), offset
 
 
 def symmetries(info: dict, obj_id: int, step: float = SYMMETRY_STEP) -> np.ndarray:
     """Every symmetry transform of one object, identity first. ``info``: its ``models_info.json``
-    entry (diameter and symmetries in mm). ``-> (S, 4, 4)``: each sampled
-    continuous rotation after each discrete symmetry (identity among both), as bop_toolkit
-    combines them. Raises ValueError naming the object and the field of a bad entry."""
+    entry (diameter and symmetries in mm). ``-> (S, 4, 4)``: each continuous rotation, sampled
+    every 2π / ⌈π / step⌉ as bop_toolkit samples them, after each discrete symmetry (identity among
+    both; :func:`~model.data.objects.expand_symmetries`). Raises ValueError naming the object and
+    the field of a bad entry."""
     if "diameter" not in info:
         raise ValueError(f"obj {obj_id}: models_info has no 'diameter'")
     diameter = float(info["diameter"])
-    discrete = [np.eye(4)] + [discrete_symmetry(flat, diameter, f"obj {obj_id}: symmetries_discrete[{i}]")
-                              for i, flat in enumerate(info.get("symmetries_discrete", []))]
-    continuous = [np.eye(4)[None]]
+    discrete = [discrete_symmetry(flat, diameter, f"obj {obj_id}: symmetries_discrete[{i}]")
+                for i, flat in enumerate(info.get("symmetries_discrete", []))]
+    continuous = []
     for i, sym in enumerate(info.get("symmetries_continuous", [])):
         where = f"obj {obj_id}: symmetries_continuous[{i}]"
         if not isinstance(sym, dict) or "axis" not in sym or "offset" not in sym:
             raise ValueError(f"{where}: needs 'axis' and 'offset'")
-        continuous.append(continuous_rotations(sym["axis"], sym["offset"], where, step)[1:])
-    C = np.concatenate(continuous)
-    return np.einsum("cij,djk->dcik", C, np.stack(discrete)).reshape(-1, 4, 4)
+        continuous.append(continuous_symmetry(sym["axis"], sym["offset"], where))
+    return expand_symmetries(discrete, continuous, step)
 
 
 # ---------------------------------------------------------------------------------------- errors

@@ -13,7 +13,7 @@ from model.config import tiny
 from model.data.objects import ContinuousSymmetry, make_object
 from model.data.pointcloud import CameraIntrinsics
 from model.engine import EstimationRequest, InferenceParams, ObjectCloud, PoseEstimator
-from model.modes import Mode, ModeConfig, ModeShape, find_modes, first, group, indistinguishable
+from model.modes import Mode, ModeConfig, ModeShape, find_modes, first_modes, group, indistinguishable
 from model.network import ScoreModel
 from model.verify import DepthView
 
@@ -287,15 +287,15 @@ def three_alike() -> list[Mode]:
 
 def test_first_keeps_all_modes_for_zero_or_more_than_there_are():
     modes = three_alike()
-    assert first(modes, 0) == modes
-    assert first(modes, 3) == modes
-    assert first(modes, 10) == modes
+    assert first_modes(modes, 0) == modes
+    assert first_modes(modes, 3) == modes
+    assert first_modes(modes, 10) == modes
 
 
 def test_first_drops_the_indistinguishable_indices_past_the_modes_kept():
     modes = three_alike()
-    assert first(modes, 1) == [Mode((0, 2), ())]
-    assert first(modes, 2) == [Mode((0, 2), (1,)), Mode((1,), (0,))]
+    assert first_modes(modes, 1) == [Mode((0, 2), ())]
+    assert first_modes(modes, 2) == [Mode((0, 2), (1,)), Mode((1,), (0,))]
     assert [m.indistinguishable_from for m in modes] == [(1, 2), (0, 2), (0, 1)]  # the input is left alone
 
 
