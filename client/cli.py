@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 from collections import deque
@@ -75,6 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
     stream.add_argument("--start-time", type=float, default=0.0, help="warm start's diffusion time (0: server's)")
     stream.add_argument("--tracking-steps", type=int, default=0, help="warm start's steps (0: server's)")
     stream.add_argument("--lost-score-ratio", type=float, default=0.0, help="0: server's")
+    stream.add_argument("--lost-fit-ratio", type=float, default=0.0, help="0: server's")
     _add_params(stream)
 
     sub.add_parser("objects", help="the server's objects, as JSON")
@@ -118,7 +120,8 @@ def _estimate(client: PoseClient, args: argparse.Namespace) -> int:
 
 def _stream(client: PoseClient, args: argparse.Namespace) -> int:
     tracking = TrackingOptions(warm_start=True, start_time=args.start_time, steps=args.tracking_steps,
-                               lost_score_ratio=args.lost_score_ratio) if args.track else None
+                               lost_score_ratio=args.lost_score_ratio, lost_fit_ratio=args.lost_fit_ratio) \
+        if args.track else None
     pending: deque[SceneFrame] = deque()  # sent, not yet answered: answers come in order
 
     def frames() -> Iterator[Frame]:
@@ -170,7 +173,10 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps({"server_version": info.server_version, "model": info.model_name,
                               "model_version": info.model_version, "device": info.device,
                               "limits": info.limits.__dict__, "defaults": info.defaults.__dict__,
-                              "tracking_defaults": info.tracking_defaults.__dict__,
+                              # null where a lost ratio is infinite (that rule never calls a track
+                              # lost): JSON has no infinity
+                              "tracking_defaults": {k: None if v == math.inf else v
+                                                    for k, v in info.tracking_defaults.__dict__.items()},
                               "protocol_revision": info.protocol_revision,
                               "mode_tolerances": info.mode_tolerances.__dict__ if info.mode_tolerances else None,
                               "objects": [o.name for o in info.objects]}, indent=2))

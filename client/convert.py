@@ -33,7 +33,7 @@ from .types import (
 MaskEncoding = Literal["png", "raw"]
 
 # The protocol revision this package speaks (ServerInfo.protocol_revision; the .proto's notes).
-PROTOCOL_REVISION = 5
+PROTOCOL_REVISION = 6
 SELECTIONS: dict[str, int] = {"score": pb.SELECTION_RULE_SCORE, "latent": pb.SELECTION_RULE_LATENT,
                               "joint": pb.SELECTION_RULE_JOINT}
 RANK_KEY_KINDS: dict[str, int] = {
@@ -112,12 +112,13 @@ def params_from_proto(msg: pb.InferenceParams) -> InferenceParams:
 
 def tracking_to_proto(options: TrackingOptions) -> pb.TrackingOptions:
     return pb.TrackingOptions(warm_start=options.warm_start, start_time=options.start_time,
-                              steps=options.steps, lost_score_ratio=options.lost_score_ratio)
+                              steps=options.steps, lost_score_ratio=options.lost_score_ratio,
+                              lost_fit_ratio=options.lost_fit_ratio)
 
 
 def tracking_from_proto(msg: pb.TrackingOptions) -> TrackingOptions:
     return TrackingOptions(warm_start=msg.warm_start, start_time=msg.start_time,
-                           steps=msg.steps, lost_score_ratio=msg.lost_score_ratio)
+                           steps=msg.steps, lost_score_ratio=msg.lost_score_ratio, lost_fit_ratio=msg.lost_fit_ratio)
 
 
 # -- requests ---------------------------------------------------------------------------------

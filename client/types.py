@@ -78,6 +78,7 @@ class TrackingOptions:
     start_time: float = 0.0
     steps: int = 0
     lost_score_ratio: float = 0.0
+    lost_fit_ratio: float = 0.0
 
 
 @dataclass(frozen=True)

@@ -43,8 +43,8 @@ from .limits import InFlightLimitInterceptor
 from .logs import event
 from .metrics import Metrics
 from .objects import load_objects
-from .servicer import PoseEstimatorServicer, TrackingDefaults
-from .validation import Defaults, Limits, echoed_render_interval
+from .servicer import PoseEstimatorServicer
+from .validation import Defaults, Limits, TrackingDefaults, echoed_render_interval
 
 log = logging.getLogger(__name__)
 SERVICE = pb.DESCRIPTOR.services_by_name["PoseEstimator"].full_name
@@ -144,7 +144,7 @@ class PoseServer:
         servicer = PoseEstimatorServicer(
             objects=self.objects, batcher=self.batcher, metrics=self.metrics, defaults=self._defaults, limits=limits,
             tracking=TrackingDefaults(config.tracking_start_time, config.tracking_lost_score_ratio,
-                                      config.tracking_particles),
+                                      config.tracking_lost_fit_ratio, config.tracking_particles),
             info=self._server_info(model_info, limits), ready=self.ready,
         )
         pb_grpc.add_PoseEstimatorServicer_to_server(servicer, self._server)
@@ -171,7 +171,8 @@ class PoseServer:
                 num_hypotheses=d.num_hypotheses, max_modes=d.max_modes,
             ),
             tracking_defaults=pb.TrackingOptions(start_time=c.tracking_start_time,
-                                                 lost_score_ratio=c.tracking_lost_score_ratio),
+                                                 lost_score_ratio=c.tracking_lost_score_ratio,
+                                                 lost_fit_ratio=c.tracking_lost_fit_ratio),
             protocol_revision=PROTOCOL_REVISION,
             preset=c.preset,
             mode_tolerances=pb.ModeTolerances(rotation_deg=c.mode_rotation_deg, translation=c.mode_translation,

@@ -55,12 +55,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, default=30, help="frames of the rendered sequence")
     parser.add_argument("--speed-mm", type=float, default=5.0, help="translation per frame")
     parser.add_argument("--spin-deg", type=float, default=3.0, help="rotation per frame")
+    parser.add_argument("--jump-every", type=int, default=0,
+                        help="rendered sequence: put the object down elsewhere, at random, every this many frames "
+                             "(0: never)")
     parser.add_argument("--particles", type=int, default=20)
     parser.add_argument("--steps", type=int, default=PRESETS["default"].steps, help="steps of a full search")
     parser.add_argument("--render-interval", type=int, default=1)
     parser.add_argument("--start-time", type=float, default=0.15, help="warm start's diffusion time")
     parser.add_argument("--tracking-steps", type=int, default=0, help="warm start's steps (0: start time × steps)")
-    parser.add_argument("--lost-score-ratio", type=float, default=3.0)
+    parser.add_argument("--lost-score-ratio", type=float, default=0.0, help="0: the server's")
+    parser.add_argument("--lost-fit-ratio", type=float, default=0.0, help="0: the server's")
     parser.add_argument("--tracking-light", action=argparse.BooleanOptionalAction, default=True,
                         help="a warm start leaves out the polish and the second look (the server's tracking_light)")
     parser.add_argument("--seed", type=int, default=0)
@@ -131,7 +135,8 @@ def server_config(args: argparse.Namespace) -> ServerConfig:
 
 
 def tracking_options(args: argparse.Namespace) -> TrackingOptions:
-    return TrackingOptions(start_time=args.start_time, steps=args.tracking_steps, lost_score_ratio=args.lost_score_ratio)
+    return TrackingOptions(start_time=args.start_time, steps=args.tracking_steps, lost_score_ratio=args.lost_score_ratio,
+                           lost_fit_ratio=args.lost_fit_ratio)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -149,7 +154,7 @@ def run(args: argparse.Namespace) -> int:
     obj = server.objects[obj_id].model
     camera = CameraIntrinsics.linemod()
     views = moving_sequence(obj, args.frames, camera, np.random.default_rng(args.seed),
-                            args.speed_mm / 1000.0, args.spin_deg)
+                            args.speed_mm / 1000.0, args.spin_deg, args.jump_every)
     frames = [
         view_frame(v, obj_id, camera, InferenceParams(particles=args.particles, steps=args.steps,
                                                       render_interval=args.render_interval, seed=args.seed + k), str(k))
@@ -163,7 +168,9 @@ def run(args: argparse.Namespace) -> int:
                 runs[mode] += client.stream(frames, options[mode])
     warm_steps = args.tracking_steps or int(np.ceil(args.start_time * args.steps))
     print(f"{obj.name} (id {obj_id}, diameter {obj.diameter * 1000:.0f} mm), {args.frames} frames × {args.rounds} rounds, "
-          f"{args.speed_mm} mm and {args.spin_deg}° per frame; {args.particles} particles, full search "
+          f"{args.speed_mm} mm and {args.spin_deg}° per frame"
+          f"{f', put down elsewhere every {args.jump_every} frames' if args.jump_every else ''}; "
+          f"{args.particles} particles, full search "
           f"{args.steps} steps from t = 1, warm start {warm_steps} steps from t = {args.start_time}, k = {args.render_interval}")
     rows = [summarise(mode, obj, views * args.rounds, results) for mode, results in runs.items()]
     print(format_table(rows))
@@ -300,7 +307,9 @@ def video_row(mode: str, results: list[tuple[FrameResult, int]], walls_s: list[f
     return {
         "mode": mode, "frames": len(results), "objects": objects,
         # The server's account of each frame (summed over the frames) and the client's wall time of
-        # the streams, per object.
+        # the streams, per object. A frame's total runs from its arrival, so it holds the wait
+        # behind the frame before while the next is decoded ahead (server.readahead): the
+        # client's time is the stream's rate.
         "inference_ms_per_object": float(sum(r.timing.inference_ms for r, _ in results) / objects),
         "total_ms_per_object": float(sum(r.timing.total_ms for r, _ in results) / objects),
         "client_ms_per_object": float(1e3 * sum(walls_s) / objects),

@@ -105,7 +105,10 @@ class ServerConfig:
                                                      "smaller are indistinguishable ...")
     mode_violation: float = _opt(ModeConfig.violation, "... if their free-space violations differ by at most this")
     tracking_start_time: float = _opt(0.15, "diffusion time a warm start begins at, in (0, 1]")
-    tracking_lost_score_ratio: float = _opt(3.0, "warm-start score norm over last full search's that means lost")
+    tracking_lost_fit_ratio: float = _opt(1.5, "a warm start whose best pose's fit residual exceeds this ratio times "
+                                               "the track's last full search's is lost (inf: never)")
+    tracking_lost_score_ratio: float = _opt(math.inf, "... as is one whose score-rule key exceeds this ratio times the "
+                                                      "last full search's (inf, the default: never)")
     tracking_particles: int = _opt(5, "particles of a warm start (tracking), at most the request's own")
     tracking_light: bool = _opt(True, "a warm start leaves out the polish of the best-fitting particles and the "
                                       "second look (a lost track's full search has both)")
@@ -174,8 +177,9 @@ class ServerConfig:
                             "such a request could never be batched")
         if not 0.0 < self.tracking_start_time <= 1.0:
             problems.append(f"tracking_start_time must be in (0, 1], got {self.tracking_start_time}")
-        if not self.tracking_lost_score_ratio > 0:
-            problems.append(f"tracking_lost_score_ratio must be > 0, got {self.tracking_lost_score_ratio}")
+        for name in ("tracking_lost_fit_ratio", "tracking_lost_score_ratio"):
+            if not getattr(self, name) > 0:
+                problems.append(f"{name} must be > 0 (inf: never lost), got {getattr(self, name)}")
         if self.tracking_particles < 1:
             problems.append(f"tracking_particles must be ≥ 1, got {self.tracking_particles}")
         if bool(self.tls_cert) != bool(self.tls_key):

@@ -1,7 +1,8 @@
 """The ``particlepose.v1.PoseEstimator`` service: translates messages to engine jobs and back.
 
 Checks and decoding live in :mod:`server.validation`, batching in :mod:`server.batcher`,
-warm starts in :mod:`server.tracking`; this module wires them per call.
+warm starts in :mod:`server.tracking`, a stream's decoding one frame ahead in
+:mod:`server.readahead`; this module wires them per call.
 """
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import threading
 import time
 from concurrent.futures import CancelledError
 from concurrent.futures import TimeoutError as FutureTimeout
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import grpc
 from grpc_status import rpc_status
@@ -25,12 +26,15 @@ from .inference import Job
 from .logs import event
 from .metrics import Metrics
 from .objects import ServedObject
+from .readahead import Arrival, read_ahead
 from .tracking import Track, camera_of, is_lost, restart_on_camera_change
 from .validation import (
     Defaults,
     Limits,
+    PreparedFrame,
     PreparedObject,
     RequestError,
+    TrackingDefaults,
     TrackingSettings,
     params_to_proto,
     prepare_frame,
@@ -42,14 +46,6 @@ log = logging.getLogger(__name__)
 # grpc reports a call without a deadline as one that far away; waits that long overflow.
 _NO_DEADLINE_S = 1e7
 _STREAM_FATAL = (grpc.StatusCode.CANCELLED, grpc.StatusCode.DEADLINE_EXCEEDED, grpc.StatusCode.UNAVAILABLE)
-
-
-@dataclass(frozen=True)
-class TrackingDefaults:
-    start_time: float
-    lost_score_ratio: float
-    # A warm start begins near the answer: a few particles cover where the object can have moved.
-    particles: int = 5
 
 
 def _tracking_state(warm: bool, job: Job, lost: bool, reset: bool) -> int:
@@ -122,10 +118,11 @@ class PoseEstimatorServicer(pb_grpc.PoseEstimatorServicer):
         # However the stream ends (client gone mid-frame, abort, generator closed unconsumed),
         # its tracks and its place among the active streams are given back.
         try:
-            for message in request_iterator:
+            for arrival in read_ahead(request_iterator, self._prepare_message):
+                message = arrival.message
                 before = len(tracks)
                 try:
-                    response = self._frame(method, message.frame, context, watch, tracks, message.tracking)
+                    response = self._frame(method, message.frame, context, watch, tracks, message.tracking, arrival)
                 except RequestError as e:
                     if e.code in _STREAM_FATAL:
                         context.abort_with_status(rpc_status.to_status(e.to_status()))
@@ -146,6 +143,9 @@ class PoseEstimatorServicer(pb_grpc.PoseEstimatorServicer):
         return self._info
 
     # -- one frame ------------------------------------------------------------------------------
+    def _prepare_message(self, message: pb.StreamEstimatePoseRequest) -> PreparedFrame:
+        return prepare_frame(message.frame, self._objects, self._defaults, self._limits)
+
     def _check_ready(self) -> None:
         if not self._ready.is_set():
             raise RequestError(grpc.StatusCode.UNAVAILABLE,
@@ -159,13 +159,15 @@ class PoseEstimatorServicer(pb_grpc.PoseEstimatorServicer):
         watch: _Watch,
         tracks: dict[tuple[int, int], Track] | None,
         tracking_msg: pb.TrackingOptions | None,
+        arrival: Arrival | None = None,
     ) -> pb.EstimatePoseResponse:
         """Estimate one frame; ``tracks`` (streams only) holds each object's last pose and is
-        updated. Raises RequestError when the frame as a whole fails."""
-        received = time.monotonic()
+        updated; ``arrival``: the frame already prepared (streams, :mod:`server.readahead`).
+        Raises RequestError when the frame as a whole fails."""
+        received = arrival.received if arrival is not None else time.monotonic()
         self._metrics.frames.labels(method).inc()
         try:
-            response = self._estimate(request, context, watch, tracks, tracking_msg, received)
+            response = self._estimate(request, context, watch, tracks, tracking_msg, received, arrival)
         except RequestError as e:
             self._metrics.errors.labels(method, e.code.name).inc()
             self._metrics.latency.labels(method).observe(time.monotonic() - received)
@@ -180,14 +182,16 @@ class PoseEstimatorServicer(pb_grpc.PoseEstimatorServicer):
               batch_requests=t.batch_requests, batch_particles=t.batch_particles)
         return response
 
-    def _estimate(self, request, context, watch, tracks, tracking_msg, received: float) -> pb.EstimatePoseResponse:
+    def _estimate(self, request, context, watch, tracks, tracking_msg, received: float,
+                  arrival: Arrival | None) -> pb.EstimatePoseResponse:
         self._check_ready()
-        frame = prepare_frame(request, self._objects, self._defaults, self._limits)
+        start = time.monotonic()
+        frame = arrival.frame() if arrival is not None else prepare_frame(request, self._objects, self._defaults,
+                                                                         self._limits)
         tracking: TrackingSettings | None = None
         if tracking_msg is not None:
-            tracking = resolve_tracking(tracking_msg, frame.params, self._tracking.start_time,
-                                        self._tracking.lost_score_ratio, self._limits)
-        preprocess_s = time.monotonic() - received
+            tracking = resolve_tracking(tracking_msg, frame.params, self._tracking, self._limits)
+        preprocess_s = time.monotonic() - start + (arrival.prepare_s if arrival is not None else 0.0)
         ready = [o for o in frame.objects if o.error is None]
         warm = tracks is not None and tracking is not None and tracking.warm_start
         camera = camera_of(request.intrinsics)
@@ -204,7 +208,8 @@ class PoseEstimatorServicer(pb_grpc.PoseEstimatorServicer):
         lost: list[int] = []
         if warm:
             lost = [i for i, job in enumerate(jobs)
-                    if job.warm_start is not None and is_lost(results[i], tracks[ready[i].key], tracking.lost_score_ratio)]
+                    if job.warm_start is not None
+                    and is_lost(results[i], tracks[ready[i].key], tracking.lost_score_ratio, tracking.lost_fit_ratio)]
             if lost:
                 # A full search again, with the request's own particles.
                 redo, more = self._run([Job(replace(jobs[i].request, params=frame.params)) for i in lost], context, watch)
@@ -268,13 +273,12 @@ class PoseEstimatorServicer(pb_grpc.PoseEstimatorServicer):
     def _update_tracks(tracks: dict[tuple[int, int], Track], ready: list[PreparedObject], jobs: list[Job],
                        results: list[EstimationResult], lost: list[int], camera: tuple) -> None:
         """Each estimated object's track restarts from its selected pose (and the modes
-        indistinguishable from it); a full search also sets the score yardstick. Objects missing
-        or failed in this frame lose their track."""
+        indistinguishable from it); a full search also sets the yardsticks of :func:`is_lost`.
+        Objects missing or failed in this frame lose their track."""
         new = {}
         for i, o in enumerate(ready):
             full = jobs[i].warm_start is None or i in lost
-            reference = results[i].best.score_key if full else tracks[o.key].reference_score
-            new[o.key] = Track.of(results[i], reference, camera)
+            new[o.key] = Track.of(results[i], results[i].best if full else tracks[o.key].reference, camera)
         tracks.clear()
         tracks.update(new)
 

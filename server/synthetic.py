@@ -45,19 +45,25 @@ def random_pose(rng: np.random.Generator, distance_m: float = 0.6) -> tuple[np.n
 
 
 def moving_sequence(obj: ObjectModel, frames: int, intrinsics: CameraIntrinsics, rng: np.random.Generator,
-                    speed_m: float, spin_deg: float) -> list[View]:
+                    speed_m: float, spin_deg: float, jump_every: int = 0) -> list[View]:
     """``frames`` views of the object moving ``speed_m`` per frame across the image and turning
-    ``spin_deg`` per frame about a fixed random axis."""
+    ``spin_deg`` per frame about a fixed random axis. ``jump_every`` > 0: at every such frame the
+    object is picked up and put down elsewhere (turned uniformly at random, moved by up to 5 cm
+    across the image), where no warm start from its last pose need reach."""
     R0, t0 = random_pose(rng)
     direction = np.array([1.0, rng.uniform(-0.5, 0.5), rng.uniform(-0.2, 0.2)])
     velocity = speed_m * direction / np.linalg.norm(direction)
     start = t0 - velocity * (frames - 1) / 2  # centre the path on the optical axis
     axis = rng.normal(size=3)
     axis /= np.linalg.norm(axis)
+    jump_R, jump_t = np.eye(3), np.zeros(3)
     views = []
     for k in range(frames):
+        if jump_every > 0 and k > 0 and k % jump_every == 0:
+            jump_R = Rotation.random(random_state=rng).as_matrix() @ jump_R
+            jump_t = jump_t + np.array([rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05), 0.0])
         spin = Rotation.from_rotvec(np.radians(spin_deg * k) * axis).as_matrix()
-        views.append(render_view(obj, spin @ R0, start + k * velocity, intrinsics))
+        views.append(render_view(obj, jump_R @ spin @ R0, start + k * velocity + jump_t, intrinsics))
     return views
 
 

@@ -6,8 +6,13 @@ the forward-noised distribution around a given pose at a smaller time ``t_start`
 ``t_start`` down to ``t_min`` with fewer steps: the noise level then matches how far the object
 can have moved since the last frame, not how far it can be anywhere in the scene.
 
-When the warm start's best score norm exceeds ``lost_score_ratio`` times the score norm that the
-track's last full search reached, the track counts as lost and the caller runs a full search.
+The track counts as lost, and the caller runs a full search, when the warm start's best pose fits
+the depth worse than ``lost_fit_ratio`` times the pose of the track's last full search did (its
+fit residual, :mod:`model.residual`), or its score-rule key (by default the denoising error)
+exceeds ``lost_score_ratio`` times that search's (off by default). The fit is the steadier of the
+two: at a ratio of 3 the score flagged 14 of the 247 warm starts of the real dev videos, 10 of them
+right already, while a pose that slipped fits the depth worse (docs/evaluation.md, "Tracking at
+frame rate").
 
 A track follows the first mode (:mod:`model.modes`) and keeps the modes the depth could not tell
 from it alive: the next warm start puts particles around each of them as well, so that a frame
@@ -20,28 +25,27 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.engine import EstimationResult
+from model.engine import EstimationResult, Hypothesis
 
 
 @dataclass
 class Track:
-    """One tracked object of a stream: its last selected pose, the score-rule key (by default
-    the denoising error) its last full search reached (the yardstick of :func:`is_lost`), the
-    poses of the modes indistinguishable from the selected one, and the camera it was seen by
-    (:func:`camera_of`)."""
+    """One tracked object of a stream: its last selected pose, the best hypothesis of its last
+    full search (the yardstick of :func:`is_lost`), the poses of the modes indistinguishable from
+    the selected one, and the camera it was seen by (:func:`camera_of`)."""
 
     R: np.ndarray  # (3, 3)
     t: np.ndarray  # (3,) metres
-    reference_score: float
+    reference: Hypothesis
     others: tuple[tuple[np.ndarray, np.ndarray], ...] = ()  # ((3, 3), (3,)) each, best-ranked first
     camera: tuple = ()
 
     @classmethod
-    def of(cls, result: EstimationResult, reference_score: float, camera: tuple) -> "Track":
+    def of(cls, result: EstimationResult, reference: Hypothesis, camera: tuple) -> "Track":
         """The track a frame's result leaves: its best pose and the modes indistinguishable from
         its first mode (all of them, whatever the request's max_modes returned)."""
         best = result.best
-        return cls(best.R, best.t, reference_score, tuple((h.R, h.t) for h in result.twins), camera)
+        return cls(best.R, best.t, reference, tuple((h.R, h.t) for h in result.twins), camera)
 
 
 def restart_on_camera_change(tracks: dict[tuple[int, int], Track], camera: tuple) -> set[tuple[int, int]]:
@@ -62,5 +66,8 @@ def camera_of(intrinsics) -> tuple:
     return (i.fx, i.fy, i.cx, i.cy, i.width, i.height)
 
 
-def is_lost(result: EstimationResult, track: Track, lost_score_ratio: float) -> bool:
-    return result.best.score_key > lost_score_ratio * track.reference_score
+def is_lost(result: EstimationResult, track: Track, lost_score_ratio: float, lost_fit_ratio: float) -> bool:
+    """Whether a warm start's ``result`` lost the track (module docstring)."""
+    best, reference = result.best, track.reference
+    return (best.fit_residual > lost_fit_ratio * reference.fit_residual
+            or best.score_key > lost_score_ratio * reference.score_key)

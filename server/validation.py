@@ -97,11 +97,23 @@ class Defaults:
 
 
 @dataclass(frozen=True)
+class TrackingDefaults:
+    """The server's tracking settings, for the options a stream leaves at 0."""
+
+    start_time: float
+    lost_score_ratio: float
+    lost_fit_ratio: float
+    # A warm start begins near the answer: a few particles cover where the object can have moved.
+    particles: int = 5
+
+
+@dataclass(frozen=True)
 class TrackingSettings:
     warm_start: bool
     start_time: float
     steps: int
     lost_score_ratio: float
+    lost_fit_ratio: float
 
 
 @dataclass
@@ -167,9 +179,11 @@ def params_to_proto(params: InferenceParams, latent_cache: bool) -> pb.Inference
                               max_modes=params.max_modes)
 
 
-def resolve_tracking(msg: pb.TrackingOptions, params: InferenceParams, start_time: float,
-                     lost_score_ratio: float, limits: Limits) -> TrackingSettings:
-    """Tracking options with the server's defaults filled in (``start_time``, ``lost_score_ratio``)."""
+def resolve_tracking(msg: pb.TrackingOptions, params: InferenceParams, defaults: TrackingDefaults,
+                     limits: Limits) -> TrackingSettings:
+    """Tracking options with the server's ``defaults`` filled in where a field is 0 (its
+    ``start_time`` and both lost ratios; the steps follow the frame's own)."""
+    start_time = defaults.start_time
     t0 = msg.start_time or start_time
     problems = []
     if not (math.isfinite(t0) and 0.0 < t0 <= 1.0):
@@ -178,12 +192,14 @@ def resolve_tracking(msg: pb.TrackingOptions, params: InferenceParams, start_tim
     steps = msg.steps or max(1, math.ceil(t0 * params.steps))
     if steps > limits.max_steps:
         problems.append(("tracking.steps", f"{steps} exceeds this server's limit of {limits.max_steps}"))
-    ratio = msg.lost_score_ratio or lost_score_ratio
-    if not (math.isfinite(ratio) and ratio > 0):
-        problems.append(("tracking.lost_score_ratio", f"must be > 0, got {ratio}"))
+    ratios = {}
+    for name in ("lost_score_ratio", "lost_fit_ratio"):
+        ratios[name] = getattr(msg, name) or getattr(defaults, name)
+        if not ratios[name] > 0:  # NaN fails too; inf: that rule never calls a track lost
+            problems.append((f"tracking.{name}", f"must be > 0 (inf: never lost), got {ratios[name]}"))
     if problems:
         raise RequestError.invalid(problems)
-    return TrackingSettings(msg.warm_start, t0, steps, ratio)
+    return TrackingSettings(msg.warm_start, t0, steps, **ratios)
 
 
 def decode_intrinsics(msg: pb.CameraIntrinsics) -> CameraIntrinsics:

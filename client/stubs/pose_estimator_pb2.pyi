@@ -144,16 +144,18 @@ class EstimatePoseRequest(_message.Message):
     def __init__(self, request_id: _Optional[str] = ..., depth: _Optional[_Union[DepthImage, _Mapping]] = ..., intrinsics: _Optional[_Union[CameraIntrinsics, _Mapping]] = ..., objects: _Optional[_Iterable[_Union[ObjectQuery, _Mapping]]] = ..., params: _Optional[_Union[InferenceParams, _Mapping]] = ...) -> None: ...
 
 class TrackingOptions(_message.Message):
-    __slots__ = ("warm_start", "start_time", "steps", "lost_score_ratio")
+    __slots__ = ("warm_start", "start_time", "steps", "lost_score_ratio", "lost_fit_ratio")
     WARM_START_FIELD_NUMBER: _ClassVar[int]
     START_TIME_FIELD_NUMBER: _ClassVar[int]
     STEPS_FIELD_NUMBER: _ClassVar[int]
     LOST_SCORE_RATIO_FIELD_NUMBER: _ClassVar[int]
+    LOST_FIT_RATIO_FIELD_NUMBER: _ClassVar[int]
     warm_start: bool
     start_time: float
     steps: int
     lost_score_ratio: float
-    def __init__(self, warm_start: _Optional[bool] = ..., start_time: _Optional[float] = ..., steps: _Optional[int] = ..., lost_score_ratio: _Optional[float] = ...) -> None: ...
+    lost_fit_ratio: float
+    def __init__(self, warm_start: _Optional[bool] = ..., start_time: _Optional[float] = ..., steps: _Optional[int] = ..., lost_score_ratio: _Optional[float] = ..., lost_fit_ratio: _Optional[float] = ...) -> None: ...
 
 class StreamEstimatePoseRequest(_message.Message):
     __slots__ = ("frame", "tracking")

@@ -323,7 +323,8 @@ def test_random_malformed_requests_get_an_error_or_a_result(small_server, stub, 
 
 tracking_options = st.builds(
     pb.TrackingOptions, warm_start=st.booleans(), start_time=st.one_of(st.just(0.0), st.floats(0, 1), any_float),
-    steps=any_count, lost_score_ratio=st.one_of(st.just(0.0), any_float))
+    steps=any_count, lost_score_ratio=st.one_of(st.just(0.0), any_float),
+    lost_fit_ratio=st.one_of(st.just(0.0), any_float))
 
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])

@@ -100,4 +100,7 @@ def test_objects_and_info_commands(server, capsys):
     assert main(["--target", f"127.0.0.1:{server.port}", "info"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["model"] == "tiny" and info["limits"]["max_particles"] == 256
-    assert info["protocol_revision"] == 5 and info["mode_tolerances"]["residual"] == server.config.mode_residual
+    assert info["protocol_revision"] == 6 and info["mode_tolerances"]["residual"] == server.config.mode_residual
+    # Strict JSON: the default score ratio, infinite (never lost by the score), is null.
+    assert info["tracking_defaults"]["lost_score_ratio"] is None
+    assert info["tracking_defaults"]["lost_fit_ratio"] == server.config.tracking_lost_fit_ratio

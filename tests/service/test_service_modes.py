@@ -71,7 +71,7 @@ def test_modes_reach_the_json_and_server_info_says_the_tolerances(server, client
     modes = json.loads(json.dumps(out))["objects"][0]["modes"]
     assert modes and {"rank", "R", "t", "support", "fit_residual", "indistinguishable_from"} <= set(modes[0])
     info = client.server_info()
-    assert info.protocol_revision == 5
+    assert info.protocol_revision >= 5
     c = server.config
     assert (info.mode_tolerances.rotation_deg, info.mode_tolerances.residual) == (c.mode_rotation_deg, c.mode_residual)
     assert server.estimator.modes == c.modes
@@ -91,7 +91,7 @@ def test_a_track_keeps_the_modes_indistinguishable_from_the_first_whatever_max_m
     # max_modes = 1 returned the first mode alone; its twin at z = 0.7 was found all the same.
     result = EstimationResult([hyp(0.5)], "joint", "denoising_error", 0, 0.0, modes=[PoseMode(hyp(0.5), 3, ())],
                               twins=[hyp(0.7)])
-    track = Track.of(result, 1.0, (1.0,))
+    track = Track.of(result, result.best, (1.0,))
     assert track.t[2] == 0.5 and [t[2] for _, t in track.others] == [0.7] and track.camera == (1.0,)
 
 

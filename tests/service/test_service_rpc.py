@@ -2,6 +2,8 @@
 information RPCs."""
 from __future__ import annotations
 
+import math
+
 import grpc
 import numpy as np
 import pytest
@@ -161,8 +163,9 @@ def test_list_objects_and_server_info(server, client):
     assert info.defaults.particles == 4 and info.defaults.steps == 5 and info.defaults.selection == "joint"
     assert info.limits.max_batch_particles == 256 and info.limits.max_queue_size == 64
     assert info.tracking_defaults.start_time == pytest.approx(0.15)
+    assert (info.tracking_defaults.lost_fit_ratio, info.tracking_defaults.lost_score_ratio) == (1.5, math.inf)
     assert [o.object_id for o in info.objects] == [BOX, CYLINDER]
-    assert info.protocol_revision == 5 and info.preset == "default"
+    assert info.protocol_revision == 6 and info.preset == "default"
     assert info.defaults.render_interval == 1  # this server renders (no latent cache)
 
 

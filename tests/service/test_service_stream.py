@@ -70,9 +70,11 @@ def test_a_warm_start_runs_the_servers_tracking_particles_and_a_lost_one_the_req
     assert len(lost[1].objects[0].hypotheses) == PARAMS.particles
 
 
-def test_a_lost_track_falls_back_to_a_full_search(server, client):
+@pytest.mark.parametrize("lost", [TrackingOptions(lost_score_ratio=1e-9), TrackingOptions(lost_fit_ratio=1e-9)],
+                         ids=["score", "fit"])
+def test_a_lost_track_falls_back_to_a_full_search(server, client, lost):
     # Any ratio below 1 makes nearly every warm start "lost"; a tiny one makes it certain.
-    results = list(client.stream(sequence(server, 3), TrackingOptions(lost_score_ratio=1e-9)))
+    results = list(client.stream(sequence(server, 3), lost))
     assert [r.objects[0].tracking for r in results] == ["initialised", "recovered", "recovered"]
     assert all(r.objects[0].ok for r in results)
     # The recovered frames ran a warm start and then a full search: two batches' inference.

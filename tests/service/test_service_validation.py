@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import io
+import math
 
 import grpc
 import numpy as np
@@ -18,6 +19,7 @@ from server.validation import (
     Defaults,
     Limits,
     RequestError,
+    TrackingDefaults,
     decode_depth,
     decode_mask,
     prepare_frame,
@@ -114,13 +116,20 @@ def test_params_beyond_limits_are_all_reported():
     assert fields(e.value) == ["params.particles", "params.steps", "params.render_interval", "params.num_hypotheses"]
 
 
-def test_tracking_steps_default_to_the_full_search_step_density():
+def test_tracking_options_take_the_servers_defaults_where_zero_and_refuse_bad_ratios():
     params = resolve_params(pb.InferenceParams(steps=40), DEFAULTS, LIMITS)
-    settings_ = resolve_tracking(pb.TrackingOptions(warm_start=True), params, 0.15, 3.0, LIMITS)
-    assert (settings_.start_time, settings_.steps, settings_.lost_score_ratio) == (0.15, 6, 3.0)
+    defaults = TrackingDefaults(start_time=0.15, lost_score_ratio=math.inf, lost_fit_ratio=1.5)
+    settings_ = resolve_tracking(pb.TrackingOptions(warm_start=True), params, defaults, LIMITS)
+    # The steps follow the full search's step density: ceil(0.15 × 40).
+    assert (settings_.start_time, settings_.steps, settings_.lost_score_ratio, settings_.lost_fit_ratio) == \
+        (0.15, 6, math.inf, 1.5)
+    own = resolve_tracking(pb.TrackingOptions(lost_score_ratio=3, lost_fit_ratio=math.inf), params, defaults, LIMITS)
+    assert (own.lost_score_ratio, own.lost_fit_ratio) == (3, math.inf)
     with pytest.raises(RequestError) as e:
-        resolve_tracking(pb.TrackingOptions(start_time=1.5, lost_score_ratio=-1), params, 0.15, 3.0, LIMITS)
-    assert fields(e.value) == ["tracking.start_time", "tracking.lost_score_ratio"]
+        resolve_tracking(pb.TrackingOptions(start_time=1.5, lost_score_ratio=-1, lost_fit_ratio=math.nan), params,
+                         defaults, LIMITS)
+    assert e.value.code == grpc.StatusCode.INVALID_ARGUMENT
+    assert fields(e.value) == ["tracking.start_time", "tracking.lost_score_ratio", "tracking.lost_fit_ratio"]
 
 
 def request(objects: list[pb.ObjectQuery], depth: np.ndarray | None = None, **params) -> pb.EstimatePoseRequest:

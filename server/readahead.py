@@ -1,0 +1,89 @@
+"""A stream's next frame decoded while the one before it is estimated.
+
+A stream's frames depend on each other only through their jobs: a warm start needs the previous
+frame's poses, but decoding, the checks and the mask cleaning of a frame need nothing of it. So a
+thread of the stream's own reads each message as it arrives and prepares it at once, and the
+stream's loop finds the frame decoded when it is done with the one before. On 2 CPU cores the
+preparation (some 9 ms an object on the real YCB-V frames, most of it the mask cleaning) then runs
+beside the engine instead of before it. At most ``ahead`` frames wait prepared, so a client that
+sends faster than the server estimates is held back by the stream's flow control, as before.
+"""
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import Generic, TypeVar
+
+Message = TypeVar("Message")
+Prepared = TypeVar("Prepared")
+
+_END = object()
+_POLL_S = 0.1  # how often a blocked reader looks whether the stream is still consumed
+
+
+@dataclass(frozen=True)
+class Arrival(Generic[Message, Prepared]):
+    """One message of the stream, when it arrived (``time.monotonic()``), what preparing it gave
+    (``prepared``, or the exception it raised in ``error``) and how long that took."""
+
+    message: Message
+    received: float
+    prepare_s: float
+    prepared: Prepared | None = None
+    error: BaseException | None = None
+
+    def frame(self) -> Prepared:
+        """The prepared frame; raises what preparing it raised."""
+        if self.error is not None:
+            raise self.error
+        return self.prepared  # type: ignore[return-value]
+
+
+def read_ahead(messages: Iterator[Message], prepare: Callable[[Message], Prepared],
+               ahead: int = 1) -> Iterator[Arrival[Message, Prepared]]:
+    """``messages`` in order, each with ``prepare(message)`` run on a thread of its own as soon as
+    it arrives. An exception of ``messages`` itself (the call cancelled) is raised here after the
+    messages before it. Closing this generator stops the thread at its next message or wait."""
+    ready: queue.Queue = queue.Queue(maxsize=ahead)
+    stop = threading.Event()
+
+    def put(item) -> bool:
+        while not stop.is_set():
+            try:
+                ready.put(item, timeout=_POLL_S)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def read() -> None:
+        try:
+            for message in messages:
+                received = time.monotonic()
+                try:
+                    prepared = prepare(message)
+                    arrival = Arrival(message, received, time.monotonic() - received, prepared=prepared)
+                except Exception as e:  # the stream's loop answers it, as it would have inline
+                    arrival = Arrival(message, received, time.monotonic() - received, error=e)
+                if not put(arrival):
+                    return
+        except Exception as e:  # the iterator's own: the call is over
+            put(e)
+            return
+        put(_END)
+
+    reader = threading.Thread(target=read, name="read-ahead", daemon=True)
+    reader.start()
+    try:
+        while True:
+            item = ready.get()
+            if item is _END:
+                return
+            if isinstance(item, Exception):
+                raise item
+            yield item
+    finally:
+        stop.set()
