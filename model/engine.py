@@ -242,9 +242,10 @@ class PoseEstimator:
             answers with the first estimate.
         modes: the tolerances by which the ranked particles are grouped into modes, and modes
             told indistinguishable (:mod:`model.modes`).
-        light_warm_starts: a warm start (tracking) leaves out the polish and the second look: its
-            particles start around the last frame's modes, refined by then, and a lost track
-            falls back to a full search with both.
+        light_warm_starts: a warm start (tracking) leaves out the polish and the second look, and
+            refines its particles and their half turns in one ICP pass
+            (``RefineConfig.flips_before_icp``): its particles start around the last frame's
+            modes, refined by then, and a lost track falls back to a full search with both.
     """
 
     def __init__(
@@ -443,7 +444,8 @@ class PoseEstimator:
             diffusion = dataclasses.replace(self.config.diffusion, t_max=start_time)
             refine = self.refine
             if refine is not None and self.light_warm_starts and warm:
-                refine = dataclasses.replace(refine, polish=0)  # a lost track gets the full search
+                # A lost track's full search, run afterwards, has the polish and both passes.
+                refine = dataclasses.replace(refine, polish=0, flips_before_icp=True)
             outputs = self._run([requests[i] for i in indices], sampler, diffusion, refine)
             seconds = time.perf_counter() - start
             for i, out in zip(indices, outputs):
@@ -515,13 +517,17 @@ class PoseEstimator:
         def refine_fn(R: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
             points, normals, _ = clouds
             pack = FieldPack.of([self._nearest(pts, nrm, memo) for (pts, nrm), memo in zip(objects, memos)])
-            R, t = icp(scene_batch[groups_t], points[groups_t], normals[groups_t], R, t, particle_cameras, refine,
-                       (pack, groups_t))
-            if refine.polish or refine.flips:
-                fit = torch.cat(self._residuals(objects, memos, scene_batch, R, t, counts))
-            if refine.flips:
-                R, t, fit = self._half_turns(objects, memos, scene_batch, R, t, fit, counts, groups_t, clouds,
-                                             particle_cameras, pack, refine)
+            if refine.flips and refine.flips_before_icp:
+                R, t, fit = self._half_turns_in_one_pass(objects, memos, scene_batch, R, t, counts, groups_t, clouds,
+                                                         particle_cameras, pack, refine)
+            else:
+                R, t = icp(scene_batch[groups_t], points[groups_t], normals[groups_t], R, t, particle_cameras, refine,
+                           (pack, groups_t))
+                if refine.polish or refine.flips:
+                    fit = torch.cat(self._residuals(objects, memos, scene_batch, R, t, counts))
+                if refine.flips:
+                    R, t, fit = self._half_turns(objects, memos, scene_batch, R, t, fit, counts, groups_t, clouds,
+                                                 particle_cameras, pack, refine)
             if refine.polish:
                 rows = best_of_each(fit, counts, refine.polish)
                 g = groups_t[rows]
@@ -587,14 +593,51 @@ class PoseEstimator:
         the half turns of :class:`~model.refine.RefineConfig` ``flips``: the best-fitting particles
         of each request turned about each principal axis of its object, refined by ICP, and put in
         place of the particles they fit better than."""
+        rows, R_c, t_c = self._turned(objects, R, t, fit, counts, groups, refine)
+        g = groups[rows]
+        points, normals, _ = clouds
+        R_c, t_c = icp(scenes[g], points[g], normals[g], R_c, t_c, cameras[rows], refine, (pack, g))
+        return self._keep_better(objects, memos, scenes, R, t, fit, counts, g, R_c, t_c)
+
+    def _half_turns_in_one_pass(self, objects: list[tuple[torch.Tensor, torch.Tensor]], memos: list[bytes],
+                                scenes: torch.Tensor, R: torch.Tensor, t: torch.Tensor, counts: list[int],
+                                groups: torch.Tensor, clouds: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+                                cameras: torch.Tensor, pack: FieldPack,
+                                refine: RefineConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`_half_turns` of the particles ``R (P, 3, 3), t (P, 3)`` as the sampler leaves them,
+        refined together with them in one ICP pass (``RefineConfig.flips_before_icp``). ``-> R, t``
+        refined and their residuals ``(P,)``."""
+        rows, R_c, t_c = self._turned(objects, R, t, torch.cat(self._residuals(objects, memos, scenes, R, t, counts)),
+                                      counts, groups, refine)
+        every = torch.cat([torch.arange(len(R), device=R.device), rows])  # the particle each pose comes from
+        g = groups[every]
+        points, normals, _ = clouds
+        R_all, t_all = icp(scenes[g], points[g], normals[g], torch.cat([R, R_c]), torch.cat([t, t_c]), cameras[every],
+                           refine, (pack, g))
+        n = len(R)
+        fit = torch.cat(self._residuals(objects, memos, scenes, R_all[:n], t_all[:n], counts))
+        return self._keep_better(objects, memos, scenes, R_all[:n], t_all[:n], fit, counts, groups[rows], R_all[n:],
+                                 t_all[n:])
+
+    @staticmethod
+    def _turned(objects: list[tuple[torch.Tensor, torch.Tensor]], R: torch.Tensor, t: torch.Tensor, fit: torch.Tensor,
+                counts: list[int], groups: torch.Tensor,
+                refine: RefineConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The ``flips`` best-fitting particles of each request (``fit (P,)``), each turned half a
+        turn about each principal axis of its object: ``-> (rows (C,), R_c (C, 3, 3), t_c (C, 3))``,
+        ``rows`` the particle each candidate was turned from, request by request."""
         turns = [half_turns(points) for points, _ in objects]
         F_all, c_all = torch.stack([F for F, _ in turns]), torch.stack([c for _, c in turns])  # (G, 3, 3, 3), (G, 3)
         rows = best_of_each(fit, counts, refine.flips).repeat_interleave(3)
         g = groups[rows]
         F, c = F_all[g, torch.arange(3, device=rows.device).repeat(len(rows) // 3)], c_all[g]
-        points, normals, _ = clouds
-        R_c, t_c = icp(scenes[g], points[g], normals[g], *turned(R[rows], t[rows], F, c), cameras[rows], refine,
-                       (pack, g))
+        return (rows, *turned(R[rows], t[rows], F, c))
+
+    def _keep_better(self, objects: list[tuple[torch.Tensor, torch.Tensor]], memos: list[bytes], scenes: torch.Tensor,
+                     R: torch.Tensor, t: torch.Tensor, fit: torch.Tensor, counts: list[int], g: torch.Tensor,
+                     R_c: torch.Tensor, t_c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The particles ``R, t`` with residuals ``fit``, each request's worst replaced by its refined
+        candidates ``R_c, t_c`` (of the requests ``g (C,)``, request by request) that fit better."""
         sizes = torch.bincount(g, minlength=len(counts)).tolist()
         fit_c = self._residuals(objects, memos, scenes, R_c, t_c, sizes)
         R, t, fit = R.clone(), t.clone(), fit.clone()

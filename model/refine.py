@@ -77,6 +77,10 @@ class RefineConfig:
     # the joint rule gains most on the held-out splits (docs/evaluation.md, "Half turns of the
     # best-fitting particles"). 0 turns them off.
     flips: int = 2
+    # Turn the particles as they come from the sampler and refine them and their half turns in one
+    # ICP pass, instead of turning the refined particles and refining the turns in a second pass:
+    # half the ICP overhead, for warm starts (tracking), whose particles start near their answer.
+    flips_before_icp: bool = False
 
     def __post_init__(self):
         if self.match not in ("lookup", "search"):

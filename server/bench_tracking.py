@@ -71,6 +71,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rounds", type=int, default=1,
                         help="run both modes this often, in alternating order, so that a machine whose load "
                              "drifts slows both alike")
+    parser.add_argument("--compile", action="store_true",
+                        help="torch.compile the encoders (the server's compile; minutes of warm-up on a CPU)")
     parser.add_argument("--device", default="auto")
     parser.add_argument("--torch-threads", type=int, default=0, help="0: torch's default")
 
@@ -131,6 +133,7 @@ def server_config(args: argparse.Namespace) -> ServerConfig:
         objects = str(DEFAULT_OBJECTS)
     return ServerConfig(port=0, metrics_port=-1, checkpoint=str(checkpoint), objects=objects, device=args.device,
                         torch_threads=args.torch_threads, max_steps=max(args.steps, ServerConfig.max_steps),
+                        compile=args.compile,
                         tracking_light=args.tracking_light, log_level="WARNING")
 
 

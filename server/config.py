@@ -111,7 +111,8 @@ class ServerConfig:
                                                       "last full search's (inf, the default: never)")
     tracking_particles: int = _opt(5, "particles of a warm start (tracking), at most the request's own")
     tracking_light: bool = _opt(True, "a warm start leaves out the polish of the best-fitting particles and the "
-                                      "second look (a lost track's full search has both)")
+                                      "second look, and refines its half turns in its one ICP pass (a lost "
+                                      "track's full search has both and two passes)")
     max_receive_message_bytes: int = _opt(64 * MIB, "largest request message")
     max_send_message_bytes: int = _opt(16 * MIB, "largest response message")
     metrics_host: str = _opt("127.0.0.1", "address of the Prometheus metrics endpoint")

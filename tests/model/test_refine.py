@@ -204,12 +204,15 @@ def test_better_than_swaps_the_worst_fits_for_better_candidates_only():
     assert out.tolist() == [] and won.tolist() == []
 
 
-def test_half_turns_bring_back_particles_started_the_wrong_way_round(tiny_model):
+@pytest.mark.parametrize("before_icp", [False, True], ids=["turn-the-refined", "one-pass"])
+def test_half_turns_bring_back_particles_started_the_wrong_way_round(tiny_model, before_icp):
     """Every particle starts half a turn from the true pose of an object with no symmetry, which ICP
     alone cannot undo: the half turns of the best-fitting particles put poses near the true one in
-    place of worse fits, and the best fit becomes the right pose. The camera sees only the box's
-    top, which holds its in-plane turn loosely, so that where ICP ends from a turned pose depends on
-    its exact matches: the search's, here; the lookup's matches differ by a cell."""
+    place of worse fits, and the best fit becomes the right pose, whether the refined particles are
+    turned and the turns refined again, or the particles are turned as they come and refined with
+    their turns in one pass (``flips_before_icp``, a light warm start's). The camera sees only the
+    box's top, which holds its in-plane turn loosely, so that where ICP ends from a turned pose
+    depends on its exact matches: the search's, here; the lookup's matches differ by a cell."""
     import trimesh
 
     # A 10 × 6 × 4 cm box with a 4 cm cube on one corner: no half turn maps it onto itself.
@@ -227,10 +230,13 @@ def test_half_turns_bring_back_particles_started_the_wrong_way_round(tiny_model)
                                 warm_start=start)
     results = {}
     for flips in (0, 3):
-        estimator = PoseEstimator(tiny_model, refine=RefineConfig(match="search", polish=0, flips=flips), verify=None)
+        estimator = PoseEstimator(tiny_model, refine=RefineConfig(match="search", polish=0, flips=flips,
+                                                                  flips_before_icp=before_icp), verify=None)
         best = min(estimator.estimate(request).hypotheses, key=lambda h: h.fit_residual)
         results[flips] = best.fit_residual, float(rotation_angle(torch.as_tensor(best.R, dtype=torch.float32)[None],
                                                                  torch.eye(3)[None])[0])
     (fit_off, angle_off), (fit_on, angle_on) = results[0], results[3]
-    assert angle_off > 2.0 and angle_on < 0.1
+    # Turned over from π; the one pass refines each turn once, from the sampler's pose, and ends
+    # further along the top face's loose in-plane turn (0.29 rad on 2026-12-21, 0.004 in two).
+    assert angle_off > 2.0 and angle_on < (0.5 if before_icp else 0.1)
     assert fit_on < 0.9 * fit_off

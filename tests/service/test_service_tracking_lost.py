@@ -15,7 +15,7 @@ from model.data.pointcloud import CameraIntrinsics
 from model.engine import EstimationResult, Hypothesis
 from server.app import PoseServer
 from server.config import ServerConfig
-from server.synthetic import pose_errors, render_view, view_frame
+from server.synthetic import moving_sequence, pose_errors, render_view, view_frame
 from server.tracking import Track, is_lost
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -81,3 +81,20 @@ def test_a_tracked_object_that_jumps_and_turns_is_right_in_every_frame(shipped_s
     assert {a.tracking for a in answers[1:]} <= {"tracked", "recovered"}
     for a, v in zip(answers, views):
         assert pose_errors(obj, a.best.R, a.best.t, v.R, v.t).correct
+
+
+def test_a_rendered_sequence_with_jumps_moves_smoothly_between_them(shipped_server):
+    obj = shipped_server.objects[OBJECT].model
+    views = moving_sequence(obj, 7, CAMERA, np.random.default_rng(0), 0.005, 3.0, jump_every=3)
+
+    def turn_deg(a, b) -> float:
+        return float(np.degrees(np.arccos(np.clip((np.trace(a.R.T @ b.R) - 1) / 2, -1, 1))))
+
+    steps = [(turn_deg(a, b), np.linalg.norm(b.t - a.t)) for a, b in zip(views, views[1:])]
+    # Frames 3 and 6 are put down elsewhere; between them the object moves 5 mm and turns 3°.
+    for k, (turn, shift) in enumerate(steps, start=1):
+        if k % 3 == 0:
+            assert turn > 10 or shift > 0.01
+        else:
+            assert turn == pytest.approx(3.0, abs=0.01) and shift == pytest.approx(0.005, abs=1e-6)
+    assert all(v.mask.any() for v in views)
