@@ -190,6 +190,10 @@ class EstimationResult:
     # The poses of every mode indistinguishable from the first, however many modes max_modes kept:
     # what a track keeps alive
     twins: list[Hypothesis] = field(default_factory=list)
+    # The best hypothesis's fit residual on the request's whole cloud, metres: its fit_residual,
+    # except after a second look, whose residuals are measured on the points it kept. What a
+    # track compares from frame to frame (server.tracking.is_lost).
+    whole_cloud_fit: float = 0.0
 
     @property
     def rank_key_kind(self) -> str:
@@ -400,6 +404,8 @@ class PoseEstimator:
         sampler run. With a second look, the requests whose first estimate leaves part of the
         cloud unexplained run again, together, on the rest of their clouds."""
         results = self._estimate_batch(requests)
+        for res in results:
+            res.whole_cloud_fit = res.best.fit_residual
         if self.second_look is None:
             return results
         again, where = [], []
@@ -416,8 +422,22 @@ class PoseEstimator:
             res.stage_seconds = {k: v + first.stage_seconds.get(k, 0.0) for k, v in res.stage_seconds.items()}
             res.object_encodes += first.object_encodes
             res.second_look_dropped = dropped
+            res.whole_cloud_fit = self._whole_cloud_fit(requests[i], res.best)
             results[i] = res
         return results
+
+    def _whole_cloud_fit(self, request: EstimationRequest, h: Hypothesis) -> float:
+        """The fit residual (metres) of ``h`` on the request's whole cloud, sampled as its estimate
+        samples it: for a request without a second look, ``h.fit_residual`` itself."""
+        unit = self.config.cloud.unit_m
+        points, _ = self._object_tensors(request.obj)
+        gen = torch.Generator().manual_seed(request.params.seed)
+        scene = sample_cloud(torch.as_tensor(np.asarray(request.scene_points), dtype=torch.float32),
+                             self.config.cloud.points, gen).to(self.device) / unit
+        centroid = scene.mean(0)
+        R = torch.as_tensor(h.R, dtype=torch.float32, device=self.device)[None]
+        t = torch.as_tensor(h.t, dtype=torch.float32, device=self.device)[None] / unit - centroid
+        return float(residual(self._field(points, cloud_memo(request.obj)), scene - centroid, R, t)[0]) * unit
 
     def _second_cloud(self, request: EstimationRequest, result: EstimationResult) -> np.ndarray | None:
         """:func:`~model.second_look.second_cloud` for one request and its first estimate."""

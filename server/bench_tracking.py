@@ -146,6 +146,9 @@ def run(args: argparse.Namespace) -> int:
     logs.configure("WARNING")
     from model.bundle import BundleError
 
+    if args.jump_every < 0:
+        print(f"bench-tracking: --jump-every must be ≥ 0 frames (0: never), got {args.jump_every}", file=sys.stderr)
+        return 2
     try:
         server = PoseServer(server_config(args))
     except (ConfigError, BundleError) as e:
@@ -310,9 +313,9 @@ def video_row(mode: str, results: list[tuple[FrameResult, int]], walls_s: list[f
     return {
         "mode": mode, "frames": len(results), "objects": objects,
         # The server's account of each frame (summed over the frames) and the client's wall time of
-        # the streams, per object. A frame's total runs from its arrival, so it holds the wait
-        # behind the frame before while the next is decoded ahead (server.readahead): the
-        # client's time is the stream's rate.
+        # the streams, per object. A frame prepared ahead (server.readahead) counts its preparation
+        # and its turn, so with the two side by side the client's time (the stream's rate) can be
+        # below the server's.
         "inference_ms_per_object": float(sum(r.timing.inference_ms for r, _ in results) / objects),
         "total_ms_per_object": float(sum(r.timing.total_ms for r, _ in results) / objects),
         "client_ms_per_object": float(1e3 * sum(walls_s) / objects),

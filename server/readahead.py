@@ -5,8 +5,9 @@ frame's poses, but decoding, the checks and the mask cleaning of a frame need no
 thread of the stream's own reads each message as it arrives and prepares it at once, and the
 stream's loop finds the frame decoded when it is done with the one before. On 2 CPU cores the
 preparation (some 9 ms an object on the real YCB-V frames, most of it the mask cleaning) then runs
-beside the engine instead of before it. At most ``ahead`` frames wait prepared, so a client that
-sends faster than the server estimates is held back by the stream's flow control, as before.
+beside the engine instead of before it. The reader reads at most ``ahead`` messages beyond the one
+the loop holds, so a client that sends faster than the server estimates is held back by the
+stream's flow control, as before, and a stream holds at most ``ahead + 1`` decoded frames.
 """
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ Message = TypeVar("Message")
 Prepared = TypeVar("Prepared")
 
 _END = object()
-_POLL_S = 0.1  # how often a blocked reader looks whether the stream is still consumed
+_POLL_S = 0.1  # how often a reader waiting for a slot looks whether the stream is still consumed
 
 
 @dataclass(frozen=True)
@@ -33,7 +34,7 @@ class Arrival(Generic[Message, Prepared]):
     received: float
     prepare_s: float
     prepared: Prepared | None = None
-    error: BaseException | None = None
+    error: Exception | None = None
 
     def frame(self) -> Prepared:
         """The prepared frame; raises what preparing it raised."""
@@ -45,45 +46,45 @@ class Arrival(Generic[Message, Prepared]):
 def read_ahead(messages: Iterator[Message], prepare: Callable[[Message], Prepared],
                ahead: int = 1) -> Iterator[Arrival[Message, Prepared]]:
     """``messages`` in order, each with ``prepare(message)`` run on a thread of its own as soon as
-    it arrives. An exception of ``messages`` itself (the call cancelled) is raised here after the
-    messages before it. Closing this generator stops the thread at its next message or wait."""
-    ready: queue.Queue = queue.Queue(maxsize=ahead)
+    it arrives. An exception that ``prepare`` raises travels with its message; anything else that
+    ends the reader (the iterator's own exception: the call cancelled) is raised here after the
+    messages before it. Closing this generator stops the reader at its next wait."""
+    ready: queue.Queue = queue.Queue()
+    slots = threading.Semaphore(ahead)  # messages the reader may hold beyond the loop's
     stop = threading.Event()
 
-    def put(item) -> bool:
-        while not stop.is_set():
-            try:
-                ready.put(item, timeout=_POLL_S)
-                return True
-            except queue.Full:
-                continue
-        return False
-
     def read() -> None:
+        source = iter(messages)
         try:
-            for message in messages:
+            while True:
+                while not slots.acquire(timeout=_POLL_S):
+                    if stop.is_set():
+                        return
+                if stop.is_set():
+                    return
+                try:
+                    message = next(source)
+                except StopIteration:
+                    ready.put(_END)
+                    return
                 received = time.monotonic()
                 try:
                     prepared = prepare(message)
-                    arrival = Arrival(message, received, time.monotonic() - received, prepared=prepared)
+                    ready.put(Arrival(message, received, time.monotonic() - received, prepared=prepared))
                 except Exception as e:  # the stream's loop answers it, as it would have inline
-                    arrival = Arrival(message, received, time.monotonic() - received, error=e)
-                if not put(arrival):
-                    return
-        except Exception as e:  # the iterator's own: the call is over
-            put(e)
-            return
-        put(_END)
+                    ready.put(Arrival(message, received, time.monotonic() - received, error=e))
+        except BaseException as e:  # the iterator's own, or one no frame answers: the stream ends
+            ready.put(e)
 
-    reader = threading.Thread(target=read, name="read-ahead", daemon=True)
-    reader.start()
+    threading.Thread(target=read, name="read-ahead", daemon=True).start()
     try:
         while True:
             item = ready.get()
             if item is _END:
                 return
-            if isinstance(item, Exception):
+            if isinstance(item, BaseException):
                 raise item
+            slots.release()  # done with the message before: the reader may read the next
             yield item
     finally:
         stop.set()

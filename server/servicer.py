@@ -164,7 +164,9 @@ class PoseEstimatorServicer(pb_grpc.PoseEstimatorServicer):
         """Estimate one frame; ``tracks`` (streams only) holds each object's last pose and is
         updated; ``arrival``: the frame already prepared (streams, :mod:`server.readahead`).
         Raises RequestError when the frame as a whole fails."""
-        received = arrival.received if arrival is not None else time.monotonic()
+        # A frame prepared ahead counts as though prepared when its turn came: its time is the work
+        # done on it, not its wait behind the frame before (as an unprepared stream's never was).
+        received = time.monotonic() - (arrival.prepare_s if arrival is not None else 0.0)
         self._metrics.frames.labels(method).inc()
         try:
             response = self._estimate(request, context, watch, tracks, tracking_msg, received, arrival)
@@ -278,7 +280,7 @@ class PoseEstimatorServicer(pb_grpc.PoseEstimatorServicer):
         new = {}
         for i, o in enumerate(ready):
             full = jobs[i].warm_start is None or i in lost
-            new[o.key] = Track.of(results[i], results[i].best if full else tracks[o.key].reference, camera)
+            new[o.key] = Track.of(results[i], camera, None if full else tracks[o.key])
         tracks.clear()
         tracks.update(new)
 

@@ -50,6 +50,8 @@ def moving_sequence(obj: ObjectModel, frames: int, intrinsics: CameraIntrinsics,
     ``spin_deg`` per frame about a fixed random axis. ``jump_every`` > 0: at every such frame the
     object is picked up and put down elsewhere (turned uniformly at random, moved by up to 5 cm
     across the image), where no warm start from its last pose need reach."""
+    if jump_every < 0:
+        raise ValueError(f"jump_every must be ≥ 0 frames (0: never), got {jump_every}")
     R0, t0 = random_pose(rng)
     direction = np.array([1.0, rng.uniform(-0.5, 0.5), rng.uniform(-0.2, 0.2)])
     velocity = speed_m * direction / np.linalg.norm(direction)

@@ -7,8 +7,9 @@ the forward-noised distribution around a given pose at a smaller time ``t_start`
 can have moved since the last frame, not how far it can be anywhere in the scene.
 
 The track counts as lost, and the caller runs a full search, when the warm start's best pose fits
-the depth worse than ``lost_fit_ratio`` times the pose of the track's last full search did (its
-fit residual, :mod:`model.residual`), or its score-rule key (by default the denoising error)
+the depth worse than ``lost_fit_ratio`` times the pose of the track's last full search did (their
+fit residuals on each frame's whole cloud, :attr:`EstimationResult.whole_cloud_fit`: a second
+look's own residuals leave out the points it dropped), or its score-rule key (by default the denoising error)
 exceeds ``lost_score_ratio`` times that search's (off by default). The fit is the steadier of the
 two: at a ratio of 3 the score flagged 14 of the 247 warm starts of the real dev videos, 10 of them
 right already, while a pose that slipped fits the depth worse (docs/evaluation.md, "Tracking at
@@ -25,27 +26,33 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.engine import EstimationResult, Hypothesis
+from model.engine import EstimationResult
 
 
 @dataclass
 class Track:
-    """One tracked object of a stream: its last selected pose, the best hypothesis of its last
-    full search (the yardstick of :func:`is_lost`), the poses of the modes indistinguishable from
-    the selected one, and the camera it was seen by (:func:`camera_of`)."""
+    """One tracked object of a stream: its last selected pose, what its last full search reached
+    (the yardsticks of :func:`is_lost`: the best pose's score-rule key and whole-cloud fit), the
+    poses of the modes indistinguishable from the selected one, and the camera it was seen by
+    (:func:`camera_of`)."""
 
     R: np.ndarray  # (3, 3)
     t: np.ndarray  # (3,) metres
-    reference: Hypothesis
+    reference_score: float
+    reference_fit: float  # metres
     others: tuple[tuple[np.ndarray, np.ndarray], ...] = ()  # ((3, 3), (3,)) each, best-ranked first
     camera: tuple = ()
 
     @classmethod
-    def of(cls, result: EstimationResult, reference: Hypothesis, camera: tuple) -> "Track":
-        """The track a frame's result leaves: its best pose and the modes indistinguishable from
-        its first mode (all of them, whatever the request's max_modes returned)."""
+    def of(cls, result: EstimationResult, camera: tuple, continued: "Track | None" = None) -> "Track":
+        """The track a frame's ``result`` leaves: its best pose and the modes indistinguishable from
+        its first mode (all of them, whatever the request's max_modes returned). The yardsticks are
+        those of the track a warm start ``continued``, or ``result``'s own where it was a full
+        search (``continued`` None)."""
         best = result.best
-        return cls(best.R, best.t, reference, tuple((h.R, h.t) for h in result.twins), camera)
+        score, fit = ((best.score_key, result.whole_cloud_fit) if continued is None
+                      else (continued.reference_score, continued.reference_fit))
+        return cls(best.R, best.t, score, fit, tuple((h.R, h.t) for h in result.twins), camera)
 
 
 def restart_on_camera_change(tracks: dict[tuple[int, int], Track], camera: tuple) -> set[tuple[int, int]]:
@@ -68,6 +75,5 @@ def camera_of(intrinsics) -> tuple:
 
 def is_lost(result: EstimationResult, track: Track, lost_score_ratio: float, lost_fit_ratio: float) -> bool:
     """Whether a warm start's ``result`` lost the track (module docstring)."""
-    best, reference = result.best, track.reference
-    return (best.fit_residual > lost_fit_ratio * reference.fit_residual
-            or best.score_key > lost_score_ratio * reference.score_key)
+    return (result.whole_cloud_fit > lost_fit_ratio * track.reference_fit
+            or result.best.score_key > lost_score_ratio * track.reference_score)

@@ -91,6 +91,20 @@ def test_the_estimator_looks_again_at_the_points_its_best_poses_explain(tiny_mod
     assert first.second_look_dropped == pytest.approx(len(background) / (len(box_scene) + len(background)))
     assert second.second_look_dropped == 0.0
     assert first.seconds > 0 and set(first.stage_seconds) >= {"steps", "encode"}
+    # The second look's residuals leave the background out; the whole-cloud fit, which a track
+    # compares with the next frame's, counts it (each of its points at the cap).
+    assert first.whole_cloud_fit == pytest.approx(estimator._whole_cloud_fit(requests[0], first.best), abs=1e-9)
+    assert first.whole_cloud_fit > estimator._whole_cloud_fit(requests[1], first.best) + 1e-4
+
+
+def test_without_a_second_look_the_whole_cloud_fit_is_the_best_poses_own(tiny_model, box_object, box_scene):
+    estimator = PoseEstimator(tiny_model, second_look=SecondLookConfig())
+    request = EstimationRequest(box_scene, box_object, InferenceParams(particles=4, steps=3, seed=5))
+    result = estimator.estimate(request)
+    assert result.second_look_dropped == 0.0
+    assert result.whole_cloud_fit == result.best.fit_residual
+    # Measured again the way the estimate sampled the cloud, it is the same number.
+    assert estimator._whole_cloud_fit(request, result.best) == pytest.approx(result.best.fit_residual, rel=1e-5)
 
 
 def test_without_a_second_look_the_estimator_runs_once(tiny_model, box_object, box_scene, monkeypatch):

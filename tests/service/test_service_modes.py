@@ -91,7 +91,7 @@ def test_a_track_keeps_the_modes_indistinguishable_from_the_first_whatever_max_m
     # max_modes = 1 returned the first mode alone; its twin at z = 0.7 was found all the same.
     result = EstimationResult([hyp(0.5)], "joint", "denoising_error", 0, 0.0, modes=[PoseMode(hyp(0.5), 3, ())],
                               twins=[hyp(0.7)])
-    track = Track.of(result, result.best, (1.0,))
+    track = Track.of(result, (1.0,))
     assert track.t[2] == 0.5 and [t[2] for _, t in track.others] == [0.7] and track.camera == (1.0,)
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import queue
 import threading
+import time
 
 import pytest
 
@@ -44,6 +45,40 @@ def test_the_next_message_is_prepared_while_the_one_before_is_being_handled():
     # The consumer still holds message 0: message 1 is prepared all the same.
     assert second.wait(5)
     assert [a.message for a in stream] == [1, 2]
+
+
+def test_the_reader_holds_at_most_one_message_beyond_the_one_being_handled():
+    read = []
+
+    def messages():
+        for k in range(5):
+            read.append(k)
+            yield k
+
+    stream = read_ahead(messages(), lambda m: m)
+    assert next(stream).message == 0
+    time.sleep(0.3)  # time enough for a reader that would run on
+    assert read == [0, 1]
+    assert next(stream).message == 1
+    time.sleep(0.3)
+    assert read == [0, 1, 2]
+    assert [a.message for a in stream] == [2, 3, 4]
+
+
+class Fatal(BaseException):
+    """Not an Exception: what no frame's answer can carry."""
+
+
+def test_a_reader_ended_by_what_no_frame_answers_ends_the_stream_instead_of_hanging_it():
+    def prepare(m: int) -> int:
+        if m == 1:
+            raise Fatal()
+        return m
+
+    stream = read_ahead(iter(range(3)), prepare)
+    assert next(stream).message == 0
+    with pytest.raises(Fatal):
+        next(stream)
 
 
 def test_an_error_of_the_stream_itself_comes_after_the_messages_before_it():

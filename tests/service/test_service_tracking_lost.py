@@ -28,8 +28,9 @@ def hypothesis(fit: float, score: float) -> Hypothesis:
                       rank=1, particle=0, fit_residual=fit)
 
 
-def result(fit: float, score: float) -> EstimationResult:
-    return EstimationResult([hypothesis(fit, score)], "joint", "denoising_error", 0, 0.0)
+def result(fit: float, score: float, whole_cloud_fit: float | None = None) -> EstimationResult:
+    return EstimationResult([hypothesis(fit, score)], "joint", "denoising_error", 0, 0.0,
+                            whole_cloud_fit=fit if whole_cloud_fit is None else whole_cloud_fit)
 
 
 @pytest.mark.parametrize(("fit", "score", "score_ratio", "fit_ratio", "lost"), [
@@ -40,8 +41,20 @@ def result(fit: float, score: float) -> EstimationResult:
 ])
 def test_a_warm_start_is_lost_when_it_fits_worse_than_the_ratio_or_scores_worse_when_asked(
         fit, score, score_ratio, fit_ratio, lost):
-    track = Track.of(result(0.002, 1.0), hypothesis(0.002, 1.0), ())
+    track = Track.of(result(0.002, 1.0), ())
     assert is_lost(result(fit, score), track, score_ratio, fit_ratio) is lost
+
+
+def test_the_fit_is_compared_on_whole_clouds_whatever_a_second_look_left_out():
+    # The search's second look dropped background: 2 mm on the points it kept, 3.5 mm on the whole
+    # cloud. A warm start (no second look) that fits the whole cloud as well is not lost.
+    search = result(0.002, 1.0, whole_cloud_fit=0.0035)
+    track = Track.of(search, ())
+    assert (track.reference_score, track.reference_fit) == (1.0, 0.0035)
+    assert not is_lost(result(0.0036, 1.0), track, math.inf, 1.5)
+    assert is_lost(result(0.006, 1.0), track, math.inf, 1.5)
+    # A warm start carries the yardsticks of the track it continued on.
+    assert Track.of(result(0.0036, 1.0), (), continued=track).reference_fit == 0.0035
 
 
 @pytest.fixture(scope="module")
