@@ -431,13 +431,21 @@ class PoseEstimator:
         samples it: for a request without a second look, ``h.fit_residual`` itself."""
         unit = self.config.cloud.unit_m
         points, _ = self._object_tensors(request.obj)
-        gen = torch.Generator().manual_seed(request.params.seed)
-        scene = sample_cloud(torch.as_tensor(np.asarray(request.scene_points), dtype=torch.float32),
-                             self.config.cloud.points, gen).to(self.device) / unit
-        centroid = scene.mean(0)
+        _, scene, centroid = self._scene_sample(request)
+        scene, centroid = scene.to(self.device), centroid.to(self.device)
         R = torch.as_tensor(h.R, dtype=torch.float32, device=self.device)[None]
         t = torch.as_tensor(h.t, dtype=torch.float32, device=self.device)[None] / unit - centroid
-        return float(residual(self._field(points, cloud_memo(request.obj)), scene - centroid, R, t)[0]) * unit
+        return float(residual(self._field(points, cloud_memo(request.obj)), scene, R, t)[0]) * unit
+
+    def _scene_sample(self, request: EstimationRequest) -> tuple[torch.Generator, torch.Tensor, torch.Tensor]:
+        """The request's scene cloud as its estimate sees it: ``cloud.points`` of its points drawn
+        from its seed, network units, centred ``(N, 3)``, their centroid ``(3,)`` (CPU), and the
+        generator, which goes on to draw the request's particles."""
+        gen = torch.Generator().manual_seed(request.params.seed)
+        scene = sample_cloud(torch.as_tensor(np.asarray(request.scene_points), dtype=torch.float32),
+                             self.config.cloud.points, gen) / self.config.cloud.unit_m
+        centroid = scene.mean(0)
+        return gen, scene - centroid, centroid
 
     def _second_cloud(self, request: EstimationRequest, result: EstimationResult) -> np.ndarray | None:
         """:func:`~model.second_look.second_cloud` for one request and its first estimate."""
@@ -482,10 +490,8 @@ class PoseEstimator:
         dev = self.device
         scenes, centroids, R0, t0, noise, groups, objects = [], [], [], [], [], [], []
         for g, req in enumerate(requests):
-            gen = torch.Generator().manual_seed(req.params.seed)
-            scene = sample_cloud(torch.as_tensor(np.asarray(req.scene_points), dtype=torch.float32), cfg.cloud.points, gen) / unit
-            centroid = scene.mean(0)
-            scenes.append(scene - centroid)
+            gen, scene, centroid = self._scene_sample(req)
+            scenes.append(scene)
             centroids.append(centroid)
             n = req.params.particles
             if req.warm_start is None:
