@@ -52,7 +52,7 @@ class VNEncoder(nn.Module):
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         """``points (B, N, 3) -> latent (B, D, 3)``."""
-        x = self.stem(edge_features(points, self.config.knn)).mean(dim=2)  # (B, N, 3, stem)
+        x = self.stem.mean_over_neighbours(edge_features(points, self.config.knn))  # (B, N, 3, stem)
         x = self.lift(x)
         for i, block in enumerate(self.blocks):
             x = block(x)  # (B, N, 3, h)

@@ -62,6 +62,38 @@ class VNLinearReLU(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return vn_relu(self.map(x), self.direction(x))
 
+    def mean_over_neighbours(self, x: torch.Tensor) -> torch.Tensor:
+        """``forward(x).mean(-3)`` without forming ``forward(x)``: ``(..., k, 3, C_in) -> (..., 3, C_out)``.
+
+        Each output channel's ``d·x'`` and ``|d|²`` are quadratic forms of the input's own Gram
+        matrix ``xᵀx`` (C_in × C_in), and given the VN-ReLU's coefficient the output is linear in
+        the input, so the mean over the k neighbours moves inside. Only ``(..., k, C_out)``
+        coefficients are formed, where ``forward`` forms two ``(..., k, 3, C_out)`` tensors and the
+        ReLU as many again: for the encoder's stem (C_in = 3, C_out = 32, k = 16) 1.2 against
+        2.4-7 ms a cloud of 512 points on 2 CPU cores (docs/evaluation.md). Equal to
+        ``forward(x).mean(-3)`` up to float rounding.
+
+        Example:
+            >>> layer = VNLinearReLU(3, 8)
+            >>> x = torch.randn(2, 10, 4, 3, 3)
+            >>> torch.allclose(layer.mean_over_neighbours(x), layer(x).mean(-3), atol=1e-6)
+            True
+        """
+        *lead, k, _, c_in = x.shape
+        w, d = self.map.weight, self.direction.weight  # (C_out, C_in)
+        c_out = w.shape[0]
+        flat = x.reshape(-1, k, 3, c_in)
+        gram = (flat.transpose(-1, -2) @ flat).reshape(-1, k, c_in * c_in)
+        # (C_in², 2 C_out): the quadratic forms W_ci D_cj (the dot) and D_ci D_cj (|d|²)
+        forms = torch.cat([w[:, :, None] * d[:, None, :], d[:, :, None] * d[:, None, :]]).reshape(2 * c_out, -1).T
+        dot, d_norm2 = (gram @ forms).split(c_out, dim=-1)
+        coefficient = dot.clamp(max=0) / (d_norm2 + _EPS)  # (M, k, C_out), vn_relu's
+        # Σ_k coefficient_kc x_k, then each channel's direction row: Σ_k coefficient_kc (x_k Dᵀ)_c
+        weighted = torch.bmm(coefficient.transpose(1, 2), flat.transpose(-1, -2).reshape(-1, k, c_in * 3))
+        correction = (d.view(1, c_out, 1, c_in) @ weighted.view(-1, c_out, c_in, 3)).squeeze(-2)  # (M, C_out, 3)
+        out = flat.mean(1) @ w.T - correction.transpose(1, 2) / k
+        return out.reshape(*lead, 3, c_out)
+
 
 class VNResnetBlock(nn.Module):
     """``x + fc1(relu(fc0(relu(x))))`` with a linear shortcut when the width changes.

@@ -6,6 +6,7 @@ import torch
 from model.config import cpu, paper, tiny
 from model.encoder import VNEncoder, equivariant_latent
 from model.se3 import random_rotation
+from model.vn import VNLinearReLU
 
 
 @pytest.mark.parametrize("config", [paper(), cpu(), tiny()], ids=lambda c: c.name)
@@ -64,3 +65,20 @@ def test_max_and_mean_pooling_differ_and_both_are_equivariant():
     assert (latents["max"] - latents["mean"]).norm() > 0.02 * latents["mean"].norm()
     spread = {k: (z - z.mean(1, keepdim=True)).norm() for k, z in latents.items()}
     assert spread["max"] > 2 * spread["mean"]
+
+@pytest.mark.parametrize("c_in, c_out", [(3, 32), (5, 7)])
+def test_stem_mean_over_neighbours_equals_the_layer_then_the_mean(c_in, c_out):
+    """The stem's Gram-matrix form against the layer it stands for, with both VN-ReLU branches
+    taken (random signs), values and gradients (the encoder trains through it)."""
+    torch.manual_seed(0)
+    layer = VNLinearReLU(c_in, c_out)
+    x = torch.randn(2, 40, 16, 3, c_in)
+    expected = layer(x).mean(-3)
+    got = layer.mean_over_neighbours(x)
+    assert got.shape == (2, 40, 3, c_out)
+    assert torch.allclose(got, expected, atol=2e-6, rtol=1e-5)
+    clamped = (layer.map(x) * layer.direction(x)).sum(-2) < 0
+    assert 0.2 < clamped.float().mean() < 0.8
+    layer = layer.double()
+    small = torch.randn(2, 5, 4, 3, c_in, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(layer.mean_over_neighbours, (small,))
