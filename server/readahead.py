@@ -27,11 +27,10 @@ _POLL_S = 0.1  # how often a reader waiting for a slot looks whether the stream 
 
 @dataclass(frozen=True)
 class Arrival(Generic[Message, Prepared]):
-    """One message of the stream, when it arrived (``time.monotonic()``), what preparing it gave
-    (``prepared``, or the exception it raised in ``error``) and how long that took."""
+    """One message of the stream, what preparing it gave (``prepared``, or the exception it raised
+    in ``error``) and how long that took."""
 
     message: Message
-    received: float
     prepare_s: float
     prepared: Prepared | None = None
     error: Exception | None = None
@@ -70,9 +69,9 @@ def read_ahead(messages: Iterator[Message], prepare: Callable[[Message], Prepare
                 received = time.monotonic()
                 try:
                     prepared = prepare(message)
-                    ready.put(Arrival(message, received, time.monotonic() - received, prepared=prepared))
+                    ready.put(Arrival(message, time.monotonic() - received, prepared=prepared))
                 except Exception as e:  # the stream's loop answers it, as it would have inline
-                    ready.put(Arrival(message, received, time.monotonic() - received, error=e))
+                    ready.put(Arrival(message, time.monotonic() - received, error=e))
         except BaseException as e:  # the iterator's own, or one no frame answers: the stream ends
             ready.put(e)
 

@@ -187,13 +187,13 @@ class PoseEstimatorServicer(pb_grpc.PoseEstimatorServicer):
     def _estimate(self, request, context, watch, tracks, tracking_msg, received: float,
                   arrival: Arrival | None) -> pb.EstimatePoseResponse:
         self._check_ready()
-        start = time.monotonic()
+        preparing = time.monotonic()
         frame = arrival.frame() if arrival is not None else prepare_frame(request, self._objects, self._defaults,
                                                                          self._limits)
         tracking: TrackingSettings | None = None
         if tracking_msg is not None:
             tracking = resolve_tracking(tracking_msg, frame.params, self._tracking, self._limits)
-        preprocess_s = time.monotonic() - start + (arrival.prepare_s if arrival is not None else 0.0)
+        preprocess_s = time.monotonic() - preparing + (arrival.prepare_s if arrival is not None else 0.0)
         ready = [o for o in frame.objects if o.error is None]
         warm = tracks is not None and tracking is not None and tracking.warm_start
         camera = camera_of(request.intrinsics)

@@ -183,12 +183,11 @@ def resolve_tracking(msg: pb.TrackingOptions, params: InferenceParams, defaults:
                      limits: Limits) -> TrackingSettings:
     """Tracking options with the server's ``defaults`` filled in where a field is 0 (its
     ``start_time`` and both lost ratios; the steps follow the frame's own)."""
-    start_time = defaults.start_time
-    t0 = msg.start_time or start_time
+    t0 = msg.start_time or defaults.start_time
     problems = []
     if not (math.isfinite(t0) and 0.0 < t0 <= 1.0):
         problems.append(("tracking.start_time", f"must be in (0, 1], got {t0}"))
-        t0 = start_time
+        t0 = defaults.start_time
     steps = msg.steps or max(1, math.ceil(t0 * params.steps))
     if steps > limits.max_steps:
         problems.append(("tracking.steps", f"{steps} exceeds this server's limit of {limits.max_steps}"))
