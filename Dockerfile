@@ -91,7 +91,7 @@ ENV PATH=/opt/venv/bin:$PATH \
 USER 10001
 WORKDIR /home/particlepose
 
-# gRPC and Prometheus metrics: server/config.py's default port and metrics_port.
+# gRPC and Prometheus metrics: server/settings.py's default port and metrics_port.
 EXPOSE 50051 9464
 
 # grpc.health.v1 Check of the whole server (""): SERVING only after the warm-up estimate, and

@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml requirements.lock
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m server.demo
+	$(PY) -m particlepose.demo
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -7,8 +7,8 @@ Example:
     ...     result = c.estimate(Frame(depth_mm, "mm", Intrinsics(572.4, 573.6, 325.3, 242.0, 640, 480),
     ...                               [ObjectQuery(1, mask)]))
 """
-from .api import PoseClient, PoseServiceError, TlsConfig
-from .types import (
+from client.api import PoseClient, PoseServiceError, TlsConfig
+from client.types import (
     FieldViolation,
     Frame,
     FrameResult,

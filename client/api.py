@@ -19,7 +19,7 @@ from google.rpc import error_details_pb2
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_status import rpc_status
 
-from .convert import (
+from client.convert import (
     MaskEncoding,
     frame_result_from_proto,
     frame_to_proto,
@@ -29,9 +29,9 @@ from .convert import (
     tracking_to_proto,
     violations_from_status,
 )
-from .stubs import pose_estimator_pb2 as pb
-from .stubs import pose_estimator_pb2_grpc as pb_grpc
-from .types import FieldViolation, Frame, FrameResult, ObjectInfo, ServerInfo, TrackingOptions
+from client.stubs import pose_estimator_pb2 as pb
+from client.stubs import pose_estimator_pb2_grpc as pb_grpc
+from client.types import FieldViolation, Frame, FrameResult, ObjectInfo, ServerInfo, TrackingOptions
 
 SERVICE = "particlepose.v1.PoseEstimator"
 # A 1080p float32 depth is 8.3 MB, past gRPC's 4 MB default.

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from .types import Frame, FrameResult, InferenceParams, Intrinsics, ObjectQuery
+from client.types import Frame, FrameResult, InferenceParams, Intrinsics, ObjectQuery
 
 CSV_HEADER = ("scene_id", "im_id", "obj_id", "score", "R", "t", "time")
 

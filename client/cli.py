@@ -17,11 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .api import PoseClient, PoseServiceError, TlsConfig
-from .bop import SceneFrame, csv_rows, read_png, read_scene, write_csv
-from .convert import SELECTIONS, result_to_dict
-from .overlay import draw_overlay
-from .types import Frame, InferenceParams, Intrinsics, ObjectQuery, TrackingOptions
+from client.api import PoseClient, PoseServiceError, TlsConfig
+from client.bop import SceneFrame, csv_rows, read_png, read_scene, write_csv
+from client.convert import SELECTIONS, result_to_dict
+from client.overlay import draw_overlay
+from client.types import Frame, InferenceParams, Intrinsics, ObjectQuery, TrackingOptions
 
 TOKEN_ENV = "PARTICLEPOSE_AUTH_TOKEN"  # the variable the server reads too
 

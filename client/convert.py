@@ -13,8 +13,8 @@ import numpy as np
 from google.rpc import error_details_pb2, status_pb2
 from PIL import Image
 
-from .stubs import pose_estimator_pb2 as pb
-from .types import (
+from client.stubs import pose_estimator_pb2 as pb
+from client.types import (
     FieldViolation,
     Frame,
     FrameResult,

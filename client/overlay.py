@@ -8,7 +8,7 @@ import itertools
 import numpy as np
 from PIL import Image, ImageDraw
 
-from .types import Hypothesis, Intrinsics, ObjectInfo
+from client.types import Hypothesis, Intrinsics, ObjectInfo
 
 _BOX_COLOURS = ((255, 210, 0), (0, 220, 255), (255, 80, 200), (120, 255, 80))
 _AXIS_COLOURS = ((255, 40, 40), (40, 255, 40), (60, 120, 255))

@@ -1,1 +1,1 @@
-"""The ParticlePose gRPC server (``particlepose serve``): see :mod:`server.app`."""
+"""The ParticlePose gRPC service (``particlepose serve``): see :mod:`server.app`."""

@@ -30,21 +30,21 @@ from client.api import PoseClient
 from client.convert import PROTOCOL_REVISION, SELECTIONS
 from client.stubs import pose_estimator_pb2 as pb
 from client.stubs import pose_estimator_pb2_grpc as pb_grpc
-from model.data.clean import CleanConfig
-from model.engine import InferenceParams
-from model.latent_cache import table_label
-from model.pipeline import pipeline
+from model.inference.clean import CleanConfig
+from model.inference.estimator import InferenceParams
+from model.inference.latent_cache import table_label
+from model.inference.pipeline import pipeline
 
-from . import auth, logs
-from .batcher import Batcher, BatcherConfig
-from .config import DEFAULT_OBJECTS, ConfigError, ServerConfig, add_arguments as add_config_arguments, config_from_args
-from .inference import Job, latent_cache_config, load_estimator, resolve_device, run_jobs, warmup_job
-from .limits import InFlightLimitInterceptor
-from .logs import event
-from .metrics import Metrics
-from .objects import load_objects
-from .servicer import PoseEstimatorServicer
-from .validation import Defaults, Limits, TrackingDefaults, echoed_render_interval
+from server import auth, logs
+from server.batcher import Batcher, BatcherConfig
+from server.settings import DEFAULT_OBJECTS, ConfigError, ServerConfig, add_arguments as add_config_arguments, config_from_args
+from server.inference import Job, latent_cache_config, load_estimator, resolve_device, run_jobs, warmup_job
+from server.limits import InFlightLimitInterceptor
+from server.logs import event
+from server.metrics import Metrics
+from server.objects import load_objects
+from server.servicer import PoseEstimatorServicer
+from server.validation import Defaults, Limits, TrackingDefaults, echoed_render_interval
 
 log = logging.getLogger(__name__)
 SERVICE = pb.DESCRIPTOR.services_by_name["PoseEstimator"].full_name
@@ -87,7 +87,7 @@ class PoseServer:
 
     def __init__(self, config: ServerConfig):
         if config.model:
-            from model.bundle import BundleError, resolve_bundle
+            from model.network.bundle import BundleError, resolve_bundle
 
             try:
                 bundle = resolve_bundle(config.model)

@@ -19,9 +19,9 @@ from pathlib import Path
 
 import grpc
 
-from .config import ConfigError, ServerConfig
-from .logs import event
-from .metrics import Metrics
+from server.settings import ConfigError, ServerConfig
+from server.logs import event
+from server.metrics import Metrics
 
 log = logging.getLogger(__name__)
 TOKEN_ENV = "PARTICLEPOSE_AUTH_TOKEN"

@@ -23,8 +23,8 @@ from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import Generic, Protocol, TypeVar
 
-from .logs import event
-from .metrics import Metrics
+from server.logs import event
+from server.metrics import Metrics
 
 log = logging.getLogger(__name__)
 

@@ -11,14 +11,14 @@ import numpy as np
 import torch
 
 from client.stubs import pose_estimator_pb2 as pb
-from model.checkpoint import CheckpointError, checkpoint_paths, load_checkpoint
-from model.engine import EstimationRequest, EstimationResult, InferenceParams, PoseEstimator, WarmStart
-from model.latent_cache import LatentCacheConfig, default_cache_dir, with_shipped_tables
-from model.modes import ModeConfig
-from model.pipeline import PRESETS, Pipeline
+from model.network.checkpoint import CheckpointError, checkpoint_paths, load_checkpoint
+from model.inference.estimator import EstimationRequest, EstimationResult, InferenceParams, PoseEstimator, WarmStart
+from model.inference.latent_cache import LatentCacheConfig, default_cache_dir, with_shipped_tables
+from model.inference.modes import ModeConfig
+from model.inference.pipeline import PRESETS, Pipeline
 
-from .config import ConfigError, ServerConfig
-from .objects import ServedObject
+from server.settings import ConfigError, ServerConfig
+from server.objects import ServedObject
 
 
 @dataclass(frozen=True)

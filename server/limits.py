@@ -16,9 +16,9 @@ import threading
 
 import grpc
 
-from .auth import HANDLERS
-from .logs import event
-from .metrics import Metrics
+from server.auth import HANDLERS
+from server.logs import event
+from server.metrics import Metrics
 
 log = logging.getLogger(__name__)
 UNLIMITED_PREFIXES = ("/grpc.health.v1.Health/", "/grpc.reflection.")

@@ -11,9 +11,9 @@ from pathlib import Path
 
 from client.stubs import pose_estimator_pb2 as pb
 from model.data.objects import MODELS_INFO, ObjectModel, load_models, model_filename, read_models_info
-from model.engine import ObjectCloud
+from model.inference.estimator import ObjectCloud
 
-from .config import ConfigError
+from server.settings import ConfigError
 
 
 @dataclass(frozen=True)

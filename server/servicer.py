@@ -19,16 +19,16 @@ from grpc_status import rpc_status
 from client.convert import RANK_KEY_KINDS, pose_to_proto
 from client.stubs import pose_estimator_pb2 as pb
 from client.stubs import pose_estimator_pb2_grpc as pb_grpc
-from model.engine import EstimationRequest, EstimationResult, WarmStart
+from model.inference.estimator import EstimationRequest, EstimationResult, WarmStart
 
-from .batcher import BatchFailed, Batcher, BatchStats, Closed, Expired, QueueFull, WorkItem
-from .inference import Job
-from .logs import event
-from .metrics import Metrics
-from .objects import ServedObject
-from .readahead import Arrival, read_ahead
-from .tracking import Track, camera_of, is_lost, restart_on_camera_change
-from .validation import (
+from server.batcher import BatchFailed, Batcher, BatchStats, Closed, Expired, QueueFull, WorkItem
+from server.inference import Job
+from server.logs import event
+from server.metrics import Metrics
+from server.objects import ServedObject
+from server.readahead import Arrival, read_ahead
+from server.tracking import Track, camera_of, is_lost, restart_on_camera_change
+from server.validation import (
     Defaults,
     Limits,
     PreparedFrame,

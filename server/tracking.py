@@ -1,8 +1,8 @@
 """Streaming as tracking: warm-start the diffusion from the previous frame's pose (GenPose).
 
 A full search starts every particle from the prior at ``t = 1`` and runs the whole schedule.
-A warm start (:class:`model.engine.WarmStart` on the request) instead draws the particles from
-the forward-noised distribution around a given pose at a smaller time ``t_start`` (``model.diffusion.perturb``) and runs the schedule from
+A warm start (:class:`model.inference.estimator.WarmStart` on the request) instead draws the particles from
+the forward-noised distribution around a given pose at a smaller time ``t_start`` (``model.network.diffusion.perturb``) and runs the schedule from
 ``t_start`` down to ``t_min`` with fewer steps: the noise level then matches how far the object
 can have moved since the last frame, not how far it can be anywhere in the scene.
 
@@ -15,7 +15,7 @@ two: at a ratio of 3 the score flagged 14 of the 247 warm starts of the real dev
 right already, while a pose that slipped fits the depth worse (docs/evaluation.md, "Tracking at
 frame rate").
 
-A track follows the first mode (:mod:`model.modes`) and keeps the modes the depth could not tell
+A track follows the first mode (:mod:`model.inference.modes`) and keeps the modes the depth could not tell
 from it alive: the next warm start puts particles around each of them as well, so that a frame
 that does tell them apart can switch. A frame whose image size or intrinsics differ from the
 track's drops every track of the stream: the poses were in another camera's frame.
@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.engine import EstimationResult
+from model.inference.estimator import EstimationResult
 
 
 @dataclass

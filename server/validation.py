@@ -21,12 +21,12 @@ from PIL import Image, UnidentifiedImageError
 
 from client.convert import SELECTIONS
 from client.stubs import pose_estimator_pb2 as pb
-from model.data.clean import CleanConfig, EmptyAfterCleaning, clean_mask
+from model.inference.clean import CleanConfig, EmptyAfterCleaning, clean_mask
 from model.data.pointcloud import CameraIntrinsics, backproject
-from model.engine import InferenceParams
-from model.verify import DepthView
+from model.inference.estimator import InferenceParams
+from model.inference.verify import DepthView
 
-from .objects import ServedObject
+from server.objects import ServedObject
 
 _SELECTION_NAMES = {value: name for name, value in SELECTIONS.items()}
 _METRES_PER_UNIT = {pb.DEPTH_UNIT_METRE: 1.0, pb.DEPTH_UNIT_MILLIMETRE: 1e-3}
@@ -82,7 +82,7 @@ class Limits:
     max_objects_per_request: int
     max_batch_particles: int
     min_scene_points: int
-    clean: CleanConfig | None = None  # the mask cleaning (model.data.clean); None passes masks through
+    clean: CleanConfig | None = None  # the mask cleaning (model.inference.clean); None passes masks through
 
 
 @dataclass(frozen=True)

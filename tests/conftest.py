@@ -15,3 +15,8 @@ def latent_cache_dir(tmp_path_factory):
         os.environ.pop("PARTICLEPOSE_CACHE_DIR", None)
     else:
         os.environ["PARTICLEPOSE_CACHE_DIR"] = previous
+
+
+# The service fixtures (a tiny model, two objects, a running server) serve the server's, the
+# client's and the benchmarks' tests alike.
+pytest_plugins = ["service_fixtures"]

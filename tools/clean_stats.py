@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from model.config import from_settings
+from model.network.config import from_settings
 from model.data.bop import iter_targets
-from model.data.clean import RULES, CleanConfig, clean_mask
+from model.inference.clean import RULES, CleanConfig, clean_mask
 from model.data.masks import grow
 from model.data.objects import load_models, surface_samples
 from model.data.pointcloud import backproject

@@ -76,7 +76,7 @@ if [ -z "${DATA:-}" ]; then
     else
         step "render a split"
         DATA="$OUT/data"
-        "$PYTHON" -m model.cli make-dataset --out "$DATA" --split test --images-per-object 2 --seed 5151 --overwrite \
+        "$PYTHON" -m particlepose.commands make-dataset --out "$DATA" --split test --images-per-object 2 --seed 5151 --overwrite \
             > "$OUT/make_dataset.log"
     fi
 fi
@@ -87,7 +87,7 @@ bench() {  # $1: a label; the rest: extra bench flags
     shift
     step "bench $label"
     # shellcheck disable=SC2086  # CLIENTS is a list
-    "$PYTHON" -m model.cli bench --device "$DEVICE" --data "$DATA" --model "$MODEL" --out "$OUT/bench_$label" \
+    "$PYTHON" -m particlepose.commands bench --device "$DEVICE" --data "$DATA" --model "$MODEL" --out "$OUT/bench_$label" \
         --modes cache --compare-presets --limit "$LIMIT" --clients $CLIENTS --requests "$REQUESTS" "$@" \
         2>&1 | tee "$OUT/bench_$label.log"
 }

@@ -30,8 +30,8 @@ from torch.profiler import ProfilerActivity, profile
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))  # runnable as a script from a source tree
 
-from model.checkpoint import load_checkpoint  # noqa: E402
-from model.engine import EstimationRequest, InferenceParams, ObjectCloud, PoseEstimator  # noqa: E402
+from model.network.checkpoint import load_checkpoint  # noqa: E402
+from model.inference.estimator import EstimationRequest, InferenceParams, ObjectCloud, PoseEstimator  # noqa: E402
 
 MIB = 1024 * 1024
 

@@ -15,16 +15,16 @@ from pathlib import Path
 import numpy as np
 
 from client.overlay import depth_image, draw_outlines
-from model.bundle import resolve_bundle
+from model.network.bundle import resolve_bundle
 from model.data.bop import iter_targets
-from model.data.clean import CleanConfig, observed_cloud
+from model.inference.clean import CleanConfig, observed_cloud
 from model.data.depth_render import PosedMesh, render
 from model.data.objects import load_models
-from model.engine import EstimationRequest, InferenceParams, ObjectCloud, PoseEstimator
-from model.evaluate import metric_points
-from model.latent_cache import LatentCacheConfig
-from model.metrics import pose_error
-from model.verify import DepthView
+from model.inference.estimator import EstimationRequest, InferenceParams, ObjectCloud, PoseEstimator
+from model.evaluation.run import metric_points
+from model.inference.latent_cache import LatentCacheConfig
+from model.evaluation.pose_errors import pose_error
+from model.inference.verify import DepthView
 
 RIGHT, WRONG = (60, 230, 60), (255, 60, 60)
 

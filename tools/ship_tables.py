@@ -11,7 +11,7 @@ from pathlib import Path
 
 import torch
 
-from model.head_train import ship_tables
+from model.training.head_train import ship_tables
 
 
 def main() -> None:

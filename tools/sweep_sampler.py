@@ -17,13 +17,13 @@ from pathlib import Path
 
 import torch
 
-from model.config import from_settings
-from model.engine import InferenceParams, PoseEstimator
-from model.evaluate import run_evaluation, summarise
-from model.latent_cache import LatentCacheConfig
-from model.refine import RefineConfig
-from model.sampler import SamplerConfig
-from model.verify import VerifyConfig
+from model.network.config import from_settings
+from model.inference.estimator import InferenceParams, PoseEstimator
+from model.evaluation.run import run_evaluation, summarise
+from model.inference.latent_cache import LatentCacheConfig
+from model.inference.refine import RefineConfig
+from model.inference.sampler import SamplerConfig
+from model.inference.verify import VerifyConfig
 
 
 def main() -> None:

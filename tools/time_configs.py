@@ -16,11 +16,11 @@ from pathlib import Path
 
 import torch
 
-from model.bundle import checkpoint_of
-from model.engine import InferenceParams, PoseEstimator
-from model.evaluate import DEFAULT_CHECKPOINT, run_evaluation
-from model.latent_cache import LatentCacheConfig, default_cache_dir
-from model.pipeline import pipeline
+from model.network.bundle import checkpoint_of
+from model.inference.estimator import InferenceParams, PoseEstimator
+from model.evaluation.run import DEFAULT_CHECKPOINT, run_evaluation
+from model.inference.latent_cache import LatentCacheConfig, default_cache_dir
+from model.inference.pipeline import pipeline
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -10,3 +10,8 @@ Conventions: a pose maps model coordinates to OpenCV camera coordinates (x right
 z forward). Everything in memory is in metres; BOP files are in millimetres, and the conversion
 happens only where files are read or written.
 """
+
+from pathlib import Path
+
+# The bundled objects, model and bundles, beside the packages in a checkout or an editable install.
+ASSETS = Path(__file__).resolve().parents[2] / "assets"

@@ -27,14 +27,14 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from model.data import bop
+from model.data import ASSETS, bop
 from model.data.depth_render import Rendering, render
 from model.data.objects import ObjectModel, load_models
 from model.data.pointcloud import CameraIntrinsics
 from model.data.scene import BACKDROPS, VIEWS, Scene, SceneConfig, sample_scene
 from model.data.sensor import SENSOR_KINDS, Sensor, SensorNoise, apply_sensor, random_sensor
 
-DEFAULT_OBJECTS = Path(__file__).resolve().parents[2] / "assets" / "objects"
+DEFAULT_OBJECTS = ASSETS / "objects"
 SPLITS = ("train", "test")
 # Scenes are redrawn until the target shows at least this much; after that many tries the
 # target is rendered alone, so every image keeps an annotated target.

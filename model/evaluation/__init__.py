@@ -1,1 +1,2 @@
-"""How estimates are scored: BOP19's pose errors and recalls."""
+"""Evaluation: the estimator on every target of a BOP split, scored as the paper (ADD(-S),
+ACC-0.1) and BOP19 (VSD, MSSD, MSPD) score it, with the classical baseline beside it."""

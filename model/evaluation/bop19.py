@@ -39,8 +39,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image as PILImage
 
-from ..data.objects import MODELS_INFO, expand_symmetries, model_filename, read_models_info
-from .raster import render_depths, window_of
+from model.data.objects import MODELS_INFO, expand_symmetries, model_filename, read_models_info
+from model.evaluation.raster import render_depths, window_of
 
 VSD_DELTA = 15.0  # mm: the visibility tolerance of BOP19 (5 for ITODD, which this project does not use)
 VSD_TAUS = np.arange(1, 11) * 0.05  # misalignment tolerances, × diameter

@@ -2,7 +2,7 @@
 
 What a user would run without any training (DESIGN §6): Open3D's global registration pipeline
 between the observed cloud of one target (the cleaned cloud the learned model gets,
-:func:`model.data.clean.observed_cloud`) and the object's full surface sample
+:func:`model.inference.clean.observed_cloud`) and the object's full surface sample
 (:func:`model.data.objects.object_cloud`, with the mesh's outward face normals), both downsampled
 on a voxel grid of ``voxel`` × the object's diameter:
 
@@ -20,11 +20,11 @@ on a voxel grid of ``voxel`` × the object's diameter:
 The observed cloud is registered onto the model (a part onto the whole), and the pose is the
 inverse of that transform. Each target gets one estimate; its fit residual (the mean distance of
 the observed points to the posed model cloud, each capped at 0.1 × the diameter, in metres, as
-:mod:`model.residual` caps it) is its ranking key, so every selection rule picks it and
+:mod:`model.inference.residual` caps it) is its ranking key, so every selection rule picks it and
 results.csv's score is 1 / (1 + residual).
 
-:class:`ClassicalEstimator` answers :func:`model.evaluate.run_evaluation` as a
-:class:`~model.engine.PoseEstimator` does (``estimate_batch``, ``prepare``, ``config.cloud``),
+:class:`ClassicalEstimator` answers :func:`model.evaluation.run.run_evaluation` as a
+:class:`~model.inference.estimator.PoseEstimator` does (``estimate_batch``, ``prepare``, ``config.cloud``),
 so ``particlepose evaluate --method classical`` scores it exactly as it scores the learned model:
 ACC-0.1 under ADD(-S), the figure up to the shapes' symmetries, results.csv and BOP19's AR, and
 the seconds per target (each image's wall time over its targets; the model's features are
@@ -43,7 +43,7 @@ from types import SimpleNamespace
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
-from model.engine import EstimationRequest, EstimationResult, Hypothesis, ObjectCloud
+from model.inference.estimator import EstimationRequest, EstimationResult, Hypothesis, ObjectCloud
 
 INSTALL_HINT = "the classical baseline needs Open3D: pip install .[baseline] (open3d==0.20.0)"
 
@@ -214,7 +214,7 @@ def fit_residual(observed: np.ndarray, T: np.ndarray, model: ModelFeatures,
 
 
 class ClassicalEstimator:
-    """The baseline behind the estimator interface :func:`model.evaluate.run_evaluation` uses:
+    """The baseline behind the estimator interface :func:`model.evaluation.run.run_evaluation` uses:
     one hypothesis per request (particle 0), ranked by its fit residual. ``seed`` seeds RANSAC
     before every request."""
 
@@ -263,11 +263,11 @@ class ClassicalEstimator:
 
 def run(args: argparse.Namespace) -> int:
     """``--method classical``: the registration baseline (:mod:`model.evaluation.classical`) through
-    :func:`~model.evaluate.evaluate_into`, scored and written as the learned model's runs are."""
-    from model.config import from_settings
-    from model.data.clean import CleanConfig
-    from model.engine import InferenceParams
-    from model.evaluate import evaluate_into
+    :func:`~model.evaluation.run.evaluate_into`, scored and written as the learned model's runs are."""
+    from model.network.config import from_settings
+    from model.inference.clean import CleanConfig
+    from model.inference.estimator import InferenceParams
+    from model.evaluation.run import evaluate_into
 
     try:
         estimator = ClassicalEstimator(ClassicalConfig(), seed=args.seed)

@@ -18,7 +18,7 @@ import pytest
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
 from deploy_helpers import DOCKERFILE, REPO, final_stage, instructions, is_excluded, one
-from server.config import ServerConfig, add_arguments, config_from_args
+from server.settings import ServerConfig, add_arguments, config_from_args
 
 DEFAULTS = ServerConfig()
 
@@ -159,7 +159,7 @@ def test_every_copied_file_exists_and_is_in_the_build_context():
 def test_the_project_install_gets_its_sources():
     # `pip install .` in /src reads pyproject.toml and README.md and builds the three packages.
     files = _image_files()
-    for name in ("pyproject.toml", "README.md", "requirements.lock", "model/engine.py", "server/app.py", "client/api.py"):
+    for name in ("pyproject.toml", "README.md", "requirements.lock", "model/inference/estimator.py", "server/app.py", "client/api.py"):
         assert f"/src/{name}" in files
 
 

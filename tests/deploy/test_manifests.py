@@ -6,7 +6,7 @@ import pytest
 import yaml
 
 from deploy_helpers import DEPLOY, final_stage, one
-from server.config import ServerConfig, config_from_mapping, read_config_file
+from server.settings import ServerConfig, config_from_mapping, read_config_file
 from server.metrics import Metrics
 
 GRPC_PORT = ServerConfig().port

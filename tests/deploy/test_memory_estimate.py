@@ -8,9 +8,9 @@ import pytest
 import torch
 
 from deploy_helpers import REPO
-from model.config import tiny
-from model.engine import PoseEstimator
-from model.network import ScoreModel
+from model.network.config import tiny
+from model.inference.estimator import PoseEstimator
+from model.network.score_model import ScoreModel
 
 MIB = 1024 * 1024
 

@@ -3,10 +3,10 @@ import pytest
 import torch
 import trimesh
 
-from model.cli import main as cli
-from model.config import tiny
-from model.engine import ObjectCloud, PoseEstimator
-from model.network import ScoreModel
+from particlepose.commands import main as cli
+from model.network.config import tiny
+from model.inference.estimator import ObjectCloud, PoseEstimator
+from model.network.score_model import ScoreModel
 
 
 @pytest.fixture

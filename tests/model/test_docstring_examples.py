@@ -15,7 +15,7 @@ MODULES = sorted(
 
 
 def test_the_examples_are_found():
-    assert {"model.se3", "model.selection", "model.pipeline"} <= set(MODULES)
+    assert {"model.se3", "model.inference.selection", "model.inference.pipeline"} <= set(MODULES)
 
 
 @pytest.mark.parametrize("name", MODULES)

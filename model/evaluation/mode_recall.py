@@ -1,0 +1,110 @@
+"""How well the modes (:mod:`model.inference.modes`) cover the truth: ``modes.csv`` and mode recall@k.
+
+The modes of a target are found again from its saved particles (poses, fit residuals, depth
+check, ranked by the run's rule), with the same function and tolerances as the engine's, so that
+a resumed run and an old run's records are scored alike. Recall@k is the share of targets whose
+true pose (ADD(-S) below 0.1 diameters) is within the first k modes' poses; the oracle is the
+share with any right particle. A target whose first mode is wrong but whose truth lies in a mode
+flagged indistinguishable from the first is one where the depth could not have told, and said so.
+"""
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from model.data.objects import ObjectModel
+from model.evaluation.pose_errors import ACC_THRESHOLD
+from model.inference.modes import Mode, ModeConfig, ModeShape, find_modes
+from model.evaluation.shape_symmetry import shape_symmetries
+
+if TYPE_CHECKING:
+    from model.evaluation.run import TargetResult
+
+RECALL_AT = (1, 2, 3)
+
+
+def target_modes(result: "TargetResult", shape: ModeShape, rule: str,
+                 config: ModeConfig = ModeConfig()) -> tuple[np.ndarray, list[Mode]]:
+    """``(order (P,), modes)``: the particles best first by ``rule``, and their modes, whose
+    members index ``order``. No modes for a failed target."""
+    order = np.argsort(result.ranking_key(rule), kind="stable")
+    if result.failed:
+        return order, []
+    violation = None if result.violation is None else result.violation[order]
+    # Records from before the fit residual (2026-12-17) cannot tell modes apart: none is flagged.
+    residual = np.full(len(order), np.nan) if result.residual is None else result.residual[order]
+    return order, find_modes(result.R[order], result.t[order], residual, violation, shape, config)
+
+
+def write_modes_csv(path: Path, results: list["TargetResult"], shapes: dict[int, ModeShape], rule: str,
+                    config: ModeConfig = ModeConfig()) -> None:
+    """BOP results CSV with one row per mode, best first; ``score`` is 1 / (1 + the rule's key) of
+    the mode's pose, falling with rank."""
+    from model.evaluation.run import MM, csv_row
+
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["scene_id", "im_id", "obj_id", "score", "R", "t", "time"])
+        for r in results:
+            order, modes = target_modes(r, shapes[r.obj_id], rule, config)
+            key = r.ranking_key(rule) * (MM if rule == "latent" else 1.0)  # as results.csv scores it
+            for m in modes:
+                i = order[m.members[0]]
+                w.writerow(csv_row(r, i, float(key[i])))
+
+
+def without_near_symmetry(models: dict[int, ObjectModel], obj_ids: set[int]) -> set[int]:
+    """The objects among ``obj_ids`` neither declared symmetric nor with a turn of their shape
+    onto itself (:func:`~model.evaluation.shape_symmetry.shape_symmetries`)."""
+    return {o for o in obj_ids if not models[o].symmetric and len(shape_symmetries(models[o])) == 0}
+
+
+def mode_summary(results: list["TargetResult"], shapes: dict[int, ModeShape], plain: set[int], rule: str,
+                 config: ModeConfig = ModeConfig()) -> dict:
+    """summary.json's ``modes``: recall@1-3 and the oracle over targets, the mean count of modes,
+    how often a wrong first mode has the truth in a mode indistinguishable from it, and for the
+    objects in ``plain`` (no near-symmetry) the share of targets whose first mode, and whose every
+    mode, lists no indistinguishable mode."""
+    hits = {k: [] for k in RECALL_AT}
+    oracle, counts, first_wrong, told, first_empty, all_empty = [], [], 0, 0, [], []
+    for r in results:
+        order, modes = target_modes(r, shapes[r.obj_id], rule, config)
+        right = [bool(r.errors[order[m.members[0]]] < ACC_THRESHOLD) for m in modes]
+        for k in RECALL_AT:
+            hits[k].append(any(right[:k]))
+        oracle.append(bool((r.errors < ACC_THRESHOLD).any()))
+        counts.append(len(modes))
+        if modes and not right[0]:
+            first_wrong += 1
+            told += any(right[j] for j in modes[0].indistinguishable_from)
+        if modes and r.obj_id in plain:
+            first_empty.append(not modes[0].indistinguishable_from)
+            all_empty.append(not any(m.indistinguishable_from for m in modes))
+    n = len(results)
+    return {
+        "targets": n,
+        **{f"recall@{k}": float(np.mean(v)) for k, v in hits.items()},
+        "oracle": float(np.mean(oracle)),
+        "mean_modes": float(np.mean(counts)),
+        "first_wrong": first_wrong,
+        "truth_indistinguishable_from_first": told,
+        "truth_indistinguishable_share_of_first_wrong": told / first_wrong if first_wrong else float("nan"),
+        "no_near_symmetry": {"objects": sorted(plain), "targets": len(first_empty),
+                             "first_mode_empty": float(np.mean(first_empty)) if first_empty else float("nan"),
+                             "every_mode_empty": float(np.mean(all_empty)) if all_empty else float("nan")},
+        "config": {"rotation_deg": config.rotation_deg, "translation": config.translation,
+                   "residual": config.residual, "violation": config.violation},
+    }
+
+
+def format_modes(summary: dict) -> str:
+    """One line of the printed table."""
+    plain = summary["no_near_symmetry"]
+    return (f"modes: recall@1 {100 * summary['recall@1']:.1f}%, @2 {100 * summary['recall@2']:.1f}%, "
+            f"@3 {100 * summary['recall@3']:.1f}% (oracle {100 * summary['oracle']:.1f}%), "
+            f"{summary['mean_modes']:.1f} a target; the truth indistinguishable from a wrong first mode in "
+            f"{summary['truth_indistinguishable_from_first']} of {summary['first_wrong']}; objects without a "
+            f"near-symmetry: first mode alone in {100 * plain['first_mode_empty']:.1f}% of {plain['targets']}")

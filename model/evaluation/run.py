@@ -1,0 +1,613 @@
+"""``particlepose evaluate``: run the estimator on every target of a BOP split and score it.
+
+Writes ``results.csv`` (BOP results format: ``scene_id,im_id,obj_id,score,R,t,time``, R row-major,
+t in mm, one row per target for the hypothesis chosen by ``--selection``), ``summary.json``
+(ACC-0.1 and AUC per object and on average, for five selection rules: score, latent, joint, single
+particle, oracle; plus each rule's rank correlation with the true ranking of the particles, and its
+ACC-0.1 up to the symmetries of each object's shape, :mod:`model.evaluation.shape_symmetry`), and
+``recall.png`` (recall against threshold), and ``modes.csv`` (the same format, one row per mode of
+:mod:`model.inference.modes`, best first; summary.json's ``modes`` has their recall@1-3,
+:mod:`model.evaluation.mode_recall`). summary.json's ``bop19`` holds BOP19's AR of
+results.csv (:mod:`model.evaluation.bop19`: VSD, MSSD, MSPD, overall and per object). Each
+finished image's targets are also kept under ``targets/`` (:func:`save_records`), so
+``--resume`` carries an interrupted run on where it stopped.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from itertools import groupby
+from pathlib import Path
+
+import numpy as np
+
+from model.data import ASSETS
+from model.inference.clean import CleanConfig, observed_cloud
+from model.data.masks import MaskNoise, perturb_mask
+
+from model.network.config import from_settings
+from model.inference.estimator import EstimationRequest, InferenceParams, ObjectCloud, PoseEstimator
+from model.inference.latent_cache import LatentCacheConfig, default_cache_dir
+from model.evaluation.pose_errors import ACC_THRESHOLD, AUC_THRESHOLDS, auc, pose_error, rank_correlation, recall, recall_curve
+from model.inference.modes import ModeConfig
+from model.inference.pipeline import PRESETS, Pipeline, pipeline
+from model.inference.refine import RefineConfig
+from model.inference.sampler import SamplerConfig
+from model.inference.selection import RULES as SELECTION_RULES
+from model.inference.selection import rank_key
+from model.evaluation.shape_symmetry import errors_up_to, shape_symmetries
+from model.inference.verify import DepthView
+
+RULES = (*SELECTION_RULES, "single", "oracle")
+DEFAULT_CHECKPOINT = ASSETS / "model" / "default"
+MM = 1000.0
+# ADD over at most this many mesh vertices (evenly subsampled): the error is a mean, so a few
+# thousand points pin it to well under 0.1 % while keeping ADD-S's nearest-neighbour search cheap.
+MAX_METRIC_POINTS = 4000
+
+
+@dataclass
+class TargetResult:
+    scene_id: int
+    im_id: int
+    obj_id: int
+    symmetric: bool
+    errors: np.ndarray  # (P,) per particle, in diameters, particle order
+    score_key: np.ndarray  # (P,) what the score rule ranks by (Hypothesis.score_key)
+    latent: np.ndarray  # (P,) metres
+    R: np.ndarray  # (P, 3, 3)
+    t: np.ndarray  # (P, 3) metres
+    seconds: float  # wall time of the image this target is in
+    violation: np.ndarray | None = None  # (P,) free-space violation, when the ranking was verified
+    verify_weight: float = 0.0
+    stages: dict[str, float] = field(default_factory=dict)  # the image's wall time by stage (EstimationResult)
+    # (P,) the errors up to the shape's own symmetries (model.evaluation.shape_symmetry): a box turned by 180°
+    # casts the same depth, which ADD counts as a miss where the object is not declared symmetric
+    shape_errors: np.ndarray | None = None
+    # (P,) the fit residual (model.inference.residual), metres; records written before 2026-12-17 have none,
+    # and the joint rule then ranks them by the model's two keys
+    residual: np.ndarray | None = None
+    # Share of the cloud the second look left out (EstimationResult.second_look_dropped): 0.0
+    # where the first estimate stood, and in records written before 2026-12-18
+    second_look_dropped: float = 0.0
+
+    @property
+    def failed(self) -> bool:
+        """No estimate was made (the mask left no point): every particle misses, none ranks first."""
+        return not np.isfinite(self.score_key).any()
+
+    def pick(self, rule: str) -> int:
+        """Particle chosen by ``rule``, as the engine ranks it."""
+        if self.failed:
+            return 0
+        if rule in SELECTION_RULES:
+            return int(np.argmin(self.ranking_key(rule)))
+        if rule == "single":
+            return 0  # particles are i.i.d., so the first is a random one
+        if rule == "oracle":
+            return int(np.argmin(self.errors))
+        raise ValueError(f"unknown rule {rule}")
+
+    def shape_error(self, rule: str) -> float:
+        """The error up to the shape's symmetries of the particle ``rule`` picks (the oracle picks
+        by that error)."""
+        shape = self.errors if self.shape_errors is None else self.shape_errors
+        return float(shape.min() if rule == "oracle" else shape[self.pick(rule)])
+
+    def ranking_key(self, rule: str) -> np.ndarray:
+        if self.failed:
+            return np.full(len(self.errors), np.inf)
+        if rule in SELECTION_RULES:
+            return rank_key(rule, self.score_key, self.latent, self.violation, self.verify_weight, self.residual)
+        return {"single": np.arange(len(self.errors)), "oracle": self.errors}[rule]
+
+
+def metric_points(vertices: np.ndarray) -> np.ndarray:
+    step = max(1, len(vertices) // MAX_METRIC_POINTS)
+    return vertices[::step]
+
+
+def run_evaluation(
+    estimator: PoseEstimator, data: Path, split: str, params: InferenceParams, limit: int | None = None,
+    progress: bool = True, min_visib_fract: float = 0.1, per_target: bool = False,
+    mask_noise: MaskNoise | None = None, clean: CleanConfig | None = CleanConfig(), records: Path | None = None,
+) -> list[TargetResult]:
+    """Estimate every target and measure every particle. The targets of an image share one batch
+    and its wall time, unless ``per_target``: then each is its own request, timed alone.
+
+    ``mask_noise`` corrupts each target's mask first, drawn from (params.seed, scene, image, gt
+    index), so every run of the same split corrupts it alike; ``clean`` cleans it
+    (:mod:`model.inference.clean`; None passes the mask through). A target left with no point is
+    counted as failed, with every particle's error infinite.
+
+    ``records``: a folder where each image's results are saved once it is done, and where the
+    images saved by an earlier run of the same settings are read back instead of estimated again.
+    The per-request seeds make a resumed run's results those of an uninterrupted one."""
+    from model.data.bop import iter_targets
+    from model.data.objects import load_models
+
+    models = load_models(data / "models")
+    clouds = {k: ObjectCloud.of(m, estimator.config.cloud.object_points) for k, m in models.items()}
+    points = {k: metric_points(m.vertices) for k, m in models.items()}
+    symmetries: dict[int, np.ndarray] = {}  # shape symmetries of the asymmetric objects met so far
+    targets = iter_targets(data / split, min_visib_fract=min_visib_fract)
+    done = {}
+    if records is not None:
+        records.mkdir(parents=True, exist_ok=True)
+        done = {f.stem: f for f in records.glob("*.npz")}
+    results: list[TargetResult] = []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(desc="evaluate", unit="target", total=limit)
+    for (scene_id, im_id), group in groupby(targets, key=lambda g: (g.scene_id, g.im_id)):
+        image = record_name(scene_id, im_id)
+        if image in done:
+            saved = load_records(done[image])
+            results += saved[: None if limit is None else max(0, limit - len(results))]
+            if bar is not None:
+                bar.update(len(saved))
+            if limit is not None and len(results) >= limit:
+                break
+            continue
+        first = len(results)
+        observed = []
+        for g in group:
+            mask = g.mask
+            if not (g.mask & (g.depth > 0)).any():
+                continue  # nothing visible to begin with: not a target
+            if mask_noise is not None:
+                mask = perturb_mask(mask, mask_noise, np.random.default_rng([params.seed, scene_id, im_id, g.gt_index]))
+            cloud = observed_cloud(g.depth, mask, g.intrinsics, models[g.obj_id].diameter, clean)
+            if len(cloud) == 0:
+                results.append(_failed(g, models[g.obj_id].symmetric, params.particles))
+                continue
+            observed.append((g, cloud))
+        truncated = limit is not None and len(observed) > limit - len(results)
+        if limit is not None:
+            observed = observed[: max(0, limit - len(results))]
+        if not observed:
+            if limit is not None and len(results) >= limit:
+                break
+            continue
+        group = [g for g, _ in observed]
+        requests = [EstimationRequest(cloud, clouds[g.obj_id], params, view=DepthView(g.depth, g.intrinsics))
+                    for g, cloud in observed]
+        if estimator.latent_cache is not None:
+            for r in requests:
+                estimator.prepare(r.obj)  # a one-off per object, not part of any image's time
+        outputs, seconds = [], 0.0  # the image's time: its one batch, or its targets' own times summed
+        stages: dict[str, float] = {}
+        for batch in ([[r] for r in requests] if per_target else [requests]):
+            start = time.perf_counter()
+            ran = estimator.estimate_batch(batch)
+            seconds += time.perf_counter() - start
+            outputs += ran
+            for name, s in ran[0].stage_seconds.items():  # one sampler run: its requests share the stages
+                stages[name] = stages.get(name, 0.0) + s
+        for g, out in zip(group, outputs):
+            hyps = sorted(out.hypotheses, key=lambda h: h.particle)
+            R = np.stack([h.R for h in hyps])
+            t = np.stack([h.t for h in hyps])
+            model = models[g.obj_id]
+            errors = np.array([pose_error(R[i], t[i], g.R, g.t, points[g.obj_id], model.symmetric)
+                               for i in range(len(hyps))]) / model.diameter
+            checked = hyps[0].free_space_violation is not None  # what the engine did, not what it was told
+            if not model.symmetric and g.obj_id not in symmetries:
+                symmetries[g.obj_id] = shape_symmetries(model)
+            turns = symmetries.get(g.obj_id, ())  # none kept for a declared-symmetric object (ADD-S)
+            shape = errors_up_to(R, t, g.R, g.t, points[g.obj_id], turns) / model.diameter if len(turns) else errors
+            results.append(TargetResult(
+                scene_id, im_id, g.obj_id, model.symmetric, errors,
+                np.array([h.score_key for h in hyps]), np.array([h.latent_distance for h in hyps]), R, t, seconds,
+                np.array([h.free_space_violation for h in hyps]) if checked else None,
+                estimator.verify.weight if checked else 0.0, stages, shape,
+                np.array([h.fit_residual for h in hyps]), out.second_look_dropped,
+            ))
+        if records is not None and not truncated:  # an image cut short by the limit is not complete
+            save_records(records / f"{image}.npz", results[first:])
+        if bar is not None:
+            bar.update(len(group))
+            sel = np.array([r.errors[r.pick(params.selection)] for r in results])
+            bar.set_postfix({f"acc_{params.selection}": f"{recall(sel, ACC_THRESHOLD):.3f}"})
+        if limit is not None and len(results) >= limit:
+            break
+    if bar is not None:
+        bar.close()
+    if not results:
+        raise ValueError(f"evaluate: no target with visible depth in {data / split}")
+    return results
+
+
+def record_name(scene_id: int, im_id: int) -> str:
+    return f"{scene_id:06d}_{im_id:06d}"
+
+
+def save_records(path: Path, results: list[TargetResult]) -> None:
+    """One image's results as an .npz of stacked arrays (no pickles), written whole or not at all.
+    Absent optional fields are stored as NaN rows with a flag."""
+    P = len(results[0].errors)
+    nan = np.full(P, np.nan)
+    arrays = {
+        "ids": np.array([[r.scene_id, r.im_id, r.obj_id] for r in results], dtype=np.int64),
+        "symmetric": np.array([r.symmetric for r in results]),
+        "errors": np.stack([r.errors for r in results]),
+        "score_key": np.stack([r.score_key for r in results]),
+        "latent": np.stack([r.latent for r in results]),
+        "R": np.stack([r.R for r in results]),
+        "t": np.stack([r.t for r in results]),
+        "seconds": np.array([r.seconds for r in results]),
+        "verified": np.array([r.violation is not None for r in results]),
+        "violation": np.stack([nan if r.violation is None else r.violation for r in results]),
+        "verify_weight": np.array([r.verify_weight for r in results]),
+        "shaped": np.array([r.shape_errors is not None for r in results]),
+        "shape_errors": np.stack([nan if r.shape_errors is None else r.shape_errors for r in results]),
+        "stages": np.array([json.dumps(r.stages) for r in results]),
+        "has_residual": np.array([r.residual is not None for r in results]),
+        "residual": np.stack([nan if r.residual is None else r.residual for r in results]),
+        "second_look_dropped": np.array([r.second_look_dropped for r in results]),
+    }
+    tmp = path.with_name(path.name + ".part")
+    with open(tmp, "wb") as fh:
+        np.savez(fh, **arrays)
+    os.replace(tmp, path)
+
+
+def load_records(path: Path) -> list[TargetResult]:
+    """The results :func:`save_records` wrote."""
+    with np.load(path, allow_pickle=False) as a:
+        a = {k: a[k] for k in a.files}
+    return [
+        TargetResult(int(ids[0]), int(ids[1]), int(ids[2]), bool(a["symmetric"][i]), a["errors"][i],
+                     a["score_key"][i], a["latent"][i], a["R"][i], a["t"][i], float(a["seconds"][i]),
+                     a["violation"][i] if a["verified"][i] else None, float(a["verify_weight"][i]),
+                     json.loads(str(a["stages"][i])), a["shape_errors"][i] if a["shaped"][i] else None,
+                     a["residual"][i] if "residual" in a and a["has_residual"][i] else None,
+                     float(a["second_look_dropped"][i]) if "second_look_dropped" in a else 0.0)
+        for i, ids in enumerate(a["ids"])
+    ]
+
+
+def _failed(g, symmetric: bool, particles: int) -> TargetResult:
+    """A target whose mask left no point to estimate from: every particle misses."""
+    inf = np.full(particles, np.inf)
+    return TargetResult(g.scene_id, g.im_id, g.obj_id, symmetric, inf, inf, inf,
+                        np.tile(np.eye(3), (particles, 1, 1)), np.zeros((particles, 3)), 0.0)
+
+
+def summarise(results: list[TargetResult]) -> dict:
+    """ACC-0.1, AUC and rank correlations per rule, per object and averaged over objects."""
+    obj_ids = sorted({r.obj_id for r in results})
+    summary: dict = {"targets": len(results), "objects": obj_ids, "rules": {}}
+    images = {(r.scene_id, r.im_id): r.seconds for r in results}
+    summary["seconds_per_image"] = float(np.mean(list(images.values())))
+    summary["seconds_per_target"] = float(sum(images.values()) / len(results))
+    by_image = {(r.scene_id, r.im_id): r.stages for r in results}
+    names = sorted({name for stages in by_image.values() for name in stages})
+    summary["stage_seconds_per_target"] = {
+        name: float(sum(stages.get(name, 0.0) for stages in by_image.values()) / len(results)) for name in names}
+    dropped = np.array([r.second_look_dropped for r in results])
+    summary["second_look"] = {"share_of_targets": float((dropped > 0).mean()),
+                              "mean_dropped": float(dropped[dropped > 0].mean()) if (dropped > 0).any() else 0.0}
+    for rule in RULES:
+        chosen = np.array([r.errors[r.pick(rule)] for r in results])
+        ids = np.array([r.obj_id for r in results])
+        per_object = {
+            str(o): {"targets": int((ids == o).sum()), "acc": recall(chosen[ids == o], ACC_THRESHOLD),
+                     "auc": auc(chosen[ids == o])}
+            for o in obj_ids
+        }
+        shape = np.array([r.shape_error(rule) for r in results])
+        shape_per_object = {str(o): recall(shape[ids == o], ACC_THRESHOLD) for o in obj_ids}
+        corr = np.array([(np.nan, np.nan) if r.failed else rank_correlation(r.ranking_key(rule), r.errors)
+                         for r in results])
+        summary["rules"][rule] = {
+            "mean": {"acc": float(np.mean([v["acc"] for v in per_object.values()])),
+                     "auc": float(np.mean([v["auc"] for v in per_object.values()]))},
+            "pooled": {"acc": recall(chosen, ACC_THRESHOLD), "auc": auc(chosen)},
+            "spearman": float(np.nanmean(corr[:, 0])) if np.isfinite(corr[:, 0]).any() else float("nan"),
+            "kendall": float(np.nanmean(corr[:, 1])) if np.isfinite(corr[:, 1]).any() else float("nan"),
+            "per_object": per_object,
+            "shape": {"mean": {"acc": float(np.mean(list(shape_per_object.values())))}, "per_object": shape_per_object},
+        }
+    return summary
+
+
+def write_csv(path: Path, results: list[TargetResult], rule: str) -> None:
+    """BOP results CSV. ``score`` is higher-is-better: 1 / (1 + key) of the rule's ranking key."""
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["scene_id", "im_id", "obj_id", "score", "R", "t", "time"])
+        for r in results:
+            i = r.pick(rule)
+            key = 0.0
+            if rule in SELECTION_RULES:
+                key = r.ranking_key(rule)[i] * (MM if rule == "latent" else 1.0)
+            w.writerow(csv_row(r, i, float(key)))
+
+
+def csv_row(r: TargetResult, i: int, key: float) -> list:
+    """The BOP results row of particle ``i`` of a target, scored 1 / (1 + ``key``)."""
+    return [r.scene_id, r.im_id, r.obj_id, f"{1.0 / (1.0 + key):.6g}", " ".join(f"{v:.8f}" for v in r.R[i].reshape(-1)),
+            " ".join(f"{v:.4f}" for v in r.t[i] * MM), f"{r.seconds:.4f}"]
+
+
+def read_csv(path: Path) -> list[dict]:
+    """Rows of a BOP results CSV, with R as (3, 3) and t as (3,) in mm."""
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    return [
+        {"scene_id": int(r["scene_id"]), "im_id": int(r["im_id"]), "obj_id": int(r["obj_id"]),
+         "score": float(r["score"]), "R": np.array(r["R"].split(), dtype=float).reshape(3, 3),
+         "t": np.array(r["t"].split(), dtype=float), "time": float(r["time"])}
+        for r in rows
+    ]
+
+
+def plot_recall(path: Path, results: list[TargetResult]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for rule in RULES:
+        chosen = np.array([r.errors[r.pick(rule)] for r in results])
+        ax.plot(AUC_THRESHOLDS, recall_curve(chosen), label=f"{rule} (AUC {auc(chosen):.3f})")
+    ax.axvline(ACC_THRESHOLD, color="grey", lw=0.8, ls="--")
+    ax.set_xlabel("threshold (× diameter)")
+    ax.set_ylabel("recall (ADD / ADD-S)")
+    ax.set_ylim(0, 1)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def format_table(summary: dict) -> str:
+    lines = [f"{'rule':<8} {'ACC-0.1':>8} {'AUC':>7} {'spearman':>9} {'kendall':>8} {'up to shape':>12}"]
+    for rule, v in summary["rules"].items():
+        lines.append(f"{rule:<8} {100 * v['mean']['acc']:>7.1f}% {v['mean']['auc']:>7.3f} "
+                     f"{v['spearman']:>9.3f} {v['kendall']:>8.3f} {100 * v['shape']['mean']['acc']:>11.1f}%")
+    lines.append(f"{summary['targets']} targets, {summary['seconds_per_target']:.2f} s per target "
+                 f"({summary['seconds_per_image']:.2f} s per image)")
+    if summary["second_look"]["share_of_targets"]:
+        lines.append(f"second look on {100 * summary['second_look']['share_of_targets']:.1f}% of the targets, "
+                     f"leaving out {100 * summary['second_look']['mean_dropped']:.1f}% of their clouds on average")
+    if "modes" in summary:
+        from model.evaluation.mode_recall import format_modes
+
+        lines.append(format_modes(summary["modes"]))
+    if "bop19" in summary:
+        b = summary["bop19"]
+        lines.append(f"BOP19 AR {b['ar']:.3f} (VSD {b['ar_vsd']:.3f}, MSSD {b['ar_mssd']:.3f}, "
+                     f"MSPD {b['ar_mspd']:.3f}) of results.csv, {b['targets']} targets, {b['instances']} instances")
+        lines.append("  AR per object: " + ", ".join(f"{o} {v['ar']:.3f}" for o, v in b["per_object"].items()))
+    return "\n".join(lines)
+
+
+def modes_into(path: Path, data: Path, results: list[TargetResult], rule: str, config: ModeConfig = ModeConfig()) -> dict:
+    """Write ``modes.csv`` and return summary.json's ``modes`` (:mod:`model.evaluation.mode_recall`),
+    with the estimator's tolerances ``config``."""
+    from model.data.objects import load_models
+
+    from model.evaluation.mode_recall import mode_summary, without_near_symmetry, write_modes_csv
+    from model.inference.modes import ModeShape
+
+    ids = {r.obj_id for r in results}
+    models = load_models(data / "models", sorted(ids))
+    shapes = {k: ModeShape.of(m) for k, m in models.items()}
+    write_modes_csv(path, results, shapes, rule, config)
+    return mode_summary(results, shapes, without_near_symmetry(models, ids), rule, config)
+
+
+def bop19_summary(data: Path, split: str, csv_path: Path, results: list[TargetResult], limited: bool) -> dict:
+    """BOP19's scores of the results CSV (the pick of each target, scored by its ranking),
+    for summary.json. The targets are the split's (:func:`model.evaluation.bop19.split_targets`);
+    a run cut short by ``--limit`` is scored on the targets it estimated only, since the rest
+    would count as misses."""
+    from model.evaluation import bop19
+
+    split_data = bop19.Split(data, split)
+    targets, source = bop19.split_targets(split_data)
+    if limited:
+        estimated = {(r.scene_id, r.im_id, r.obj_id) for r in results}
+        targets = [t for t in targets if (t.scene_id, t.im_id, t.obj_id) in estimated]
+        source += ", only those the run estimated (--limit)"
+    scores = bop19.score(data, split, bop19.read_estimates(csv_path), targets)
+    scores.targets_source = source
+    return scores.as_dict()
+
+
+# ------------------------------------------------------------------------------------- command
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", type=Path, required=True, help="BOP dataset root (with models/ and the split)")
+    p.add_argument("--split", default="test")
+    p.add_argument("--method", choices=("particles", "classical"), default="particles",
+                   help="'particles': the learned model (the default); 'classical': the registration baseline with "
+                        "no training, FPFH + RANSAC + point-to-plane ICP (model.evaluation.classical, needs "
+                        "pip install .[baseline]), one pose per target; the model, pipeline and cache flags are "
+                        "then ignored")
+    p.add_argument("--checkpoint", type=Path, default=DEFAULT_CHECKPOINT)
+    p.add_argument("--model", default=None, metavar="NAME|DIR",
+                   help="a model bundle (particlepose models lists the bundled ones); sets --checkpoint")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--selection", choices=SELECTION_RULES, default=None,
+                   help="the rule whose pick results.csv holds (default: the preset's; summary.json has every rule)")
+    p.add_argument("--render-interval", type=int, default=1)
+    p.add_argument("--particles", type=int, default=20)
+    p.add_argument("--steps", type=int, default=None, help="Langevin steps of a full search (default: the preset's, "
+                   "25 for default and 100 for paper)")
+    p.add_argument("--seed", type=int, default=0)
+    add_pipeline_arguments(p)
+    p.add_argument("--mask-noise", type=mask_noise, default=None, metavar="KIND=PX",
+                   help="corrupt every target's mask first: dilate=PX, erode=PX or jitter=PX (a ragged boundary "
+                        "of up to PX), drawn per target from --seed")
+    p.add_argument("--clean", action=argparse.BooleanOptionalAction, default=True,
+                   help="clean each mask against the depth before estimating (the default; model.inference.clean)")
+    p.add_argument("--clean-settings", type=settings_of(CleanConfig), default="", metavar="FIELD=VALUE,...",
+                   help="mask-cleaning settings over the defaults, e.g. 'rim_ratio=0' (model.inference.clean)")
+    p.add_argument("--limit", type=int, default=None, help="evaluate only the first N targets")
+    p.add_argument("--bop19", action=argparse.BooleanOptionalAction, default=True,
+                   help="score results.csv by BOP19's AR (VSD, MSSD, MSPD) into summary.json (the default; "
+                        "model.evaluation.bop19)")
+    p.add_argument("--resume", action="store_true",
+                   help="carry on an interrupted run into the same --out with the same settings: the images it "
+                        "finished (OUT/targets) are read back, not estimated again")
+    p.add_argument("--bf16", action="store_true", help="encode under bf16 autocast")
+    p.add_argument("--compile", action="store_true", help="torch.compile the encoder")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    p.add_argument("--device", default="cpu")
+    add_cache_arguments(p)
+
+
+def mask_noise(text: str) -> MaskNoise:
+    """``KIND=PX`` as a MaskNoise; a bad one is an argparse error naming the flag's rule."""
+    try:
+        return MaskNoise.parse(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def settings_of(config: type):
+    """An argparse type for ``FIELD=VALUE,...`` settings of the dataclass ``config``: the text, once
+    it parses; a bad one is an argparse error naming it."""
+    def check(text: str) -> str:
+        try:
+            from_settings(config, text)
+        except ValueError as e:
+            raise argparse.ArgumentTypeError(str(e)) from None
+        return text
+
+    check.__name__ = f"{config.__name__} settings"  # what argparse names in its error
+    return check
+
+
+def add_pipeline_arguments(p: argparse.ArgumentParser) -> None:
+    """``--preset`` and the settings that override it (:mod:`model.inference.pipeline`)."""
+    p.add_argument("--preset", choices=tuple(PRESETS), default="default",
+                   help="the pipeline: 'default' (ICP, depth check, the joint ranking) or 'paper' "
+                        "(the paper's sampler, step 2/|s|^2, noise 0.01, wrapped-normal start, ranked by the "
+                        "final score norm, no ICP, no depth check); the flags below override it")
+    p.add_argument("--sampler", type=settings_of(SamplerConfig), default="", metavar="FIELD=VALUE,...",
+                   help="sampler settings over the preset's, e.g. 'noise_scale=0.5,rank_units=score'")
+    p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=None,
+                   help="ICP every final particle onto the observed depth before ranking (on in the default "
+                        "preset; not the paper's method)")
+    p.add_argument("--icp", type=settings_of(RefineConfig), default="", metavar="FIELD=VALUE,...",
+                   help="ICP settings over the defaults, e.g. 'iterations=5,model_points=512' (model.inference.refine)")
+    p.add_argument("--verify", action=argparse.BooleanOptionalAction, default=None,
+                   help="weigh the ranking by how much of each pose the depth image contradicts (on in the "
+                        "default preset; not the paper's method, model.inference.verify)")
+    p.add_argument("--second-look", action=argparse.BooleanOptionalAction, default=None,
+                   help="estimate again on the points the first estimate's best poses explain, where it leaves "
+                        "some of the cloud unexplained (on in the default preset; not the paper's method, "
+                        "model.inference.second_look)")
+
+
+def pipeline_of(args: argparse.Namespace) -> Pipeline:
+    return pipeline(args.preset, args.sampler, args.refine, args.verify, args.icp, args.second_look)
+
+
+def add_cache_arguments(p: argparse.ArgumentParser, switch: bool = True) -> None:
+    """The latent-table settings; ``switch`` adds ``--latent-cache`` for commands where it is optional."""
+    if switch:
+        p.add_argument("--latent-cache", action=argparse.BooleanOptionalAction, default=True,
+                       help="look object latents up in per-object tables (the default; the model's head is "
+                            "trained on them) instead of rendering every k-th step (k is then ignored)")
+    p.add_argument("--cache-directions", type=int, default=LatentCacheConfig.directions)
+    p.add_argument("--cache-dir", type=Path, default=None,
+                   help="where tables persist (default: $PARTICLEPOSE_CACHE_DIR or ~/.cache/particlepose/latents)")
+
+
+def cache_config(args: argparse.Namespace) -> LatentCacheConfig:
+    return LatentCacheConfig(directions=args.cache_directions, cache_dir=args.cache_dir or default_cache_dir())
+
+
+def start_records(out: Path, settings: dict, resume: bool) -> Path:
+    """The records folder of a run into ``out``: emptied for a new run; for a resumed one, kept when
+    the earlier run's settings (``out/settings.json``) are these, else a ValueError naming the
+    settings that differ, since mixing two settings' results would report neither."""
+    records = out / "targets"
+    stored = out / "settings.json"
+    settings = json.loads(json.dumps(settings))  # as it reads back: tuples become lists
+    if resume and stored.exists():
+        before = json.loads(stored.read_text())
+        changed = sorted(k for k in settings.keys() | before.keys() if settings.get(k) != before.get(k))
+        if changed:
+            raise ValueError(f"--resume: {out} holds a run with other settings ({', '.join(changed)}); "
+                             "use another --out or the same settings")
+    else:
+        for f in records.glob("*.npz") if records.exists() else ():
+            f.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+    stored.write_text(json.dumps(settings, indent=2))
+    return records
+
+
+def run(args: argparse.Namespace) -> int:
+    from model.network.bundle import checkpoint_of
+
+    if args.method == "classical":
+        from model.evaluation import classical
+
+        return classical.run(args)
+    args.checkpoint = checkpoint_of(args.model, args.checkpoint)
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    pipe = pipeline_of(args)
+    refine, verify = pipe.refine, pipe.verify
+    params = InferenceParams(particles=args.particles, steps=args.steps or pipe.steps, render_interval=args.render_interval,
+                             selection=args.selection or pipe.selection, seed=args.seed)
+    clean = from_settings(CleanConfig, args.clean_settings) if args.clean else None
+    settings = {**asdict(params), "checkpoint": str(args.checkpoint), "data": str(args.data),
+                "split": args.split, "bf16": args.bf16, "compile": args.compile, "device": args.device,
+                "latent_cache_directions": args.cache_directions if args.latent_cache else None,
+                "preset": args.preset, "sampler": asdict(pipe.sampler), "refine": asdict(refine) if refine else None,
+                "verify": asdict(verify) if verify else None,
+                "second_look": asdict(pipe.second_look) if pipe.second_look else None,
+                "mask_noise": asdict(args.mask_noise) if args.mask_noise else None,
+                "clean": asdict(clean) if clean else None}
+    return evaluate_into(args, lambda: PoseEstimator.from_checkpoint(
+        args.checkpoint, device=args.device, bf16=args.bf16, compile=args.compile,
+        latent_cache=cache_config(args) if args.latent_cache else None).with_pipeline(pipe), params, clean, settings)
+
+
+def evaluate_into(args: argparse.Namespace, make_estimator, params: InferenceParams, clean: CleanConfig | None,
+                  settings: dict) -> int:
+    """Start (or resume) the records of ``settings`` in ``args.out``, run the estimator that
+    ``make_estimator()`` gives (a :class:`PoseEstimator` or anything with its ``estimate_batch``)
+    over the split of ``args``, and write ``results.csv``, ``summary.json`` (with the BOP19 scores
+    unless ``--no-bop19``) and ``recall.png``; print the table. A refused resume returns 2 before
+    any estimator is made (no model loaded, no table built)."""
+    try:
+        records = start_records(args.out, settings, args.resume)
+    except ValueError as e:
+        print(f"evaluate: {e}", file=sys.stderr)
+        return 2
+    estimator = make_estimator()
+    results = run_evaluation(estimator, args.data, args.split, params, limit=args.limit, mask_noise=args.mask_noise,
+                             clean=clean, records=records)
+    summary = summarise(results)
+    summary["settings"] = settings
+    write_csv(args.out / "results.csv", results, params.selection)
+    summary["modes"] = modes_into(args.out / "modes.csv", args.data, results, params.selection,
+                                  getattr(estimator, "modes", ModeConfig()))
+    if args.bop19:
+        summary["bop19"] = bop19_summary(args.data, args.split, args.out / "results.csv", results,
+                                         limited=args.limit is not None)
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
+    plot_recall(args.out / "recall.png", results)
+    print(format_table(summary))
+    return 0
+

@@ -1,0 +1,79 @@
+"""The second look: estimate again on the part of the scene cloud that the first estimate explains.
+
+A segmenter's grown mask brings in background that the mask cleaning (:mod:`model.inference.clean`)
+cannot tell from the object: a bin's wall, the table right under the object, a neighbour pressed
+against it. On the held-out split with masks grown by 4 px, a perfect cleaner (every added pixel
+farther than 1 cm from the object at its true pose removed) took the joint rule from 74.1% to
+80.7%, level with exact masks (docs/evaluation.md, 2026-12-18): what a grown mask costs is the
+background left in the cloud, not the network or the ranking.
+
+The first estimate's best poses say where the object is. A point that lies farther than
+``within`` × the object's diameter from the surface of every one of the ``top`` best poses is
+explained by none of them; when such points make up at least ``min_dropped`` of the cloud, the
+whole estimate runs again on the rest, and its result replaces the first. Where the first estimate
+explains less than ``min_kept`` of the cloud, it is the estimate that is in doubt, not the cloud,
+and it stands. Not part of the paper's method; on in the ``default`` pipeline
+(:mod:`model.inference.pipeline`).
+
+Example:
+    >>> from model.inference.residual import distance_field
+    >>> cube = torch.rand(500, 3)
+    >>> field = distance_field(cube)
+    >>> scene = torch.cat([cube[:400], cube[:100] + torch.tensor([0.0, 0.0, 3.0])])  # 100 far away
+    >>> keep = explained(field, scene, torch.eye(3)[None], torch.zeros(1, 3), within=0.1)
+    >>> int(keep.sum()), bool(keep[:400].all())
+    (400, True)
+    >>> int(second_cloud(SecondLookConfig(), field, scene, torch.eye(3)[None], torch.zeros(1, 3)).sum())
+    400
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from model.inference.residual import TRUNCATE, DistanceField, surface_distances
+
+
+@dataclass(frozen=True)
+class SecondLookConfig:
+    top: int = 5  # best hypotheses of the first estimate whose surfaces can explain a point
+    within: float = TRUNCATE  # diameters; at most the distance field's cap, residual.TRUNCATE
+    # Share of the cloud left unexplained below which the first estimate stands: the second run
+    # would see nearly the same cloud, at the cost of a whole estimate.
+    min_dropped: float = 0.02
+    min_kept: float = 0.5  # share explained below which the first estimate, not the cloud, is in doubt
+    min_points: int = 32  # fewer explained points than this: the first estimate stands
+
+    def __post_init__(self):
+        if self.top < 1:
+            raise ValueError(f"second look top must be ≥ 1, got {self.top}")
+        if not 0.0 < self.within <= TRUNCATE:
+            raise ValueError(f"second look within must be in (0, {TRUNCATE}] diameters, got {self.within}")
+        for name in ("min_dropped", "min_kept"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"second look {name} must be in [0, 1], got {getattr(self, name)}")
+        if self.min_points < 1:
+            raise ValueError(f"second look min_points must be ≥ 1, got {self.min_points}")
+
+
+def explained(field: DistanceField, scene: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
+              within: float) -> torch.Tensor:
+    """Which observed points ``scene (N, 3)`` lie within ``within`` diameters of the model posed by
+    any of ``R (K, 3, 3), t (K, 3)`` (the field's units) -> ``(N,)`` bool. The field holds
+    distances up to its cap, ``TRUNCATE`` diameters, so a point at the cap is explained by none."""
+    limit = field.cap * within / TRUNCATE
+    return (surface_distances(field, scene, R, t) < limit).any(dim=0)
+
+
+def second_cloud(config: SecondLookConfig, field: DistanceField, scene: torch.Tensor, R: torch.Tensor,
+                 t: torch.Tensor) -> np.ndarray | None:
+    """The points of ``scene (N, 3)`` the second look keeps, ``(N,)`` bool, given the first
+    estimate's best poses ``R (K, 3, 3), t (K, 3)``, best first (only ``config.top`` count); ``None``
+    where the first estimate stands."""
+    keep = explained(field, scene, R[: config.top], t[: config.top], config.within).cpu().numpy()
+    kept = keep.mean()
+    if 1.0 - kept < config.min_dropped or kept < config.min_kept or keep.sum() < config.min_points:
+        return None
+    return keep

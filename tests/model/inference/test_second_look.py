@@ -1,0 +1,148 @@
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from model.inference.estimator import EstimationRequest, InferenceParams, PoseEstimator
+from model.inference.residual import diameter, distance_field
+from model.inference.second_look import SecondLookConfig, explained, second_cloud
+from model.se3 import so3_exp
+
+
+def sphere(n: int, radius: float, seed: int = 0) -> torch.Tensor:
+    p = torch.randn(n, 3, generator=torch.Generator().manual_seed(seed))
+    return p / p.norm(dim=1, keepdim=True) * radius
+
+
+def elongated():
+    """A 10 × 4 × 2 cm ellipsoid's surface, so that a turned pose leaves its tips unexplained."""
+    return sphere(3000, 0.05) * torch.tensor([1.0, 0.4, 0.2])
+
+
+def test_a_point_is_explained_by_any_of_the_poses_near_it():
+    model = elongated()
+    field = distance_field(model)
+    R = torch.stack([torch.eye(3), so3_exp(torch.tensor([0.0, 0.0, 1.5]))])
+    t = torch.tensor([[0.0, 0.0, 0.6], [0.0, 0.0, 0.6]])
+    on_a, on_b = model[:200] @ R[0].T + t[0], model[200:400] @ R[1].T + t[1]
+    # The tips of the second pose lie far from the first pose's surface.
+    tips_b = on_b[(model[200:400, 0].abs() > 0.04)]
+    far = torch.full((50, 3), 0.6) + torch.tensor([0.3, 0.0, 0.0])
+    scene = torch.cat([on_a, tips_b, far])
+    both = explained(field, scene, R, t, within=0.1)
+    first = explained(field, scene, R[:1], t[:1], within=0.1)
+    assert both[: len(on_a) + len(tips_b)].all() and not both[-50:].any()
+    assert first[: len(on_a)].all() and not first[len(on_a):].any()
+
+
+def test_within_sets_how_far_off_the_surface_a_point_may_lie():
+    model = sphere(3000, 0.05)
+    field = distance_field(model)
+    shell = sphere(400, 0.05 + 0.05 * diameter(model), seed=3)  # 0.05 diameters outside the surface
+    pose = torch.eye(3)[None], torch.zeros(1, 3)
+    assert explained(field, shell, *pose, within=0.1).all()
+    assert not explained(field, shell, *pose, within=0.02).any()
+
+
+@pytest.mark.parametrize("far_share, reruns", [(0.01, False), (0.2, True), (0.6, False)])
+def test_the_first_estimate_stands_unless_a_minority_worth_a_second_run_is_unexplained(far_share, reruns):
+    model = sphere(3000, 0.05)
+    field = distance_field(model)
+    n_far = int(1000 * far_share)
+    scene = torch.cat([model[: 1000 - n_far], torch.full((n_far, 3), 1.0)])
+    keep = second_cloud(SecondLookConfig(), field, scene, torch.eye(3)[None], torch.zeros(1, 3))
+    if not reruns:
+        assert keep is None
+    else:
+        assert keep is not None and keep[: 1000 - n_far].all() and not keep[1000 - n_far:].any()
+
+
+@pytest.mark.parametrize("setting", [{"top": 0}, {"within": 0.0}, {"within": 0.2}, {"min_dropped": 1.5},
+                                     {"min_kept": -0.1}, {"min_points": 0}])
+def test_bad_settings_are_refused_by_name(setting):
+    with pytest.raises(ValueError, match=f"second look {next(iter(setting))}"):
+        SecondLookConfig(**setting)
+
+
+def test_the_estimator_looks_again_at_the_points_its_best_poses_explain(tiny_model, box_object, box_scene, monkeypatch):
+    truth = np.eye(3), np.array([0.01, -0.02, 0.7])  # box_scene's pose
+    background = box_scene[:150] + np.array([0.0, 0.0, 0.3], dtype=np.float32)  # a surface 30 cm behind
+    params = InferenceParams(particles=4, steps=3, seed=1)
+    requests = [EstimationRequest(np.concatenate([box_scene, background]), box_object, params),
+                EstimationRequest(box_scene, box_object, params)]
+    estimator = PoseEstimator(tiny_model, second_look=SecondLookConfig())
+    runs = []
+    run = estimator._estimate_batch
+
+    def first_estimate_at_the_truth(batch):
+        # The untrained model's poses are anywhere: put the first run's at the true pose.
+        results = run(batch)
+        runs.append([np.asarray(r.scene_points) for r in batch])
+        if len(runs) == 1:
+            for res in results:
+                res.hypotheses = [dataclasses.replace(h, R=truth[0], t=truth[1]) for h in res.hypotheses]
+        return results
+
+    monkeypatch.setattr(estimator, "_estimate_batch", first_estimate_at_the_truth)
+    first, second = estimator.estimate_batch(requests)
+    assert len(runs) == 2 and len(runs[1]) == 1  # only the cloud with background ran again
+    np.testing.assert_array_equal(runs[1][0], box_scene)  # every box point kept, the background gone
+    assert first.second_look_dropped == pytest.approx(len(background) / (len(box_scene) + len(background)))
+    assert second.second_look_dropped == 0.0
+    assert first.seconds > 0 and set(first.stage_seconds) >= {"steps", "encode"}
+    # The second look's residuals leave the background out; the whole-cloud fit, which a track
+    # compares with the next frame's, counts it (each of its points at the cap).
+    assert first.whole_cloud_fit == pytest.approx(estimator._whole_cloud_fit(requests[0], first.best), abs=1e-9)
+    assert first.whole_cloud_fit > estimator._whole_cloud_fit(requests[1], first.best) + 1e-4
+
+
+def test_without_a_second_look_the_whole_cloud_fit_is_the_best_poses_own(tiny_model, box_object, box_scene):
+    estimator = PoseEstimator(tiny_model, second_look=SecondLookConfig())
+    request = EstimationRequest(box_scene, box_object, InferenceParams(particles=4, steps=3, seed=5))
+    result = estimator.estimate(request)
+    assert result.second_look_dropped == 0.0
+    assert result.whole_cloud_fit == result.best.fit_residual
+    # Measured again the way the estimate sampled the cloud, it is the same number.
+    assert estimator._whole_cloud_fit(request, result.best) == pytest.approx(result.best.fit_residual, rel=1e-5)
+
+
+def test_without_a_second_look_the_estimator_runs_once(tiny_model, box_object, box_scene, monkeypatch):
+    estimator = PoseEstimator(tiny_model)
+    calls = []
+    run = estimator._estimate_batch
+    monkeypatch.setattr(estimator, "_estimate_batch", lambda batch: calls.append(1) or run(batch))
+    far = np.concatenate([box_scene, box_scene[:150] + np.float32(0.3)])
+    result = estimator.estimate(EstimationRequest(far, box_object, InferenceParams(particles=4, steps=3)))
+    assert calls == [1] and result.second_look_dropped == 0.0
+
+
+@pytest.mark.parametrize("light", [True, False])
+def test_a_light_warm_start_leaves_out_the_second_look_and_the_polish(tiny_model, box_object, box_scene, monkeypatch,
+                                                                      light):
+    import model.inference.estimator as engine
+
+    truth = np.eye(3), np.array([0.01, -0.02, 0.7])
+    background = box_scene[:150] + np.array([0.0, 0.0, 0.3], dtype=np.float32)
+    estimator = PoseEstimator(tiny_model, second_look=SecondLookConfig(), light_warm_starts=light)
+    polishes, runs = [], []
+    icp = engine.icp
+    monkeypatch.setattr(engine, "icp", lambda *a: polishes.append(a[6].iterations == a[6].polish_iterations
+                                                                   and a[6].scene_points == a[6].polish_scene_points)
+                        or icp(*a))
+    run = estimator._estimate_batch
+
+    def at_the_truth(batch):
+        runs.append(len(batch))
+        results = run(batch)
+        for res in results:  # as if the first estimate were right: the background is left unexplained
+            res.hypotheses = [dataclasses.replace(h, R=truth[0], t=truth[1]) for h in res.hypotheses]
+        return results
+
+    monkeypatch.setattr(estimator, "_estimate_batch", at_the_truth)
+    request = EstimationRequest(np.concatenate([box_scene, background]), box_object,
+                                InferenceParams(particles=4, steps=3, seed=1),
+                                warm_start=engine.WarmStart(truth[0], truth[1], 0.15, 1))
+    result = estimator.estimate(request)
+    assert (runs, result.second_look_dropped == 0.0) == (([1], True) if light else ([1, 1], False))
+    assert any(polishes) is not light  # the polish's own settings reached ICP only for the full warm start
