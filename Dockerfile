@@ -50,6 +50,7 @@ COPY pyproject.toml README.md ./
 COPY model ./model
 COPY server ./server
 COPY client ./client
+COPY particlepose ./particlepose
 # --no-deps: every dependency came from the lock above; --no-build-isolation: build with the
 # pinned setuptools instead of whatever is newest.
 RUN pip install --no-deps --no-build-isolation . \

@@ -137,6 +137,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     camera.add_argument("--depth-scale", type=float, default=1.0, help="mm per depth PNG unit (Linemod: 1.0)")
 
 
+def make_dataset(argv: list[str]) -> int:
+    """``particlepose make-dataset`` with the command line's arguments ``argv``, for callers
+    inside the package (``fit``), which sits below the command line."""
+    parser = argparse.ArgumentParser(prog="particlepose make-dataset")
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
 @dataclass(frozen=True)
 class _Job:
     """What every scene of one ``make-dataset`` run shares."""

@@ -157,9 +157,10 @@ def test_every_copied_file_exists_and_is_in_the_build_context():
 
 
 def test_the_project_install_gets_its_sources():
-    # `pip install .` in /src reads pyproject.toml and README.md and builds the three packages.
+    # `pip install .` in /src reads pyproject.toml and README.md and builds the four packages.
     files = _image_files()
-    for name in ("pyproject.toml", "README.md", "requirements.lock", "model/inference/estimator.py", "server/app.py", "client/api.py"):
+    for name in ("pyproject.toml", "README.md", "requirements.lock", "model/inference/estimator.py", "server/app.py",
+                 "client/api.py", "particlepose/commands.py"):
         assert f"/src/{name}" in files
 
 

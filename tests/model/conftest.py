@@ -3,7 +3,6 @@ import pytest
 import torch
 import trimesh
 
-from particlepose.commands import main as cli
 from model.network.config import tiny
 from model.inference.estimator import ObjectCloud, PoseEstimator
 from model.network.score_model import ScoreModel
@@ -34,15 +33,3 @@ def box_scene(box_object):
 @pytest.fixture
 def estimator(tiny_model):
     return PoseEstimator(tiny_model)
-
-
-@pytest.fixture(scope="session")
-def dataset(tmp_path_factory):
-    """A tiny BOP dataset written by make-dataset: objects 1 and 6, 2 images each per split."""
-    out = tmp_path_factory.mktemp("bop")
-    # A quarter-resolution Linemod camera keeps rendering cheap.
-    camera = ["--fx", "143.1", "--fy", "143.4", "--cx", "81.3", "--cy", "60.5", "--width", "160", "--height", "120"]
-    for split, seed in (("train", 1), ("test", 2)):
-        assert cli(["make-dataset", "--out", str(out), "--split", split, "--images-per-object", "2", "--seed",
-                    str(seed), "--obj-ids", "1", "6", "--clutter", "0", *camera]) == 0
-    return out
