@@ -70,7 +70,7 @@ class VNLinearReLU(nn.Module):
         the input, so the mean over the k neighbours moves inside. Only ``(..., k, C_out)``
         coefficients are formed, where ``forward`` forms two ``(..., k, 3, C_out)`` tensors and the
         ReLU as many again: for the encoder's stem (C_in = 3, C_out = 32, k = 16) 1.2 against
-        2.4-7 ms a cloud of 512 points on 2 CPU cores (docs/evaluation.md). Equal to
+        2.4-7 ms a cloud of 512 points on 2 CPU cores (docs/history/2026-12-22.md). Equal to
         ``forward(x).mean(-3)`` up to float rounding.
 
         Example:

@@ -31,7 +31,7 @@ from client.convert import PROTOCOL_REVISION, SELECTIONS
 from client.stubs import pose_estimator_pb2 as pb
 from client.stubs import pose_estimator_pb2_grpc as pb_grpc
 from model.inference.clean import CleanConfig
-from model.inference.estimator import InferenceParams
+from model.inference.types import InferenceParams
 from model.inference.latent_cache import table_label
 from model.inference.pipeline import pipeline
 

@@ -12,7 +12,8 @@ import torch
 
 from client.stubs import pose_estimator_pb2 as pb
 from model.network.checkpoint import CheckpointError, checkpoint_paths, load_checkpoint
-from model.inference.estimator import EstimationRequest, EstimationResult, InferenceParams, PoseEstimator, WarmStart
+from model.inference.estimator import PoseEstimator
+from model.inference.types import EstimationRequest, EstimationResult, InferenceParams, WarmStart
 from model.inference.latent_cache import LatentCacheConfig, default_cache_dir, with_shipped_tables
 from model.inference.modes import ModeConfig
 from model.inference.pipeline import PRESETS, Pipeline

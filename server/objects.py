@@ -11,7 +11,7 @@ from pathlib import Path
 
 from client.stubs import pose_estimator_pb2 as pb
 from model.data.objects import MODELS_INFO, ObjectModel, load_models, model_filename, read_models_info
-from model.inference.estimator import ObjectCloud
+from model.inference.types import ObjectCloud
 
 from server.settings import ConfigError
 

@@ -19,7 +19,9 @@ from grpc_status import rpc_status
 from client.convert import RANK_KEY_KINDS, pose_to_proto
 from client.stubs import pose_estimator_pb2 as pb
 from client.stubs import pose_estimator_pb2_grpc as pb_grpc
-from model.inference.estimator import EstimationRequest, EstimationResult, WarmStart
+from model.data.pointcloud import CameraIntrinsics
+from model.inference.modes import first_modes
+from model.inference.types import EstimationRequest, EstimationResult, WarmStart
 
 from server.batcher import BatchFailed, Batcher, BatchStats, Closed, Expired, QueueFull, WorkItem
 from server.inference import Job
@@ -27,7 +29,7 @@ from server.logs import event
 from server.metrics import Metrics
 from server.objects import ServedObject
 from server.readahead import Arrival, read_ahead
-from server.tracking import Track, camera_of, is_lost, restart_on_camera_change
+from server.tracking import Track, is_lost, restart_on_camera_change
 from server.validation import (
     Defaults,
     Limits,
@@ -196,7 +198,7 @@ class PoseEstimatorServicer(pb_grpc.PoseEstimatorServicer):
         preprocess_s = time.monotonic() - preparing + (arrival.prepare_s if arrival is not None else 0.0)
         ready = [o for o in frame.objects if o.error is None]
         warm = tracks is not None and tracking is not None and tracking.warm_start
-        camera = camera_of(request.intrinsics)
+        camera = frame.view.intrinsics
         reset = restart_on_camera_change(tracks, camera) if tracks else set()
         jobs = []
         for o in ready:
@@ -229,8 +231,9 @@ class PoseEstimatorServicer(pb_grpc.PoseEstimatorServicer):
         by_key = {o.key: r for o, r in zip(ready, results)}
         response = pb.EstimatePoseResponse(
             request_id=request.request_id,
-            results=[self._object_result(o, by_key.get(o.key), states.get(o.key, 0)) for o in frame.objects],
-            params=params_to_proto(frame.params, self._defaults.latent_cache),
+            results=[self._object_result(o, by_key.get(o.key), states.get(o.key, 0), frame.max_modes)
+                     for o in frame.objects],
+            params=params_to_proto(frame.params, frame.max_modes, self._defaults.latent_cache),
         )
         timing = response.timing
         timing.object_renders = renders
@@ -273,7 +276,7 @@ class PoseEstimatorServicer(pb_grpc.PoseEstimatorServicer):
 
     @staticmethod
     def _update_tracks(tracks: dict[tuple[int, int], Track], ready: list[PreparedObject], jobs: list[Job],
-                       results: list[EstimationResult], lost: list[int], camera: tuple) -> None:
+                       results: list[EstimationResult], lost: list[int], camera: CameraIntrinsics) -> None:
         """Each estimated object's track restarts from its selected pose (and the modes
         indistinguishable from it); a full search also sets the yardsticks of :func:`is_lost`.
         Objects missing or failed in this frame lose their track."""
@@ -284,7 +287,9 @@ class PoseEstimatorServicer(pb_grpc.PoseEstimatorServicer):
         tracks.clear()
         tracks.update(new)
 
-    def _object_result(self, o: PreparedObject, result: EstimationResult | None, state: int) -> pb.ObjectResult:
+    def _object_result(self, o: PreparedObject, result: EstimationResult | None, state: int,
+                       max_modes: int) -> pb.ObjectResult:
+        """The object's result message: its hypotheses, and its first ``max_modes`` modes (0: all)."""
         msg = pb.ObjectResult(object_id=o.object_id, instance=o.instance, tracking=state, scene_points=o.valid_pixels)
         if o.error is not None:
             msg.status.CopyFrom(o.error.to_status())
@@ -303,7 +308,7 @@ class PoseEstimatorServicer(pb_grpc.PoseEstimatorServicer):
                                                 denoising_error=h.score_key if denoising else None,
                                                 fit_residual=h.fit_residual))
         msg.selected_pose.CopyFrom(msg.hypotheses[0].pose)
-        for rank, m in enumerate(result.modes, start=1):
+        for rank, m in enumerate(first_modes(result.modes, max_modes), start=1):
             h = m.hypothesis
             msg.modes.append(pb.Mode(pose=pose_to_proto(h.R, h.t), rank=rank, rank_key=h.rank_key,
                                      hypothesis_rank=h.rank, support=m.support, fit_residual=h.fit_residual,

@@ -23,7 +23,7 @@ from client.convert import SELECTIONS
 from client.stubs import pose_estimator_pb2 as pb
 from model.inference.clean import CleanConfig, EmptyAfterCleaning, clean_mask
 from model.data.pointcloud import CameraIntrinsics, backproject
-from model.inference.estimator import InferenceParams
+from model.inference.types import InferenceParams
 from model.inference.verify import DepthView
 
 from server.objects import ServedObject
@@ -92,7 +92,7 @@ class Defaults:
     render_interval: int
     selection: str
     num_hypotheses: int
-    max_modes: int = 0  # 0: every mode
+    max_modes: int  # modes a response keeps of each object; 0: every mode
     latent_cache: bool = False  # the estimator looks object latents up: k does not apply
 
 
@@ -134,12 +134,14 @@ class PreparedObject:
 class PreparedFrame:
     request_id: str
     params: InferenceParams
-    view: DepthView | None = None  # the decoded depth image, for the ranking's depth check
+    max_modes: int  # modes the response keeps of each object (0: every mode); the estimator returns them all
+    view: DepthView  # the decoded depth image and camera: the ranking's depth check, a track's camera
     objects: list[PreparedObject] = field(default_factory=list)
 
 
-def resolve_params(msg: pb.InferenceParams, defaults: Defaults, limits: Limits) -> InferenceParams:
-    """The engine's parameters: defaults filled in, limits checked, a seed drawn if unset."""
+def resolve_params(msg: pb.InferenceParams, defaults: Defaults, limits: Limits) -> tuple[InferenceParams, int]:
+    """The engine's parameters (defaults filled in, limits checked, a seed drawn if unset) and the
+    modes the response keeps of each object (``max_modes``, 0: every mode)."""
     particles = msg.particles or defaults.particles
     steps = msg.steps or defaults.steps
     k = msg.render_interval or defaults.render_interval
@@ -161,8 +163,9 @@ def resolve_params(msg: pb.InferenceParams, defaults: Defaults, limits: Limits) 
         raise RequestError.invalid(problems)
     selection = _SELECTION_NAMES.get(msg.selection, defaults.selection)
     seed = msg.seed if msg.HasField("seed") else secrets.randbits(63)
-    return InferenceParams(particles=particles, steps=steps, render_interval=k, selection=selection,
-                           num_hypotheses=hypotheses, seed=seed, max_modes=msg.max_modes or defaults.max_modes)
+    params = InferenceParams(particles=particles, steps=steps, render_interval=k, selection=selection,
+                             num_hypotheses=hypotheses, seed=seed)
+    return params, msg.max_modes or defaults.max_modes
 
 
 def echoed_render_interval(k: int, latent_cache: bool) -> int:
@@ -171,12 +174,13 @@ def echoed_render_interval(k: int, latent_cache: bool) -> int:
     return 0 if latent_cache else k
 
 
-def params_to_proto(params: InferenceParams, latent_cache: bool) -> pb.InferenceParams:
-    """The parameters a frame ran with, as its response echoes them (see :func:`echoed_render_interval`)."""
+def params_to_proto(params: InferenceParams, max_modes: int, latent_cache: bool) -> pb.InferenceParams:
+    """The parameters a frame ran with and the modes it kept, as its response echoes them (see
+    :func:`echoed_render_interval`)."""
     return pb.InferenceParams(particles=params.particles, steps=params.steps,
                               render_interval=echoed_render_interval(params.render_interval, latent_cache),
                               selection=SELECTIONS[params.selection], num_hypotheses=params.num_hypotheses, seed=params.seed,
-                              max_modes=params.max_modes)
+                              max_modes=max_modes)
 
 
 def resolve_tracking(msg: pb.TrackingOptions, params: InferenceParams, defaults: TrackingDefaults,
@@ -306,14 +310,14 @@ def prepare_frame(request: pb.EstimatePoseRequest, objects: Mapping[int, ServedO
         seen.setdefault(key, i)
     if problems:
         raise RequestError.invalid(problems)
-    params = resolve_params(request.params, defaults, limits)
+    params, max_modes = resolve_params(request.params, defaults, limits)
     total = params.particles * len(queries)
     if total > limits.max_batch_particles:
         raise RequestError.invalid([("params.particles", f"{len(queries)} objects × {params.particles} particles = "
                                                          f"{total} exceed one batch ({limits.max_batch_particles})")])
     intrinsics = decode_intrinsics(request.intrinsics)
     depth = decode_depth(request.depth, intrinsics)
-    frame = PreparedFrame(request.request_id, params, DepthView(depth, intrinsics))
+    frame = PreparedFrame(request.request_id, params, max_modes, DepthView(depth, intrinsics))
     for i, q in enumerate(queries):
         frame.objects.append(_prepare_object(i, q, objects, depth, intrinsics, limits))
     return frame

@@ -1,5 +1,5 @@
 """Print a markdown table of evaluation summaries: one row per ``LABEL=RUN_DIR`` (a folder with the
-``summary.json`` that ``particlepose evaluate`` writes, from 2026-12-17 on: the ``joint`` rule).
+``summary.json`` that ``particlepose evaluate`` writes, one with the ``joint`` rule).
 
     python tools/evaluation_table.py "own test split=runs/own" "held-out=runs/heldout"
 """

@@ -31,7 +31,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))  # runnable as a script from a source tree
 
 from model.network.checkpoint import load_checkpoint  # noqa: E402
-from model.inference.estimator import EstimationRequest, InferenceParams, ObjectCloud, PoseEstimator  # noqa: E402
+from model.inference.estimator import PoseEstimator  # noqa: E402
+from model.inference.types import EstimationRequest, InferenceParams, ObjectCloud  # noqa: E402
 
 MIB = 1024 * 1024
 

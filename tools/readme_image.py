@@ -20,10 +20,10 @@ from model.data.bop import iter_targets
 from model.inference.clean import CleanConfig, observed_cloud
 from model.data.depth_render import PosedMesh, render
 from model.data.objects import load_models
-from model.inference.estimator import EstimationRequest, InferenceParams, ObjectCloud, PoseEstimator
-from model.evaluation.run import metric_points
+from model.inference.estimator import PoseEstimator
+from model.inference.types import EstimationRequest, InferenceParams, ObjectCloud
 from model.inference.latent_cache import LatentCacheConfig
-from model.evaluation.pose_errors import pose_error
+from model.evaluation.pose_errors import metric_points, pose_error
 from model.inference.verify import DepthView
 
 RIGHT, WRONG = (60, 230, 60), (255, 60, 60)

@@ -18,8 +18,10 @@ from pathlib import Path
 import torch
 
 from model.network.config import from_settings
-from model.inference.estimator import InferenceParams, PoseEstimator
-from model.evaluation.run import run_evaluation, summarise
+from model.inference.estimator import PoseEstimator
+from model.inference.types import InferenceParams
+from model.evaluation.report import summarise
+from model.evaluation.run import run_evaluation
 from model.inference.latent_cache import LatentCacheConfig
 from model.inference.refine import RefineConfig
 from model.inference.sampler import SamplerConfig

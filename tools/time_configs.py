@@ -17,7 +17,8 @@ from pathlib import Path
 import torch
 
 from model.network.bundle import checkpoint_of
-from model.inference.estimator import InferenceParams, PoseEstimator
+from model.inference.estimator import PoseEstimator
+from model.inference.types import InferenceParams
 from model.evaluation.run import DEFAULT_CHECKPOINT, run_evaluation
 from model.inference.latent_cache import LatentCacheConfig, default_cache_dir
 from model.inference.pipeline import pipeline

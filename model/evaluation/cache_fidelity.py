@@ -19,7 +19,8 @@ import torch
 
 from model.network.bundle import resolve_bundle
 from model.data.objects import load_models
-from model.inference.estimator import ObjectCloud, PoseEstimator
+from model.inference.estimator import PoseEstimator
+from model.inference.types import ObjectCloud
 from model.inference.latent_cache import LatentCacheConfig, posed_latents
 from model.inference.render import partial_render
 from model.se3 import random_rotation, so3_exp
@@ -40,7 +41,8 @@ def latent_gaps(estimator: PoseEstimator, obj: ObjectCloud, R: torch.Tensor, t_m
     """Per pose ``(n,)`` gaps in mm: cache against render, render against a resampled render, and
     render against a render 5° turned."""
     unit = estimator.config.cloud.unit_m
-    points, normals = estimator._object_tensors(obj)
+    samples = estimator.objects.samples(obj)
+    points, normals = samples.points, samples.normals
     table = estimator.prepare(obj)
     t = t_m / unit
     camera = torch.zeros_like(t)

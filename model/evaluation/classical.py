@@ -1,10 +1,10 @@
 """The classical registration baseline: FPFH features, RANSAC on their matches, point-to-plane ICP.
 
-What a user would run without any training (DESIGN §6): Open3D's global registration pipeline
-between the observed cloud of one target (the cleaned cloud the learned model gets,
-:func:`model.inference.clean.observed_cloud`) and the object's full surface sample
-(:func:`model.data.objects.object_cloud`, with the mesh's outward face normals), both downsampled
-on a voxel grid of ``voxel`` × the object's diameter:
+What a user would run without any training (its figures are in docs/evaluation.md): Open3D's
+global registration pipeline between the observed cloud of one target (the cleaned cloud the
+learned model gets, :func:`model.inference.clean.observed_cloud`) and the object's full surface
+sample (:func:`model.data.objects.object_cloud`, with the mesh's outward face normals), both
+downsampled on a voxel grid of ``voxel`` × the object's diameter:
 
 1. normals of the observed cloud from its neighbours within 2 voxels, turned towards the camera
    (the object's outward side); the model's are the mesh's, averaged per voxel;
@@ -25,25 +25,24 @@ results.csv's score is 1 / (1 + residual).
 
 :class:`ClassicalEstimator` answers :func:`model.evaluation.run.run_evaluation` as a
 :class:`~model.inference.estimator.PoseEstimator` does (``estimate_batch``, ``prepare``, ``config.cloud``),
-so ``particlepose evaluate --method classical`` scores it exactly as it scores the learned model:
-ACC-0.1 under ADD(-S), the figure up to the shapes' symmetries, results.csv and BOP19's AR, and
-the seconds per target (each image's wall time over its targets; the model's features are
-computed once per object beforehand, as the learned model's latent tables are).
+so ``particlepose evaluate --method classical`` (:func:`model.evaluation.run.run_classical`) scores
+it exactly as it scores the learned model: ACC-0.1 under ADD(-S), the figure up to the shapes'
+symmetries, results.csv and BOP19's AR, and the seconds per target (each image's wall time over
+its targets; the model's features are computed once per object beforehand, as the learned
+model's latent tables are).
 
 Open3D is an optional dependency (``pip install .[baseline]``), imported when first needed.
 """
 from __future__ import annotations
 
-import argparse
-import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from types import SimpleNamespace
 
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
-from model.inference.estimator import EstimationRequest, EstimationResult, Hypothesis, ObjectCloud
+from model.inference.types import EstimationRequest, EstimationResult, Hypothesis, ObjectCloud
 
 INSTALL_HINT = "the classical baseline needs Open3D: pip install .[baseline] (open3d==0.20.0)"
 
@@ -259,27 +258,3 @@ class ClassicalEstimator:
         for result in out:
             result.stage_seconds = dict(stages)
         return out
-
-
-def run(args: argparse.Namespace) -> int:
-    """``--method classical``: the registration baseline (:mod:`model.evaluation.classical`) through
-    :func:`~model.evaluation.run.evaluate_into`, scored and written as the learned model's runs are."""
-    from model.network.config import from_settings
-    from model.inference.clean import CleanConfig
-    from model.inference.estimator import InferenceParams
-    from model.evaluation.run import evaluate_into
-
-    try:
-        estimator = ClassicalEstimator(ClassicalConfig(), seed=args.seed)
-    except ImportError as e:
-        print(f"evaluate: {e}", file=sys.stderr)
-        return 2
-    # One pose per target; every rule picks it, and the score rule's key (its fit residual)
-    # gives results.csv's score.
-    params = InferenceParams(particles=1, selection=args.selection or "score", seed=args.seed)
-    clean = from_settings(CleanConfig, args.clean_settings) if args.clean else None
-    settings = {"method": "classical", "classical": asdict(estimator.settings), "seed": args.seed,
-                "selection": params.selection, "data": str(args.data), "split": args.split,
-                "mask_noise": asdict(args.mask_noise) if args.mask_noise else None,
-                "clean": asdict(clean) if clean else None}
-    return evaluate_into(args, lambda: estimator, params, clean, settings)

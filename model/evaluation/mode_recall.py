@@ -11,22 +11,19 @@ from __future__ import annotations
 
 import csv
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from model.data.objects import ObjectModel
 from model.evaluation.pose_errors import ACC_THRESHOLD
-from model.inference.modes import Mode, ModeConfig, ModeShape, find_modes
+from model.evaluation.records import MM, TargetResult, csv_row
 from model.evaluation.shape_symmetry import shape_symmetries
-
-if TYPE_CHECKING:
-    from model.evaluation.run import TargetResult
+from model.inference.modes import Mode, ModeConfig, ModeShape, find_modes
 
 RECALL_AT = (1, 2, 3)
 
 
-def target_modes(result: "TargetResult", shape: ModeShape, rule: str,
+def target_modes(result: TargetResult, shape: ModeShape, rule: str,
                  config: ModeConfig = ModeConfig()) -> tuple[np.ndarray, list[Mode]]:
     """``(order (P,), modes)``: the particles best first by ``rule``, and their modes, whose
     members index ``order``. No modes for a failed target."""
@@ -34,17 +31,15 @@ def target_modes(result: "TargetResult", shape: ModeShape, rule: str,
     if result.failed:
         return order, []
     violation = None if result.violation is None else result.violation[order]
-    # Records from before the fit residual (2026-12-17) cannot tell modes apart: none is flagged.
+    # Records from before the fit residual cannot tell modes apart: none is flagged.
     residual = np.full(len(order), np.nan) if result.residual is None else result.residual[order]
     return order, find_modes(result.R[order], result.t[order], residual, violation, shape, config)
 
 
-def write_modes_csv(path: Path, results: list["TargetResult"], shapes: dict[int, ModeShape], rule: str,
+def write_modes_csv(path: Path, results: list[TargetResult], shapes: dict[int, ModeShape], rule: str,
                     config: ModeConfig = ModeConfig()) -> None:
     """BOP results CSV with one row per mode, best first; ``score`` is 1 / (1 + the rule's key) of
     the mode's pose, falling with rank."""
-    from model.evaluation.run import MM, csv_row
-
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["scene_id", "im_id", "obj_id", "score", "R", "t", "time"])
@@ -62,7 +57,7 @@ def without_near_symmetry(models: dict[int, ObjectModel], obj_ids: set[int]) -> 
     return {o for o in obj_ids if not models[o].symmetric and len(shape_symmetries(models[o])) == 0}
 
 
-def mode_summary(results: list["TargetResult"], shapes: dict[int, ModeShape], plain: set[int], rule: str,
+def mode_summary(results: list[TargetResult], shapes: dict[int, ModeShape], plain: set[int], rule: str,
                  config: ModeConfig = ModeConfig()) -> dict:
     """summary.json's ``modes``: recall@1-3 and the oracle over targets, the mean count of modes,
     how often a wrong first mode has the truth in a mode indistinguishable from it, and for the

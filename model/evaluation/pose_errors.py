@@ -1,4 +1,4 @@
-"""Pose error metrics as the paper and BOP define them (DESIGN §6, research/bop.md §4).
+"""Pose error metrics as the paper and BOP define them (docs/evaluation.md).
 
 ADD is the mean distance between model points under the estimated and the true pose; ADD-S,
 for symmetric objects, the mean distance from each truly-posed point to the nearest
@@ -18,6 +18,9 @@ from scipy.stats import kendalltau, spearmanr
 
 ACC_THRESHOLD = 0.1
 AUC_THRESHOLDS = np.arange(0.0, 0.22, 0.005)  # 44 values; index 20 is exactly 0.1
+# ADD over at most this many mesh vertices (evenly subsampled): the error is a mean, so a few
+# thousand points pin it to well under 0.1 % while keeping ADD-S's nearest-neighbour search cheap.
+MAX_METRIC_POINTS = 4000
 
 
 def add(R_e: np.ndarray, t_e: np.ndarray, R_g: np.ndarray, t_g: np.ndarray, points: np.ndarray) -> float:
@@ -63,3 +66,10 @@ def rank_correlation(rule_keys: np.ndarray, errors: np.ndarray) -> tuple[float, 
     if np.ptp(rule_keys) == 0 or np.ptp(errors) == 0:
         return float("nan"), float("nan")
     return float(spearmanr(rule_keys, errors).statistic), float(kendalltau(rule_keys, errors).statistic)
+
+
+def metric_points(vertices: np.ndarray) -> np.ndarray:
+    """The vertices ``(V, 3)`` ADD(-S) is measured over: every k-th, k = V // :data:`MAX_METRIC_POINTS`
+    (at least 1). ``-> (M, 3)``."""
+    step = max(1, len(vertices) // MAX_METRIC_POINTS)
+    return vertices[::step]

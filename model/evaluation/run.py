@@ -9,107 +9,45 @@ ACC-0.1 up to the symmetries of each object's shape, :mod:`model.evaluation.shap
 :mod:`model.inference.modes`, best first; summary.json's ``modes`` has their recall@1-3,
 :mod:`model.evaluation.mode_recall`). summary.json's ``bop19`` holds BOP19's AR of
 results.csv (:mod:`model.evaluation.bop19`: VSD, MSSD, MSPD, overall and per object). Each
-finished image's targets are also kept under ``targets/`` (:func:`save_records`), so
-``--resume`` carries an interrupted run on where it stopped.
+finished image's targets are also kept under ``targets/``
+(:func:`~model.evaluation.records.save_records`), so ``--resume`` carries an interrupted run on
+where it stopped. The files are written by :mod:`model.evaluation.records` (the records and the
+CSVs) and :mod:`model.evaluation.report` (summary.json, the plot, the printed table).
 """
 from __future__ import annotations
 
 import argparse
-import csv
 import json
-import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from itertools import groupby
 from pathlib import Path
 
 import numpy as np
 
 from model.data import ASSETS
-from model.inference.clean import CleanConfig, observed_cloud
+from model.data.bop import iter_targets
 from model.data.masks import MaskNoise, perturb_mask
-
-from model.network.config import from_settings
-from model.inference.estimator import EstimationRequest, InferenceParams, ObjectCloud, PoseEstimator
+from model.data.objects import load_models
+from model.evaluation.classical import ClassicalConfig, ClassicalEstimator
+from model.evaluation.pose_errors import ACC_THRESHOLD, metric_points, pose_error, recall
+from model.evaluation.records import TargetResult, failed_target, load_records, record_name, save_records, write_csv
+from model.evaluation.report import bop19_summary, format_table, modes_into, plot_recall, summarise
+from model.evaluation.shape_symmetry import errors_up_to, shape_symmetries
+from model.inference.clean import CleanConfig, observed_cloud
+from model.inference.estimator import PoseEstimator
 from model.inference.latent_cache import LatentCacheConfig, default_cache_dir
-from model.evaluation.pose_errors import ACC_THRESHOLD, AUC_THRESHOLDS, auc, pose_error, rank_correlation, recall, recall_curve
 from model.inference.modes import ModeConfig
 from model.inference.pipeline import PRESETS, Pipeline, pipeline
 from model.inference.refine import RefineConfig
 from model.inference.sampler import SamplerConfig
 from model.inference.selection import RULES as SELECTION_RULES
-from model.inference.selection import rank_key
-from model.evaluation.shape_symmetry import errors_up_to, shape_symmetries
+from model.inference.types import EstimationRequest, InferenceParams, ObjectCloud
 from model.inference.verify import DepthView
+from model.network.config import from_settings
 
-RULES = (*SELECTION_RULES, "single", "oracle")
 DEFAULT_CHECKPOINT = ASSETS / "model" / "default"
-MM = 1000.0
-# ADD over at most this many mesh vertices (evenly subsampled): the error is a mean, so a few
-# thousand points pin it to well under 0.1 % while keeping ADD-S's nearest-neighbour search cheap.
-MAX_METRIC_POINTS = 4000
-
-
-@dataclass
-class TargetResult:
-    scene_id: int
-    im_id: int
-    obj_id: int
-    symmetric: bool
-    errors: np.ndarray  # (P,) per particle, in diameters, particle order
-    score_key: np.ndarray  # (P,) what the score rule ranks by (Hypothesis.score_key)
-    latent: np.ndarray  # (P,) metres
-    R: np.ndarray  # (P, 3, 3)
-    t: np.ndarray  # (P, 3) metres
-    seconds: float  # wall time of the image this target is in
-    violation: np.ndarray | None = None  # (P,) free-space violation, when the ranking was verified
-    verify_weight: float = 0.0
-    stages: dict[str, float] = field(default_factory=dict)  # the image's wall time by stage (EstimationResult)
-    # (P,) the errors up to the shape's own symmetries (model.evaluation.shape_symmetry): a box turned by 180°
-    # casts the same depth, which ADD counts as a miss where the object is not declared symmetric
-    shape_errors: np.ndarray | None = None
-    # (P,) the fit residual (model.inference.residual), metres; records written before 2026-12-17 have none,
-    # and the joint rule then ranks them by the model's two keys
-    residual: np.ndarray | None = None
-    # Share of the cloud the second look left out (EstimationResult.second_look_dropped): 0.0
-    # where the first estimate stood, and in records written before 2026-12-18
-    second_look_dropped: float = 0.0
-
-    @property
-    def failed(self) -> bool:
-        """No estimate was made (the mask left no point): every particle misses, none ranks first."""
-        return not np.isfinite(self.score_key).any()
-
-    def pick(self, rule: str) -> int:
-        """Particle chosen by ``rule``, as the engine ranks it."""
-        if self.failed:
-            return 0
-        if rule in SELECTION_RULES:
-            return int(np.argmin(self.ranking_key(rule)))
-        if rule == "single":
-            return 0  # particles are i.i.d., so the first is a random one
-        if rule == "oracle":
-            return int(np.argmin(self.errors))
-        raise ValueError(f"unknown rule {rule}")
-
-    def shape_error(self, rule: str) -> float:
-        """The error up to the shape's symmetries of the particle ``rule`` picks (the oracle picks
-        by that error)."""
-        shape = self.errors if self.shape_errors is None else self.shape_errors
-        return float(shape.min() if rule == "oracle" else shape[self.pick(rule)])
-
-    def ranking_key(self, rule: str) -> np.ndarray:
-        if self.failed:
-            return np.full(len(self.errors), np.inf)
-        if rule in SELECTION_RULES:
-            return rank_key(rule, self.score_key, self.latent, self.violation, self.verify_weight, self.residual)
-        return {"single": np.arange(len(self.errors)), "oracle": self.errors}[rule]
-
-
-def metric_points(vertices: np.ndarray) -> np.ndarray:
-    step = max(1, len(vertices) // MAX_METRIC_POINTS)
-    return vertices[::step]
 
 
 def run_evaluation(
@@ -128,9 +66,6 @@ def run_evaluation(
     ``records``: a folder where each image's results are saved once it is done, and where the
     images saved by an earlier run of the same settings are read back instead of estimated again.
     The per-request seeds make a resumed run's results those of an uninterrupted one."""
-    from model.data.bop import iter_targets
-    from model.data.objects import load_models
-
     models = load_models(data / "models")
     clouds = {k: ObjectCloud.of(m, estimator.config.cloud.object_points) for k, m in models.items()}
     points = {k: metric_points(m.vertices) for k, m in models.items()}
@@ -166,7 +101,7 @@ def run_evaluation(
                 mask = perturb_mask(mask, mask_noise, np.random.default_rng([params.seed, scene_id, im_id, g.gt_index]))
             cloud = observed_cloud(g.depth, mask, g.intrinsics, models[g.obj_id].diameter, clean)
             if len(cloud) == 0:
-                results.append(_failed(g, models[g.obj_id].symmetric, params.particles))
+                results.append(failed_target(g, models[g.obj_id].symmetric, params.particles))
                 continue
             observed.append((g, cloud))
         truncated = limit is not None and len(observed) > limit - len(results)
@@ -223,206 +158,6 @@ def run_evaluation(
     if not results:
         raise ValueError(f"evaluate: no target with visible depth in {data / split}")
     return results
-
-
-def record_name(scene_id: int, im_id: int) -> str:
-    return f"{scene_id:06d}_{im_id:06d}"
-
-
-def save_records(path: Path, results: list[TargetResult]) -> None:
-    """One image's results as an .npz of stacked arrays (no pickles), written whole or not at all.
-    Absent optional fields are stored as NaN rows with a flag."""
-    P = len(results[0].errors)
-    nan = np.full(P, np.nan)
-    arrays = {
-        "ids": np.array([[r.scene_id, r.im_id, r.obj_id] for r in results], dtype=np.int64),
-        "symmetric": np.array([r.symmetric for r in results]),
-        "errors": np.stack([r.errors for r in results]),
-        "score_key": np.stack([r.score_key for r in results]),
-        "latent": np.stack([r.latent for r in results]),
-        "R": np.stack([r.R for r in results]),
-        "t": np.stack([r.t for r in results]),
-        "seconds": np.array([r.seconds for r in results]),
-        "verified": np.array([r.violation is not None for r in results]),
-        "violation": np.stack([nan if r.violation is None else r.violation for r in results]),
-        "verify_weight": np.array([r.verify_weight for r in results]),
-        "shaped": np.array([r.shape_errors is not None for r in results]),
-        "shape_errors": np.stack([nan if r.shape_errors is None else r.shape_errors for r in results]),
-        "stages": np.array([json.dumps(r.stages) for r in results]),
-        "has_residual": np.array([r.residual is not None for r in results]),
-        "residual": np.stack([nan if r.residual is None else r.residual for r in results]),
-        "second_look_dropped": np.array([r.second_look_dropped for r in results]),
-    }
-    tmp = path.with_name(path.name + ".part")
-    with open(tmp, "wb") as fh:
-        np.savez(fh, **arrays)
-    os.replace(tmp, path)
-
-
-def load_records(path: Path) -> list[TargetResult]:
-    """The results :func:`save_records` wrote."""
-    with np.load(path, allow_pickle=False) as a:
-        a = {k: a[k] for k in a.files}
-    return [
-        TargetResult(int(ids[0]), int(ids[1]), int(ids[2]), bool(a["symmetric"][i]), a["errors"][i],
-                     a["score_key"][i], a["latent"][i], a["R"][i], a["t"][i], float(a["seconds"][i]),
-                     a["violation"][i] if a["verified"][i] else None, float(a["verify_weight"][i]),
-                     json.loads(str(a["stages"][i])), a["shape_errors"][i] if a["shaped"][i] else None,
-                     a["residual"][i] if "residual" in a and a["has_residual"][i] else None,
-                     float(a["second_look_dropped"][i]) if "second_look_dropped" in a else 0.0)
-        for i, ids in enumerate(a["ids"])
-    ]
-
-
-def _failed(g, symmetric: bool, particles: int) -> TargetResult:
-    """A target whose mask left no point to estimate from: every particle misses."""
-    inf = np.full(particles, np.inf)
-    return TargetResult(g.scene_id, g.im_id, g.obj_id, symmetric, inf, inf, inf,
-                        np.tile(np.eye(3), (particles, 1, 1)), np.zeros((particles, 3)), 0.0)
-
-
-def summarise(results: list[TargetResult]) -> dict:
-    """ACC-0.1, AUC and rank correlations per rule, per object and averaged over objects."""
-    obj_ids = sorted({r.obj_id for r in results})
-    summary: dict = {"targets": len(results), "objects": obj_ids, "rules": {}}
-    images = {(r.scene_id, r.im_id): r.seconds for r in results}
-    summary["seconds_per_image"] = float(np.mean(list(images.values())))
-    summary["seconds_per_target"] = float(sum(images.values()) / len(results))
-    by_image = {(r.scene_id, r.im_id): r.stages for r in results}
-    names = sorted({name for stages in by_image.values() for name in stages})
-    summary["stage_seconds_per_target"] = {
-        name: float(sum(stages.get(name, 0.0) for stages in by_image.values()) / len(results)) for name in names}
-    dropped = np.array([r.second_look_dropped for r in results])
-    summary["second_look"] = {"share_of_targets": float((dropped > 0).mean()),
-                              "mean_dropped": float(dropped[dropped > 0].mean()) if (dropped > 0).any() else 0.0}
-    for rule in RULES:
-        chosen = np.array([r.errors[r.pick(rule)] for r in results])
-        ids = np.array([r.obj_id for r in results])
-        per_object = {
-            str(o): {"targets": int((ids == o).sum()), "acc": recall(chosen[ids == o], ACC_THRESHOLD),
-                     "auc": auc(chosen[ids == o])}
-            for o in obj_ids
-        }
-        shape = np.array([r.shape_error(rule) for r in results])
-        shape_per_object = {str(o): recall(shape[ids == o], ACC_THRESHOLD) for o in obj_ids}
-        corr = np.array([(np.nan, np.nan) if r.failed else rank_correlation(r.ranking_key(rule), r.errors)
-                         for r in results])
-        summary["rules"][rule] = {
-            "mean": {"acc": float(np.mean([v["acc"] for v in per_object.values()])),
-                     "auc": float(np.mean([v["auc"] for v in per_object.values()]))},
-            "pooled": {"acc": recall(chosen, ACC_THRESHOLD), "auc": auc(chosen)},
-            "spearman": float(np.nanmean(corr[:, 0])) if np.isfinite(corr[:, 0]).any() else float("nan"),
-            "kendall": float(np.nanmean(corr[:, 1])) if np.isfinite(corr[:, 1]).any() else float("nan"),
-            "per_object": per_object,
-            "shape": {"mean": {"acc": float(np.mean(list(shape_per_object.values())))}, "per_object": shape_per_object},
-        }
-    return summary
-
-
-def write_csv(path: Path, results: list[TargetResult], rule: str) -> None:
-    """BOP results CSV. ``score`` is higher-is-better: 1 / (1 + key) of the rule's ranking key."""
-    with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["scene_id", "im_id", "obj_id", "score", "R", "t", "time"])
-        for r in results:
-            i = r.pick(rule)
-            key = 0.0
-            if rule in SELECTION_RULES:
-                key = r.ranking_key(rule)[i] * (MM if rule == "latent" else 1.0)
-            w.writerow(csv_row(r, i, float(key)))
-
-
-def csv_row(r: TargetResult, i: int, key: float) -> list:
-    """The BOP results row of particle ``i`` of a target, scored 1 / (1 + ``key``)."""
-    return [r.scene_id, r.im_id, r.obj_id, f"{1.0 / (1.0 + key):.6g}", " ".join(f"{v:.8f}" for v in r.R[i].reshape(-1)),
-            " ".join(f"{v:.4f}" for v in r.t[i] * MM), f"{r.seconds:.4f}"]
-
-
-def read_csv(path: Path) -> list[dict]:
-    """Rows of a BOP results CSV, with R as (3, 3) and t as (3,) in mm."""
-    with open(path, newline="") as fh:
-        rows = list(csv.DictReader(fh))
-    return [
-        {"scene_id": int(r["scene_id"]), "im_id": int(r["im_id"]), "obj_id": int(r["obj_id"]),
-         "score": float(r["score"]), "R": np.array(r["R"].split(), dtype=float).reshape(3, 3),
-         "t": np.array(r["t"].split(), dtype=float), "time": float(r["time"])}
-        for r in rows
-    ]
-
-
-def plot_recall(path: Path, results: list[TargetResult]) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for rule in RULES:
-        chosen = np.array([r.errors[r.pick(rule)] for r in results])
-        ax.plot(AUC_THRESHOLDS, recall_curve(chosen), label=f"{rule} (AUC {auc(chosen):.3f})")
-    ax.axvline(ACC_THRESHOLD, color="grey", lw=0.8, ls="--")
-    ax.set_xlabel("threshold (× diameter)")
-    ax.set_ylabel("recall (ADD / ADD-S)")
-    ax.set_ylim(0, 1)
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-def format_table(summary: dict) -> str:
-    lines = [f"{'rule':<8} {'ACC-0.1':>8} {'AUC':>7} {'spearman':>9} {'kendall':>8} {'up to shape':>12}"]
-    for rule, v in summary["rules"].items():
-        lines.append(f"{rule:<8} {100 * v['mean']['acc']:>7.1f}% {v['mean']['auc']:>7.3f} "
-                     f"{v['spearman']:>9.3f} {v['kendall']:>8.3f} {100 * v['shape']['mean']['acc']:>11.1f}%")
-    lines.append(f"{summary['targets']} targets, {summary['seconds_per_target']:.2f} s per target "
-                 f"({summary['seconds_per_image']:.2f} s per image)")
-    if summary["second_look"]["share_of_targets"]:
-        lines.append(f"second look on {100 * summary['second_look']['share_of_targets']:.1f}% of the targets, "
-                     f"leaving out {100 * summary['second_look']['mean_dropped']:.1f}% of their clouds on average")
-    if "modes" in summary:
-        from model.evaluation.mode_recall import format_modes
-
-        lines.append(format_modes(summary["modes"]))
-    if "bop19" in summary:
-        b = summary["bop19"]
-        lines.append(f"BOP19 AR {b['ar']:.3f} (VSD {b['ar_vsd']:.3f}, MSSD {b['ar_mssd']:.3f}, "
-                     f"MSPD {b['ar_mspd']:.3f}) of results.csv, {b['targets']} targets, {b['instances']} instances")
-        lines.append("  AR per object: " + ", ".join(f"{o} {v['ar']:.3f}" for o, v in b["per_object"].items()))
-    return "\n".join(lines)
-
-
-def modes_into(path: Path, data: Path, results: list[TargetResult], rule: str, config: ModeConfig = ModeConfig()) -> dict:
-    """Write ``modes.csv`` and return summary.json's ``modes`` (:mod:`model.evaluation.mode_recall`),
-    with the estimator's tolerances ``config``."""
-    from model.data.objects import load_models
-
-    from model.evaluation.mode_recall import mode_summary, without_near_symmetry, write_modes_csv
-    from model.inference.modes import ModeShape
-
-    ids = {r.obj_id for r in results}
-    models = load_models(data / "models", sorted(ids))
-    shapes = {k: ModeShape.of(m) for k, m in models.items()}
-    write_modes_csv(path, results, shapes, rule, config)
-    return mode_summary(results, shapes, without_near_symmetry(models, ids), rule, config)
-
-
-def bop19_summary(data: Path, split: str, csv_path: Path, results: list[TargetResult], limited: bool) -> dict:
-    """BOP19's scores of the results CSV (the pick of each target, scored by its ranking),
-    for summary.json. The targets are the split's (:func:`model.evaluation.bop19.split_targets`);
-    a run cut short by ``--limit`` is scored on the targets it estimated only, since the rest
-    would count as misses."""
-    from model.evaluation import bop19
-
-    split_data = bop19.Split(data, split)
-    targets, source = bop19.split_targets(split_data)
-    if limited:
-        estimated = {(r.scene_id, r.im_id, r.obj_id) for r in results}
-        targets = [t for t in targets if (t.scene_id, t.im_id, t.obj_id) in estimated]
-        source += ", only those the run estimated (--limit)"
-    scores = bop19.score(data, split, bop19.read_estimates(csv_path), targets)
-    scores.targets_source = source
-    return scores.as_dict()
 
 
 # ------------------------------------------------------------------------------------- command
@@ -557,9 +292,7 @@ def run(args: argparse.Namespace) -> int:
     from model.network.bundle import checkpoint_of
 
     if args.method == "classical":
-        from model.evaluation import classical
-
-        return classical.run(args)
+        return run_classical(args)
     args.checkpoint = checkpoint_of(args.model, args.checkpoint)
     if args.threads:
         import torch
@@ -581,6 +314,25 @@ def run(args: argparse.Namespace) -> int:
     return evaluate_into(args, lambda: PoseEstimator.from_checkpoint(
         args.checkpoint, device=args.device, bf16=args.bf16, compile=args.compile,
         latent_cache=cache_config(args) if args.latent_cache else None).with_pipeline(pipe), params, clean, settings)
+
+
+def run_classical(args: argparse.Namespace) -> int:
+    """``--method classical``: the registration baseline (:mod:`model.evaluation.classical`) through
+    :func:`evaluate_into`, scored and written as the learned model's runs are."""
+    try:
+        estimator = ClassicalEstimator(ClassicalConfig(), seed=args.seed)
+    except ImportError as e:
+        print(f"evaluate: {e}", file=sys.stderr)
+        return 2
+    # One pose per target; every rule picks it, and the score rule's key (its fit residual)
+    # gives results.csv's score.
+    params = InferenceParams(particles=1, selection=args.selection or "score", seed=args.seed)
+    clean = from_settings(CleanConfig, args.clean_settings) if args.clean else None
+    settings = {"method": "classical", "classical": asdict(estimator.settings), "seed": args.seed,
+                "selection": params.selection, "data": str(args.data), "split": args.split,
+                "mask_noise": asdict(args.mask_noise) if args.mask_noise else None,
+                "clean": asdict(clean) if clean else None}
+    return evaluate_into(args, lambda: estimator, params, clean, settings)
 
 
 def evaluate_into(args: argparse.Namespace, make_estimator, params: InferenceParams, clean: CleanConfig | None,
@@ -610,4 +362,3 @@ def evaluate_into(args: argparse.Namespace, make_estimator, params: InferencePar
     plot_recall(args.out / "recall.png", results)
     print(format_table(summary))
     return 0
-

@@ -38,7 +38,7 @@ ORDERS = (2, 3, 4, 6, 8)
 class SymmetryConfig:
     samples: int = 8000  # surface samples each for the turned and the reference surface
     # Diameters above the sampling floor. Half turns about the principal axes of the 21 YCB-V and
-    # the 10 bundled meshes (2026-12-17, seed 0): the kept ones sit at most 0.0064 above it (YCB-V
+    # the 10 bundled meshes (seed 0): the kept ones sit at most 0.0064 above it (YCB-V
     # 17), the nearest turns that are not kept are YCB-V 9's end-for-end turn (the potted meat can,
     # a rounded box with one distinguishable end) just above 0.007, then 0.0078 (YCB-V 4) and
     # 0.0079 (YCB-V 10): 9 is a borderline case of the rule.

@@ -3,7 +3,7 @@
 The encoder is SE(3)-equivariant, so the latent of the object rendered at pose ``H = (R, t)`` is
 ``z_o(H) = R·L(d) + t``, where ``L(d)`` is the latent, in the object frame, of the points visible
 from the viewing direction ``d`` (the unit vector from the object's origin towards the camera,
-object frame). The visible set depends on ``d`` alone for a distant camera (DESIGN §4), so ``L``
+object frame). The visible set depends on ``d`` alone for a distant camera (docs/design.md#the-latent-cache), so ``L``
 is encoded once per object on a dense set of directions and looked up at every step.
 
 A table is tied to the exact weights and object cloud it was encoded from: :func:`table_key`

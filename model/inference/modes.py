@@ -31,6 +31,7 @@ from __future__ import annotations
 import math
 import numbers
 from dataclasses import dataclass, fields, replace
+from typing import TypeVar
 
 import numpy as np
 
@@ -39,8 +40,8 @@ from model.data.objects import ObjectModel, symmetry_transformations
 
 @dataclass(frozen=True)
 class ModeConfig:
-    """Tolerances of :func:`find_modes`. The two of indistinguishability were chosen on 2026-12-21
-    on the synthetic splits (docs/evaluation.md, "Modes"): against the first guess (0.02, 0.02)
+    """Tolerances of :func:`find_modes`. The two of indistinguishability were chosen on the
+    synthetic splits (docs/evaluation.md, "Modes"): against the first guess (0.02, 0.02)
     they flag more of the held-out split's wrong first modes as indistinguishable from the true one,
     as often leave an object without a near-symmetry its first mode alone, and keep that at 96.7%
     of the own split's targets (at least 95% asked)."""
@@ -172,8 +173,12 @@ def find_modes(R: np.ndarray, t: np.ndarray, residual: np.ndarray, violation: np
     return [Mode(m, tuple(int(j) for j in np.flatnonzero(row))) for m, row in zip(members, same)]
 
 
-def first_modes(modes: list[Mode], n: int) -> list[Mode]:
+M = TypeVar("M")  # a mode: Mode, or a mode of hypotheses
+
+
+def first_modes(modes: list[M], n: int) -> list[M]:
     """The first ``n`` modes (all where ``n`` is 0 or more than there are), their
-    ``indistinguishable_from`` keeping only the modes kept."""
+    ``indistinguishable_from`` keeping only the modes kept: of :class:`Mode` or of any frozen
+    dataclass with that field (the estimator's ``PoseMode``)."""
     kept = modes[: n or len(modes)]
-    return [Mode(m.members, tuple(j for j in m.indistinguishable_from if j < len(kept))) for m in kept]
+    return [replace(m, indistinguishable_from=tuple(j for j in m.indistinguishable_from if j < len(kept))) for m in kept]

@@ -36,17 +36,16 @@ class Pipeline:
     refine: RefineConfig | None  # None: the sampler's poses are returned as they are
     verify: VerifyConfig | None  # None: the model's key alone ranks
     second_look: SecondLookConfig | None = None  # None: the first estimate is the answer
-    # Langevin steps of a full search where a request does not say. 25 for the default since
-    # 2026-12-21, with ICP by lookup and 2 ranking draws: held-out split (time of flight, bin)
-    # 84.5 / 84.4% joint at seeds 0 / 77 against 81.0 / 86.3% at 40 steps and 4 draws, own split
-    # 99.6 against 99.3%, real frames 85.0 against 84.6% (100 against 99.6% up to the shapes'
-    # symmetries), for 0.6 of the steps' time (docs/evaluation.md, "ICP matches by lookup").
-    # 40 from 2026-12-17, when ICP searched its matches.
+    # Langevin steps of a full search where a request does not say. 25 for the default, with ICP
+    # by lookup and 2 ranking draws: held-out split (time of flight, bin) 84.5 / 84.4% joint at
+    # seeds 0 / 77 against 81.0 / 86.3% at 40 steps and 4 draws, own split 99.6 against 99.3%,
+    # real frames 85.0 against 84.6% (100 against 99.6% up to the shapes' symmetries), for 0.6 of
+    # the steps' time (docs/history/2026-12-21.md, "ICP matches by lookup").
     steps: int = 25
-    # The selection rule where a request does not say (model.inference.selection). joint for the default: on
-    # the splits of 2026-12-17 it was within 1.2 points of the score rule on the training
-    # generator's own images and 2.4 to 9.6 points above it on held-out sensors and backdrops and
-    # on the real frames (docs/evaluation.md, "Ranking by three keys").
+    # The selection rule where a request does not say (model.inference.selection). joint for the default: it
+    # was within 1.2 points of the score rule on the training generator's own images and 2.4 to 9.6
+    # points above it on held-out sensors and backdrops and on the real frames
+    # (docs/history/2026-12-17.md, "Ranking by three keys").
     selection: str = "joint"
 
 

@@ -32,8 +32,9 @@ from typing import Literal
 
 import torch
 
-from model.inference.render import facing_cosine
 from model.inference.nearest import FieldPack, nearest_points, view_index
+from model.inference.render import facing_cosine
+from model.inference.residual import DistanceField, residuals_by_run
 from model.se3 import so3_exp, transform_points
 
 
@@ -48,9 +49,8 @@ class RefineConfig:
     iterations: int = 10
     trim: float = 2.5  # pairs farther than trim × the median pair distance are dropped
     scene_points: int = 256  # observed points matched (the first of the request's random sample)
-    # Object cloud points matched against (the first of its shuffled cloud). 512 since 2026-12-17:
-    # at 50 steps, ACC-0.1 by score on eval_hemi / val_occ 97.8 / 95.9% against 97.8 / 96.2% with
-    # 1,024, for 0.23 against 0.41 s per target (docs/evaluation.md, Steps and particles).
+    # Object cloud points matched against (the first of its shuffled cloud): 512 scored as 1,024
+    # did, in a little more than half the time (docs/evaluation.md, "Which data chose each default").
     model_points: int = 512
     max_turn: float = 0.2  # radians per iteration
     max_shift: float = 0.05  # network units (2.5 cm) per iteration
@@ -60,22 +60,21 @@ class RefineConfig:
     settled_turn: float = 1e-4
     settled_shift: float = 1e-4
     # Particles per nearest-point search. A search holds particles × scene_points × model_points
-    # floats (1 MiB a particle at 1,024 model points): on 2 CPU cores beside another job, chunks of 20
-    # took 332 ms per 20 particles, one chunk of 80 took 534 ms (2026-12-17). A GPU wants it large.
+    # floats (1 MiB a particle at 1,024 model points), and on a CPU small chunks are faster than one
+    # large one (docs/evaluation.md, "Which data chose each default"). A GPU wants it large.
     batch_particles: int = 20
     # The polish (module docstring): particles per request, and the points its searches take (the
-    # first of the shuffled clouds, as above). 5 particles on 512 scene and 1,024 model points since
-    # 2026-12-18: on the held-out sensor and backdrop split, ACC-0.1 joint 82.55 -> 83.75%, with masks
-    # dilated by 4 px 78.25 -> 80.1% (means of two seeds), for 1.1-1.2x the time a target
-    # (docs/evaluation.md, "Polishing the best-fitting particles"). 0 turns it off.
+    # first of the shuffled clouds, as above). 5 particles on 512 scene and 1,024 model points gain
+    # on the held-out split, exact and grown masks, for 1.1-1.2x the time a target
+    # (docs/evaluation.md, "Which data chose each default"). 0 turns it off.
     polish: int = 5
     polish_iterations: int = 10
     polish_scene_points: int = 512
     polish_model_points: int = 1024
     # The half turns (module docstring): the particles of each request whose half turns are tried.
-    # 2 since 2026-12-18: the best of the 20 particles is right more often on every split, and
-    # the joint rule gains most on the held-out splits (docs/evaluation.md, "Half turns of the
-    # best-fitting particles"). 0 turns them off.
+    # With 2, the best of the 20 particles is right more often on every split, and the joint rule
+    # gains most on the held-out splits (docs/evaluation.md, "Which data chose each default"). 0
+    # turns them off.
     flips: int = 2
     # Turn the particles as they come from the sampler and refine them and their half turns in one
     # ICP pass, instead of turning the refined particles and refining the turns in a second pass:
@@ -173,6 +172,110 @@ def better_than(fit: torch.Tensor, candidate: torch.Tensor) -> tuple[torch.Tenso
     wins = candidate[best[:n]] < fit[worst[:n]]
     k = int(wins.cumprod(0).sum())
     return worst[:k], best[:k]
+
+
+@dataclass(frozen=True)
+class IcpBatch:
+    """One sampler run's particles as the ICP stage reads them, each request's lying one after
+    another in runs of ``counts``. Network units, each request's scene-centred frame:
+    ``scenes (G, N, 3)`` the requests' sampled scene clouds; ``points, normals (G, M, 3)`` their
+    object clouds padded to one size (:func:`~model.inference.objects.padded_clouds`); ``objects``
+    each object's own points ``(M_g, 3)``, whose principal axes the half turns turn about;
+    ``fields`` each request's distance field (the fit residual) and ``pack`` their nearest-point
+    fields; ``groups (P,)`` each particle's request and ``cameras (P, 3)`` its camera centre."""
+
+    scenes: torch.Tensor
+    points: torch.Tensor
+    normals: torch.Tensor
+    objects: list[torch.Tensor]
+    fields: list[DistanceField]
+    pack: FieldPack
+    groups: torch.Tensor
+    cameras: torch.Tensor
+    counts: list[int]
+
+    def icp(self, rows: torch.Tensor | None, R: torch.Tensor, t: torch.Tensor,
+            config: RefineConfig) -> tuple[torch.Tensor, torch.Tensor]:
+        """:func:`icp` of the poses ``R (C, 3, 3), t (C, 3)`` of the particles ``rows (C,)`` (all of
+        them, in order, where ``None``), each against its own request's clouds."""
+        g = self.groups if rows is None else self.groups[rows]
+        cameras = self.cameras if rows is None else self.cameras[rows]
+        return icp(self.scenes[g], self.points[g], self.normals[g], R, t, cameras, config, (self.pack, g))
+
+    def residuals(self, R: torch.Tensor, t: torch.Tensor, counts: list[int]) -> list[torch.Tensor]:
+        """Each request's fit residuals ``(C_g,)`` at the poses ``R (C, 3, 3), t (C, 3)``, the
+        requests' poses in runs of ``counts`` (:func:`~model.inference.residual.residuals_by_run`)."""
+        return residuals_by_run(self.fields, self.scenes, R, t, counts)
+
+
+def refine_batch(batch: IcpBatch, R: torch.Tensor, t: torch.Tensor,
+                 config: RefineConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ICP stage (module docstring) of a sampler run's final particles ``R (P, 3, 3), t (P, 3)``:
+    ICP of every particle, the half turns of the best-fitting ones (:attr:`RefineConfig.flips`,
+    before or after that ICP as :attr:`RefineConfig.flips_before_icp` says), and the polish of the
+    best-fitting ones after that. ``-> R, t`` refined."""
+    if config.flips and config.flips_before_icp:
+        R, t, fit = half_turns_in_one_pass(batch, R, t, config)
+    else:
+        R, t = batch.icp(None, R, t, config)
+        if config.polish or config.flips:
+            fit = torch.cat(batch.residuals(R, t, batch.counts))
+        if config.flips:
+            R, t, fit = half_turns_of_refined(batch, R, t, fit, config)
+    if config.polish:
+        rows = best_of_each(fit, batch.counts, config.polish)
+        R[rows], t[rows] = batch.icp(rows, R[rows], t[rows], config.polishing())
+    return R, t
+
+
+def half_turns_of_refined(batch: IcpBatch, R: torch.Tensor, t: torch.Tensor, fit: torch.Tensor,
+                          config: RefineConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The refined particles ``R (P, 3, 3), t (P, 3)`` with their residuals ``fit (P,)`` after the
+    half turns: the ``flips`` best-fitting particles of each request turned about each principal
+    axis of its object, refined by ICP, and put in place of the particles they fit better than."""
+    rows, R_c, t_c = turned_candidates(batch, R, t, fit, config.flips)
+    R_c, t_c = batch.icp(rows, R_c, t_c, config)
+    return keep_better(batch, R, t, fit, batch.groups[rows], R_c, t_c)
+
+
+def half_turns_in_one_pass(batch: IcpBatch, R: torch.Tensor, t: torch.Tensor,
+                           config: RefineConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`half_turns_of_refined` of the particles ``R (P, 3, 3), t (P, 3)`` as the sampler leaves
+    them, refined together with them in one ICP pass (``RefineConfig.flips_before_icp``).
+    ``-> R, t`` refined and their residuals ``(P,)``."""
+    rows, R_c, t_c = turned_candidates(batch, R, t, torch.cat(batch.residuals(R, t, batch.counts)), config.flips)
+    every = torch.cat([torch.arange(len(R), device=R.device), rows])  # the particle each pose comes from
+    R_all, t_all = batch.icp(every, torch.cat([R, R_c]), torch.cat([t, t_c]), config)
+    n = len(R)
+    fit = torch.cat(batch.residuals(R_all[:n], t_all[:n], batch.counts))
+    return keep_better(batch, R_all[:n], t_all[:n], fit, batch.groups[rows], R_all[n:], t_all[n:])
+
+
+def turned_candidates(batch: IcpBatch, R: torch.Tensor, t: torch.Tensor, fit: torch.Tensor,
+                      flips: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The ``flips`` best-fitting particles of each request (``fit (P,)``), each turned half a
+    turn about each principal axis of its object: ``-> (rows (C,), R_c (C, 3, 3), t_c (C, 3))``,
+    ``rows`` the particle each candidate was turned from, request by request."""
+    turns = [half_turns(points) for points in batch.objects]
+    F_all, c_all = torch.stack([F for F, _ in turns]), torch.stack([c for _, c in turns])  # (G, 3, 3, 3), (G, 3)
+    rows = best_of_each(fit, batch.counts, flips).repeat_interleave(3)
+    g = batch.groups[rows]
+    F, c = F_all[g, torch.arange(3, device=rows.device).repeat(len(rows) // 3)], c_all[g]
+    return (rows, *turned(R[rows], t[rows], F, c))
+
+
+def keep_better(batch: IcpBatch, R: torch.Tensor, t: torch.Tensor, fit: torch.Tensor, g: torch.Tensor,
+                R_c: torch.Tensor, t_c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The particles ``R (P, 3, 3), t (P, 3)`` with residuals ``fit (P,)``, each request's worst
+    replaced by its refined candidates ``R_c (C, 3, 3), t_c (C, 3)`` (of the requests ``g (C,)``,
+    request by request) that fit better (:func:`better_than`)."""
+    sizes = torch.bincount(g, minlength=len(batch.counts)).tolist()
+    fit_c = batch.residuals(R_c, t_c, sizes)
+    R, t, fit = R.clone(), t.clone(), fit.clone()
+    for start, start_c, n, fit_g in zip(run_starts(batch.counts), run_starts(sizes), batch.counts, fit_c):
+        out, won = better_than(fit[start:start + n], fit_g)
+        R[start + out], t[start + out], fit[start + out] = R_c[start_c + won], t_c[start_c + won], fit_g[won]
+    return R, t, fit
 
 
 def clamp_norm(x: torch.Tensor, limit: float) -> torch.Tensor:

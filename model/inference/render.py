@@ -1,11 +1,11 @@
-"""Partial rendering: the part of an object cloud that faces the camera under a pose (DESIGN §3).
+"""Partial rendering: the part of an object cloud that faces the camera under a pose.
 
 The object is a set of surface points with outward normals in its own frame. Under a pose
 ``(R, t)`` a point ``p`` with normal ``n`` is kept when it faces the camera,
 ``(p − c)·n / ‖p − c‖ ≤ −ε``, the camera centre ``c`` sitting wherever the caller's frame puts it
 (the origin of the camera frame; ``−x̄`` in a frame centred on the scene mean ``x̄``). This is the
 paper's perspective test; self-occlusion is not modelled. ``ε`` is 0 at inference and noisy,
-per sample, during training.
+per sample, during training (docs/design.md#partial-rendering).
 
 Example:
     >>> pts = torch.tensor([[0.0, 0.0, -1.0], [0.0, 0.0, 1.0]])  # two poles of a unit sphere

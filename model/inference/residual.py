@@ -79,6 +79,15 @@ def residual(field: DistanceField, scene: torch.Tensor, R: torch.Tensor, t: torc
     return surface_distances(field, scene, R, t).mean(dim=1)
 
 
+def residuals_by_run(fields: list[DistanceField], scenes: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
+                     counts: list[int]) -> list[torch.Tensor]:
+    """Each request's :func:`residual` ``(P_g,)`` at the poses ``R (P, 3, 3), t (P, 3)``, the
+    requests' particles lying one after another in runs of ``counts``: ``scenes (G, N, 3)`` and
+    ``fields`` one a request, in the same order."""
+    return [residual(field, scenes[g], R_g, t_g)
+            for g, (field, R_g, t_g) in enumerate(zip(fields, R.split(counts), t.split(counts)))]
+
+
 def surface_distances(field: DistanceField, scene: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     """Each observed point's capped distance to the model posed by ``(R, t)``: ``scene (P, N, 3)``
     or ``(N, 3)`` shared, ``R (P, 3, 3)``, ``t (P, 3)`` -> ``(P, N)``, in the field's units. A point

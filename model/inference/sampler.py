@@ -9,8 +9,8 @@ the last few steps.
 The object latent is re-rendered and re-encoded every k-th step. In between it is moved with the
 particle: the SE(3)-equivariant latent satisfies ``z_o(H) = R L + t`` for the object-frame latent
 ``L = H_ref⁻¹ z_o(H_ref)`` of the last render, exact while the visible point set is unchanged
-(DESIGN §4). The object is rendered once more after the last update, which is schedule step
-``L``, so the number of object encodes is ``⌊L / k⌋ + 1``.
+(``docs/design.md``, "The exact k-step latent update"). The object is rendered once more after
+the last update, which is schedule step ``L``, so the number of object encodes is ``⌊L / k⌋ + 1``.
 
 An optional refinement (``refine_fn``: ICP onto the depth, :mod:`model.inference.refine`) then moves the
 final particles, and their latent is taken again at the moved poses: rendered anew, at every k, so
@@ -27,10 +27,11 @@ import time
 from dataclasses import dataclass
 from typing import Callable, Literal
 
+import numpy as np
 import torch
 
 from model.network.config import DiffusionConfig
-from model.network.diffusion import noise_scales
+from model.network.diffusion import noise_scales, perturb
 from model.se3 import random_rotation, so3_exp, transform_points
 from model.network.score_net import to_hypothesis_frame
 from model.inference.selection import ranking_norm
@@ -77,7 +78,8 @@ class SamplerConfig:
     # ``rank_times``, a Monte-Carlo bound on the pose's negative log-likelihood under the model.
     rank_units: Literal["score", "noise", "denoising"] = "denoising"
     rank_times: tuple[float, ...] = (0.02, 0.05, 0.1)
-    # 2 since 2026-12-21 (4 before), chosen with the default pipeline's 25 steps (model.inference.pipeline).
+    # Chosen with the default pipeline's 25 steps (model.inference.pipeline; docs/evaluation.md,
+    # "Which data chose each default").
     rank_draws: int = 2
 
     def __post_init__(self):
@@ -140,6 +142,22 @@ def initial_particles(
         R = random_rotation(n, generator)
     else:
         R = so3_exp(std[3:] * torch.randn(n, 3, generator=generator))
+    return R, t
+
+
+def warm_particles(
+    n: int, poses: list[tuple[np.ndarray, np.ndarray]], centroid: torch.Tensor, unit_m: float,
+    diffusion: DiffusionConfig, generator: torch.Generator | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Particles of a warm start: copies of ``poses`` ``[(R (3, 3), t (3,))]`` (metres, camera
+    frame, the first pose first) forward-noised to ``t_max``, in network units about the scene
+    ``centroid (3,)``. Each pose after the first takes one particle, for at most ``n // 2`` of
+    them; the first takes the rest. ``-> R (n, 3, 3), t (n, 3)``."""
+    poses = poses[: n // 2 + 1]
+    pick = torch.cat([torch.zeros(n - len(poses) + 1, dtype=torch.long), torch.arange(1, len(poses))])
+    R_prior = torch.as_tensor(np.stack([R for R, _ in poses]), dtype=torch.float32)[pick]
+    t_prior = torch.as_tensor(np.stack([t for _, t in poses]), dtype=torch.float32)[pick] / unit_m - centroid
+    R, t, _ = perturb(R_prior, t_prior, torch.full((n,), diffusion.t_max), diffusion, generator)
     return R, t
 
 

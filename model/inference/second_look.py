@@ -4,8 +4,8 @@ A segmenter's grown mask brings in background that the mask cleaning (:mod:`mode
 cannot tell from the object: a bin's wall, the table right under the object, a neighbour pressed
 against it. On the held-out split with masks grown by 4 px, a perfect cleaner (every added pixel
 farther than 1 cm from the object at its true pose removed) took the joint rule from 74.1% to
-80.7%, level with exact masks (docs/evaluation.md, 2026-12-18): what a grown mask costs is the
-background left in the cloud, not the network or the ranking.
+80.7%, level with exact masks (docs/history/2026-12-18.md, "Background left in the cloud"): what
+a grown mask costs is the background left in the cloud, not the network or the ranking.
 
 The first estimate's best poses say where the object is. A point that lies farther than
 ``within`` × the object's diameter from the surface of every one of the ``top`` best poses is
@@ -77,3 +77,14 @@ def second_cloud(config: SecondLookConfig, field: DistanceField, scene: torch.Te
     if 1.0 - kept < config.min_dropped or kept < config.min_kept or keep.sum() < config.min_points:
         return None
     return keep
+
+
+def second_cloud_in_metres(config: SecondLookConfig, field: DistanceField, scene: np.ndarray, R: np.ndarray,
+                           t: np.ndarray, unit_m: float, device: torch.device) -> np.ndarray | None:
+    """:func:`second_cloud` of a request's scene cloud ``scene (N, 3)`` and its first estimate's
+    best poses ``R (K, 3, 3), t (K, 3)``, best first, all in the camera frame, metres; ``field``
+    in network units of ``unit_m`` metres, on ``device``."""
+    R = torch.as_tensor(R, dtype=torch.float32, device=device)
+    t = torch.as_tensor(t, dtype=torch.float32, device=device) / unit_m
+    points = torch.as_tensor(scene, dtype=torch.float32, device=device) / unit_m
+    return second_cloud(config, field, points, R, t)

@@ -48,12 +48,11 @@ def latent_distance(z_s: torch.Tensor, z_o: torch.Tensor) -> torch.Tensor:
     return (z_s - z_o).norm(dim=-1).mean(dim=-1)
 
 
-# The power of the residual's ratio in the joint key. 4 since 2026-12-18: the records of 41
-# evaluation runs of that day (own, held-out and real splits, exact and corrupted masks, three
-# bundles, two seeds) ranked again gave ACC-0.1 by joint 0.7 points more on average than the
-# plain ratio on the 28 synthetic runs and 3.0 more on the 13 of the real frames, and at most 0.4
-# less on any run. Powers 3 to 8 were within 0.5 of each other on average (docs/evaluation.md,
-# "The fit residual's weight in the joint rule").
+# The power of the residual's ratio in the joint key. The records of 41 evaluation runs (own,
+# held-out and real splits, exact and corrupted masks, three bundles, two seeds) ranked again gave
+# ACC-0.1 by joint 0.7 points more on average than the plain ratio on the 28 synthetic runs and 3.0
+# more on the 13 of the real frames, and at most 0.4 less on any run. Powers 3 to 8 were within 0.5
+# of each other on average (docs/evaluation.md, "Which data chose each default").
 RESIDUAL_POWER = 4
 
 

@@ -13,12 +13,14 @@ Not part of the paper's method. It needs the request's depth image, and it weigh
 """
 from __future__ import annotations
 
+from collections import defaultdict
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from model.data.pointcloud import CameraIntrinsics
+from model.inference.refine import run_starts
 from model.inference.render import facing_cosine
 
 
@@ -87,3 +89,31 @@ def free_space_violation(
     seen = depth[v.clamp(0, intrinsics.height - 1), u.clamp(0, intrinsics.width - 1)]
     behind = on_image & (seen > 0) & (seen > z + margin_m)
     return behind.sum(-1).to(posed.dtype) / front.sum(-1).clamp_min(1).to(posed.dtype)
+
+
+def violations_by_image(
+    views: list[DepthView | None], points: torch.Tensor, normals: torch.Tensor, valid: torch.Tensor,
+    groups: torch.Tensor, counts: list[int], R: torch.Tensor, t: torch.Tensor, margin_m: float,
+) -> list[torch.Tensor | None]:
+    """Each request's :func:`free_space_violation` ``(P_g,)`` at the poses ``R (P, 3, 3), t (P, 3)``
+    (camera frame, metres), the requests' particles lying one after another in runs of ``counts``
+    (``groups (P,)`` each one's request); ``None`` for a request whose ``views`` entry is ``None``.
+    ``points (G, M, 3)`` metres, ``normals (G, M, 3)`` and ``valid (G, M)``: the requests' object
+    clouds padded to one size (:func:`~model.inference.objects.padded_clouds`). The requests that
+    share a depth image (the objects of one frame) are checked in one call."""
+    out: list[torch.Tensor | None] = [None] * len(views)
+    starts = run_starts(counts)
+    by_image: dict[tuple[int, object], list[int]] = defaultdict(list)
+    for g, view in enumerate(views):
+        if view is not None:
+            by_image[(id(view.depth), view.intrinsics)].append(g)
+    for members in by_image.values():
+        rows = torch.cat([torch.arange(starts[g], starts[g] + counts[g], device=R.device) for g in members])
+        view = views[members[0]]
+        depth = torch.as_tensor(view.depth, dtype=torch.float32, device=R.device)
+        g_rows = groups[rows]
+        f = free_space_violation(points[g_rows], normals[g_rows], R[rows], t[rows], depth, view.intrinsics, margin_m,
+                                 valid=valid[g_rows])
+        for g, part in zip(members, f.split([counts[g] for g in members])):
+            out[g] = part
+    return out

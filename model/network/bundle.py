@@ -3,7 +3,7 @@
 A bundle is a folder with ``bundle.json``::
 
     {"name": "ycbv", "description": "...", "checkpoint": "model", "objects": "objects",
-     "training_data": "...", "figures": {"ACC-0.1 on real YCB-V frames, ..., 2026-12-18": "83.75%"}}
+     "training_data": "...", "figures": {"BOP19 AR / ACC-0.1 ... on real YCB-V frames, ...": "0.736 / 84.4% ..."}}
 
 ``checkpoint`` names the weights (``model.safetensors`` + ``model.json``, with the latent tables
 in ``model.latents/``) and ``objects`` a BOP models folder, both relative to the bundle folder

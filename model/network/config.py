@@ -19,7 +19,7 @@ from typing import Any, Literal
 
 @dataclass(frozen=True)
 class EncoderConfig:
-    """Vector-neuron encoder sizes (DESIGN §3). ``latent_vectors`` is D: the latent is ``(D, 3)``."""
+    """Vector-neuron encoder sizes (docs/design.md#the-encoder). ``latent_vectors`` is D: the latent is ``(D, 3)``."""
 
     knn: int = 20
     stem_channels: int = 64
@@ -36,7 +36,7 @@ class ScoreNetConfig:
 
     ``frame='camera'`` is the paper: flattened camera-frame latents plus the pose's ``[t, ω]``.
     ``frame='hypothesis'`` feeds the latents expressed in the hypothesis frame, ``H̃⁻¹ z``, so the
-    head is invariant to the global pose (DESIGN §8). ``alignment_features`` adds the torque-like
+    head is invariant to the global pose (docs/design.md#the-score-head). ``alignment_features`` adds the torque-like
     vector and the mean offset between index-aligned scene and object latents. ``heads='split'``
     gives translation and rotation their own MLP, so neither part takes the other's gradient.
     """
@@ -142,8 +142,9 @@ def paper() -> ModelConfig:
 def cpu() -> ModelConfig:
     """A reduced model that trains in hours on 2 CPU cores.
 
-    Hypothesis-frame inputs, alignment features and split heads (DESIGN §8); max pooling keeps the
-    latent from collapsing onto the camera ray; noise scales matched to where an object can be
+    Hypothesis-frame inputs, alignment features and split heads
+    (docs/design.md#training-the-score-model); max pooling keeps the latent from collapsing onto
+    the camera ray; noise scales matched to where an object can be
     (within a few cm of the scene centroid) and to a near-uniform rotation at t = 1.
     """
     return ModelConfig(

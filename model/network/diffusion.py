@@ -1,4 +1,4 @@
-"""Noise schedule, forward noising of poses, and the denoising score-matching loss (DESIGN §2-3).
+"""Noise schedule, forward noising of poses, and the denoising score-matching loss (docs/design.md#conventions).
 
 Poses are perturbed on SO(3) × R³: ``R̃ = R Exp(ε_ω)`` (right, i.e. body frame) and
 ``t̃ = t + ε_t``, with ``ε = std(t)·scale·z`` and ``z ~ N(0, I₆)``. The network's raw output

@@ -1,4 +1,4 @@
-"""The VN point-cloud encoder and its SE(3)-equivariant latent (DESIGN §3).
+"""The VN point-cloud encoder and its SE(3)-equivariant latent (docs/design.md#the-model).
 
 ``VNEncoder`` maps a cloud ``(B, N, 3)`` to D latent vectors ``(B, D, 3)``, exactly
 SO(3)-equivariant about the origin. :func:`equivariant_latent` adds the centring trick,

@@ -1,4 +1,4 @@
-"""The score head: time embedding, feature MLP and decoder (DESIGN §3, §8).
+"""The score head: time embedding, feature MLP and decoder (docs/design.md#the-score-head).
 
 Inputs are the scene latent ``z_s (B, D, 3)``, the object latent ``z_o (B, D, 3)`` rendered at the
 noisy pose ``H̃ = (R̃, t̃)``, and the diffusion time. The head returns the raw score

@@ -13,7 +13,8 @@ from pathlib import Path
 
 from model.network.bundle import BundleError, resolve_bundle
 from model.data.objects import load_models
-from model.inference.estimator import ObjectCloud, PoseEstimator
+from model.inference.estimator import PoseEstimator
+from model.inference.types import ObjectCloud
 from model.inference.latent_cache import LatentCacheConfig, cached_table, default_cache_dir, table_file, table_label
 
 

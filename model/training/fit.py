@@ -32,13 +32,13 @@ from pathlib import Path
 import numpy as np
 
 MM = 1000.0
-# Measured on 2 CPU cores (2026-12-15): about 0.5 s to render a randomised image, about 5 head
-# steps of 1,024 poses per second on one thread; a GPU takes the head about 10× faster.
+# Rates on 2 CPU cores, from the ycbv fit (docs/training.md, "`ycbv`: the 21 YCB-Video objects"):
+# about 0.5 s to render a randomised image, about 5 head steps of 1,024 poses per second on one
+# thread; a GPU takes the head about 10× faster.
 RENDER_S_PER_IMAGE = 0.5
 HEAD_STEPS_PER_S = {"cpu": 5.0, "cuda": 50.0}
-# The ycbv fit of 2026-12-15 (21 objects, 2 CPU cores): tables 798 s (38 s an object), its
-# evaluation 841 s for 885 targets; the encode of the training clouds about 0.05 s each. A GPU is
-# taken as 10× faster for each.
+# The same fit's tables took 38 s an object and its evaluation 0.95 s a target; the encode of the
+# training clouds about 0.05 s each. A GPU is taken as 10× faster for each.
 TABLE_S_PER_OBJECT = 38.0
 EVAL_S_PER_TARGET = 0.95
 TARGETS_PER_IMAGE = 3.1
@@ -252,9 +252,10 @@ def _train(out: Path, start: Path, steps: int | None, budget_steps: int, device:
     source = BopScenes([train_root] * mask_draws, "train", corrupt_masks=True, clean=clean, seed=0)
     val = BopScenes(out / "data" / "val", "test", corrupt_masks=True, clean=clean, seed=1)
     if steps is None:
-        # Measured on 2026-12-15: with about 10,000 training clouds the held-out loss stopped
-        # falling after 2,000-6,000 steps of 1,024 poses and rose after that (the head learns the
-        # clouds); more images or mask draws pay where more steps do not.
+        # With about 10,000 training clouds the held-out loss stops falling after 2,000-6,000 steps
+        # of 1,024 poses and rises after that, as the head learns the clouds (docs/training.md,
+        # "`default`: the 10 bundled objects, refitted"): more images or mask draws pay where more
+        # steps do not.
         steps = int(np.clip(len(source.scenes) // 2, 200, budget_steps))
         print(f"fit: {len(source.scenes)} training clouds: {steps} head steps")
     head = out / "work" / "head"
@@ -268,8 +269,11 @@ def _train(out: Path, start: Path, steps: int | None, budget_steps: int, device:
 
 def evaluate_bundle(out: Path, device: str, splits: dict[str, Path], limit: int | None = None) -> dict[str, dict]:
     """summary.json of every split (name -> BOP root with a test split), written in OUT/eval/NAME."""
-    from model.inference.estimator import InferenceParams, PoseEstimator
-    from model.evaluation.run import plot_recall, run_evaluation, save_records, summarise
+    from model.inference.estimator import PoseEstimator
+    from model.inference.types import InferenceParams
+    from model.evaluation.records import save_records
+    from model.evaluation.report import plot_recall, summarise
+    from model.evaluation.run import run_evaluation
     from model.evaluation.pose_errors import recall_curve
     from model.inference.latent_cache import LatentCacheConfig, default_cache_dir
     from model.inference.pipeline import PRESETS
@@ -386,7 +390,8 @@ def run(args: argparse.Namespace) -> int:
     from model.network.bundle import resolve_bundle
     from model.network.checkpoint import checkpoint_paths
     from model.data.objects import MODELS_INFO, load_models, read_models_info
-    from model.inference.estimator import InferenceParams, bf16_is_fast
+    from model.inference.estimator import bf16_is_fast
+    from model.inference.types import InferenceParams
     from model.training.head_train import ship_tables
     from model.inference.latent_cache import LatentCacheConfig, tables_beside
 

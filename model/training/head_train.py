@@ -1,4 +1,4 @@
-"""Training stage 3: the score head alone, on frozen encoder latents (DESIGN §8).
+"""Training stage 3: the score head alone, on frozen encoder latents (docs/design.md#training-the-score-model).
 
 With the encoder in the loop a step renders and encodes every noisy pose: about 2 steps/s of
 32 poses on 2 cores. With the encoder frozen, each training scene is encoded once (a few clouds
@@ -26,7 +26,8 @@ from safetensors.torch import load_file, save_file
 
 from model.network.checkpoint import load_checkpoint
 from model.network.diffusion import dsm_loss, perturb, sample_times
-from model.inference.estimator import ObjectCloud, PoseEstimator
+from model.inference.estimator import PoseEstimator
+from model.inference.types import ObjectCloud
 from model.inference.latent_cache import (
     LatentCacheConfig, LatentTable, encoder_digest, posed_latents, table_file, table_label, tables_beside,
 )

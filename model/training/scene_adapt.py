@@ -4,9 +4,9 @@ The encoder of stages 1-2 learnt from one renderer's clouds with one noise model
 it has been frozen: the latent tables are its encodings of clean renders of each object. A scene
 cloud from another sensor (time of flight, an Xtion), or cut and grown by a segmenter's mask,
 lands farther from the table latent at its own true pose than the renders it learnt from did
-(measured on 2026-12-18: a mean normalised distance of 0.43 on the held-out sensor and backdrop
-against 0.21 on the project's own test split), and the head, which compares the two, errs by as
-much.
+(a mean normalised distance of 0.43 on the held-out sensor and backdrop against 0.21 on the
+project's own test split; docs/training.md, "A scene encoder adapted to sensors and masks"), and
+the head, which compares the two, errs by as much.
 
 This stage copies the encoder into ``ScoreModel.scene_encoder`` and trains that copy alone, on
 randomised renders with corrupted and cleaned masks, towards
@@ -14,12 +14,13 @@ randomised renders with corrupted and cleaned masks, towards
 - the DSM loss through the frozen head, with object latents from the frozen tables (what
   inference feeds the head), and
 - ``latent_weight`` × the distance from each scene latent to the table latent at its true pose,
-  normalised by that latent's spread (the latent-consistency term of stage 2, DESIGN §8).
+  normalised by that latent's spread (the latent-consistency term of stage 2,
+  docs/design.md#training-the-score-model).
 
 The object encoder, the head and so every shipped table stay as they were
 (:func:`~model.inference.latent_cache.encoder_digest` reads the object encoder only), and the scene cloud is
 drawn afresh from its target's points at every step. A step encodes ``scenes`` clouds forward and
-backward: about 1.5 s for 24 clouds of 512 points on 2 CPU cores (2026-12-18).
+backward: about 1.5 s for 24 clouds of 512 points on 2 CPU cores (docs/training.md).
 """
 from __future__ import annotations
 

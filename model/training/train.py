@@ -1,4 +1,4 @@
-"""Denoising score-matching training of the score model (paper §Training, DESIGN §3, §8).
+"""Denoising score-matching training of the score model (paper §Training; docs/design.md#training-the-score-model).
 
 One step: B scenes are encoded once; each gets ``noise_levels`` noisy copies of its ground-truth
 pose; the object is partially rendered at every noisy pose (per-sample threshold noise) and

@@ -30,11 +30,13 @@ from client import PoseClient
 from client.bop import read_scene
 from client.types import Frame, Timing
 from model.data.objects import load_models
-from model.inference.estimator import InferenceParams, ObjectCloud, PoseEstimator
+from model.inference.estimator import PoseEstimator
+from model.inference.types import InferenceParams, ObjectCloud
 from model.inference.latent_cache import with_shipped_tables
 from model.inference.pipeline import PRESETS, pipeline
+from model.evaluation.report import summarise
 from model.evaluation.run import (
-    DEFAULT_CHECKPOINT, add_cache_arguments, add_pipeline_arguments, cache_config, pipeline_of, run_evaluation, summarise,
+    DEFAULT_CHECKPOINT, add_cache_arguments, add_pipeline_arguments, cache_config, pipeline_of, run_evaluation,
 )
 
 from server import logs

@@ -249,7 +249,7 @@ class Scorer:
     metric points, ADD-S for declared-symmetric objects, the shape's symmetries for the others)."""
 
     def __init__(self, models: dict):
-        from model.evaluation.run import metric_points
+        from model.evaluation.pose_errors import metric_points
 
         self.models = models
         self.points = {k: metric_points(m.vertices) for k, m in models.items()}

@@ -48,13 +48,21 @@ def one_thread():
 def test_batch_peak_covers_one_encoder_chunk_and_grows_with_particles(one_thread):
     tool = load_tool()
     config = tiny()
-    estimator = PoseEstimator(ScoreModel(config), device="cpu", encoder_batch=4)
+    model = ScoreModel(config)
+    estimator = PoseEstimator(model, device="cpu", encoder_batch=4)
     obj = tool.sphere_object(points=512)
     tool.batch_peak(estimator, 2, obj)  # the object's one-off distance field stays out, as in the tool's table
     small, large = tool.batch_peak(estimator, 1, obj), tool.batch_peak(estimator, 32, obj)
-    # The stem's output for one chunk, (chunk, N, k, 3, stem) float32, is alive all at once.
+    # The stem on one chunk (VNLinearReLU.mean_over_neighbours) holds its input edge features,
+    # (chunk, N, k, 3, 3), while each neighbour's d·x' and |d|², (chunk, N, k, 2 stem), make its
+    # coefficients: float32, alive at once.
     e = config.encoder
-    stem = estimator.encoder_batch * config.cloud.points * e.knn * 3 * e.stem_channels * 4
-    assert small >= stem
+    chunk = torch.randn(estimator.encoder_batch, config.cloud.points, 3)
+    stem = chunk.shape[0] * config.cloud.points * e.knn * (3 * 3 + 2 * e.stem_channels) * 4
+    with torch.inference_mode():
+        encoded = tool.peak_allocated_bytes(lambda: model.encode(chunk))
+    assert encoded >= stem
+    # 32 particles' renders are encoded 4 clouds a call: the batch holds one chunk's encoding at least.
+    assert large >= encoded
     # 32 renders of (N, 3) against 1, and their latents: more particles, more memory.
     assert large > small

@@ -4,7 +4,8 @@ import torch
 import trimesh
 
 from model.network.config import tiny
-from model.inference.estimator import ObjectCloud, PoseEstimator
+from model.inference.estimator import PoseEstimator
+from model.inference.types import ObjectCloud
 from model.network.score_model import ScoreModel
 
 

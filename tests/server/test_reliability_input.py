@@ -308,7 +308,13 @@ def check_refusal(request: pb.EstimatePoseRequest, code: int, status) -> None:
     assert fields and all(f in status.message for f in fields)
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+# derandomize seeds the examples from a hash of each test, so that every run of `make test` sends
+# the same requests and passes or fails alike.
+SEEDED = settings(deadline=None, derandomize=True,
+                  suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+
+
+@settings(SEEDED, max_examples=60)
 @given(request=frames())
 def test_random_malformed_requests_get_an_error_or_a_result(small_server, stub, health, request):
     try:
@@ -327,7 +333,7 @@ tracking_options = st.builds(
     lost_fit_ratio=st.one_of(st.just(0.0), any_float))
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@settings(SEEDED, max_examples=25)
 @given(messages=st.lists(st.builds(pb.StreamEstimatePoseRequest, frame=frames(oversize=False),
                                    tracking=tracking_options), min_size=1, max_size=3))
 def test_random_malformed_stream_frames_get_one_answer_each(small_server, stub, health, messages):

@@ -3,7 +3,6 @@ the Prometheus metrics that show them."""
 from __future__ import annotations
 
 import threading
-import time
 
 import grpc
 import pytest
@@ -14,7 +13,9 @@ from service_helpers import Gate, frame_of, hold_model, render, scrape, wait_for
 
 def test_concurrent_clients_are_batched_together(make_server):
     clients = 4
-    server = make_server(max_queue_delay_ms=3000.0, max_batch_particles=4 * clients, max_particles=4)
+    # A delay far past the calls' 30 s timeout: an answer at all means the batch closed because it
+    # filled up (4 × 4 particles), never because the first frame waited its delay out.
+    server = make_server(max_queue_delay_ms=3_600_000.0, max_batch_particles=4 * clients, max_particles=4)
     view = render(server)
     results = [None] * clients
 
@@ -23,13 +24,11 @@ def test_concurrent_clients_are_batched_together(make_server):
             results[i] = c.estimate(frame_of(view, params=InferenceParams(particles=4, steps=3, seed=i)))
 
     threads = [threading.Thread(target=call, args=(i,)) for i in range(clients)]
-    start = time.monotonic()
     for t in threads:
         t.start()
     for t in threads:
-        t.join(30)
-    # The batch filled up (4 × 4 particles), so nobody waited out the 3 s delay.
-    assert time.monotonic() - start < 3.0
+        t.join(60)
+    assert all(r is not None for r in results), "a call was not answered: the batch did not close when full"
     assert all(r.timing.batch_requests == clients and r.timing.batch_particles == 16 for r in results)
     m = scrape(server)
     assert m[("particlepose_batch_requests_count", ())] == 1
@@ -56,6 +55,15 @@ def test_a_full_queue_answers_resource_exhausted_with_a_retry_delay(make_server)
     assert m[("particlepose_errors_total", (("code", "RESOURCE_EXHAUSTED"), ("method", "EstimatePose")))] == 1
 
 
+def assert_the_dropped_one_never_ran(gate, stub, request, running) -> None:
+    """Release the held batch; one worker takes the queue in order, so a frame sent now runs after
+    anything left of a dropped one: only the held request and this one reach the model."""
+    gate.release.set()
+    running.result()
+    stub.EstimatePose(request, timeout=30)
+    assert gate.ran == [1, 1]
+
+
 def test_a_request_past_its_deadline_leaves_the_queue_unrun(make_server):
     server = make_server(max_queue_delay_ms=0.0)
     gate, stub, request, running = hold_model(server)
@@ -63,10 +71,7 @@ def test_a_request_past_its_deadline_leaves_the_queue_unrun(make_server):
         stub.EstimatePose(request, timeout=0.5)
     assert e.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
     wait_for(lambda: server.batcher.queued == 0)
-    gate.release.set()
-    running.result()
-    time.sleep(0.2)
-    assert gate.ran == [1]  # only the first request reached the model
+    assert_the_dropped_one_never_ran(gate, stub, request, running)
 
 
 def test_a_cancelled_request_leaves_the_queue(make_server):
@@ -76,10 +81,7 @@ def test_a_cancelled_request_leaves_the_queue(make_server):
     wait_for(lambda: server.batcher.queued == 1)
     doomed.cancel()
     wait_for(lambda: server.batcher.queued == 0)
-    gate.release.set()
-    running.result()
-    time.sleep(0.2)
-    assert gate.ran == [1]
+    assert_the_dropped_one_never_ran(gate, stub, request, running)
 
 
 def test_a_failing_batch_answers_internal_and_the_server_goes_on(make_server):

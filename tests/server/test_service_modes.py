@@ -16,8 +16,9 @@ from client.api import PoseServiceError
 from client.convert import result_to_dict
 from client.types import Frame, Intrinsics, ObjectQuery
 from model.data.pointcloud import backproject
-from model.inference.estimator import EstimationRequest, EstimationResult, Hypothesis, PoseMode, WarmStart
-from model.inference.estimator import InferenceParams as EngineParams
+from model.inference.types import EstimationRequest, EstimationResult, Hypothesis, PoseMode, WarmStart
+from model.inference.types import InferenceParams as EngineParams
+from particlepose.bench.frames import View, render_view
 from server.settings import ConfigError, ServerConfig
 from server.tracking import Track
 from service_helpers import BOX, CAMERA, CYLINDER, INTRINSICS, box_pose, frame_of, render, two_objects
@@ -84,26 +85,37 @@ def test_a_tolerance_not_finite_or_not_positive_stops_the_server_naming_it(base_
         dataclasses.replace(base_config, **{name: value})
 
 
-def test_a_track_keeps_the_modes_indistinguishable_from_the_first_whatever_max_modes_returned():
+def test_a_track_keeps_the_modes_indistinguishable_from_the_first_of_every_mode_the_result_holds():
     def hyp(z: float) -> Hypothesis:
         return Hypothesis(np.eye(3), np.array([0.0, 0.0, z]), 1.0, 1.0, 0.01, 3.0, 1, 0)
 
-    # max_modes = 1 returned the first mode alone; its twin at z = 0.7 was found all the same.
-    result = EstimationResult([hyp(0.5)], "joint", "denoising_error", 0, 0.0, modes=[PoseMode(hyp(0.5), 3, ())],
-                              twins=[hyp(0.7)])
-    track = Track.of(result, (1.0,))
-    assert track.t[2] == 0.5 and [t[2] for _, t in track.others] == [0.7] and track.camera == (1.0,)
+    # The first mode fits as well as the third (z = 0.7), not as the second; a response cut to
+    # max_modes = 1 leaves both out, the track reads them from the result.
+    modes = [PoseMode(hyp(0.5), 3, (2,)), PoseMode(hyp(0.6), 2, ()), PoseMode(hyp(0.7), 1, (0,))]
+    result = EstimationResult([hyp(0.5)], "joint", "denoising_error", 0, 0.0, modes=modes)
+    track = Track.of(result, CAMERA)
+    assert track.t[2] == 0.5 and [t[2] for _, t in track.others] == [0.7] and track.camera == CAMERA
 
 
-def test_the_engine_finds_the_twins_of_the_first_mode_beyond_max_modes(server):
-    view = render(server)
-    scene = backproject(view.depth_mm.astype(np.float32) / 1000, view.mask, CAMERA)
-    every, one = (server.estimator.estimate(EstimationRequest(scene, server.objects[BOX].cloud,
-                                                              EngineParams(particles=12, steps=6, seed=3, max_modes=m)))
-                  for m in (0, 1))
-    assert len(one.modes) == 1 and one.modes[0].indistinguishable_from == ()
-    twins = [every.modes[j].hypothesis for j in every.modes[0].indistinguishable_from]
-    assert [h.particle for h in one.twins] == [h.particle for h in twins] == [h.particle for h in every.twins]
+def face_on(server) -> View:
+    """The box seen square on its largest face: its half turns cast the same depth, so that the
+    first mode of FACE_ON's estimate has modes the depth cannot tell from it."""
+    return render_view(server.objects[BOX].model, np.eye(3), np.array([0.0, 0.0, 0.35]), CAMERA)
+
+
+FACE_ON = InferenceParams(particles=12, steps=6, seed=0)
+
+
+def test_a_response_cut_to_max_modes_flags_only_the_modes_it_keeps(server, client):
+    view = face_on(server)
+    every = client.estimate(frame_of(view, params=FACE_ON)).objects[0]
+    one = client.estimate(frame_of(view, params=dataclasses.replace(FACE_ON, max_modes=1))).objects[0]
+    assert len(every.modes) > 1 and every.modes[0].indistinguishable_from  # twins the cut leaves out
+    assert len(one.modes) == 1 and tuple(one.modes[0].indistinguishable_from) == ()
+    np.testing.assert_array_equal(one.modes[0].R, every.modes[0].R)
+    np.testing.assert_array_equal(one.modes[0].t, every.modes[0].t)
+    assert one.modes[0].support == every.modes[0].support
+    assert len(one.hypotheses) == len(every.hypotheses) == FACE_ON.particles  # max_modes cuts modes only
 
 
 def test_a_warm_start_gives_the_twins_one_particle_each_for_at_most_half_the_particles(server):
@@ -121,12 +133,32 @@ def test_a_warm_start_gives_the_twins_one_particle_each_for_at_most_half_the_par
     assert shifts == [0.0, 0.0, 0.0, 0.05, 0.1]
 
 
-def test_warm_starts_put_particles_around_the_indistinguishable_modes_too(server, client):
-    # Two frames tracked: the second starts around the first mode and its indistinguishable twins.
-    frames = [frame_of(render(server), params=PARAMS, request_id=f"f{k}") for k in range(2)]
+def test_warm_starts_put_particles_around_the_indistinguishable_modes_too(server, client, monkeypatch):
+    # Two frames tracked, the responses cut to one mode: the second frame starts around the first
+    # mode and the modes indistinguishable from it, which the first response left out.
+    seen = []
+    run = server.estimator.estimate_batch
+
+    def recording(requests):
+        results = run(requests)
+        seen.append((requests, results))
+        return results
+
+    monkeypatch.setattr(server.estimator, "estimate_batch", recording)
+    view = face_on(server)
+    params = dataclasses.replace(FACE_ON, max_modes=1)
+    frames = [frame_of(view, params=params, request_id=f"f{k}") for k in range(2)]
     results = list(client.stream(frames, TrackingOptions()))
     assert [r.objects[0].tracking for r in results] == ["initialised", "tracked"]
     assert results[1].objects[0].modes[0].hypothesis_rank == 1
+    assert len(results[0].objects[0].modes) == 1 and tuple(results[0].objects[0].modes[0].indistinguishable_from) == ()
+    (_, (first,)), ((warm,), _) = seen
+    twins = [first.modes[j].hypothesis for j in first.modes[0].indistinguishable_from]
+    assert twins and warm.warm_start is not None
+    assert len(warm.warm_start.others) == len(twins)
+    for (R, t), h in zip(warm.warm_start.others, twins):
+        np.testing.assert_array_equal(R, h.R)
+        np.testing.assert_array_equal(t, h.t)
 
 
 def test_a_camera_change_mid_stream_resets_the_tracks_and_the_frame_is_answered(server):

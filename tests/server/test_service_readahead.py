@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import queue
 import threading
-import time
+import types
 
 import pytest
 
 from client import TrackingOptions
 from client.convert import frame_to_proto, tracking_to_proto
 from client.stubs import pose_estimator_pb2 as pb
+from server import readahead
 from server.readahead import read_ahead
 from service_helpers import frame_of, raw_stub, render
 
@@ -47,8 +48,42 @@ def test_the_next_message_is_prepared_while_the_one_before_is_being_handled():
     assert [a.message for a in stream] == [1, 2]
 
 
-def test_the_reader_holds_at_most_one_message_beyond_the_one_being_handled():
+class WatchedSlots(threading.Semaphore):
+    """The reader's slots, recording how many messages the reader had read each time its wait for a
+    slot runs out: such a refusal is the reader's own sign that it is holding back."""
+
+    def __init__(self, value: int, read: list):
+        super().__init__(value)
+        self.read = read
+        self.refusals: queue.Queue = queue.Queue()
+
+    def acquire(self, blocking: bool = True, timeout: float | None = None) -> bool:
+        got = super().acquire(blocking, timeout)
+        if not got:
+            self.refusals.put(len(self.read))
+        return got
+
+    def read_when_refused(self, at_least: int) -> int:
+        """How many messages the reader had read when first refused a slot with ``at_least`` of them
+        read; the refusals before that one were waits for the consumer to take a message."""
+        try:
+            while (count := self.refusals.get(timeout=30)) < at_least:
+                pass
+        except queue.Empty:
+            raise AssertionError(f"the reader never waited for a slot, having read {self.read}") from None
+        return count
+
+
+def test_the_reader_holds_at_most_one_message_beyond_the_one_being_handled(monkeypatch):
     read = []
+    slots: list[WatchedSlots] = []
+
+    def watched(value: int) -> WatchedSlots:
+        slots.append(WatchedSlots(value, read))
+        return slots[-1]
+
+    # server.readahead's own view of threading, so that no other code's semaphores are watched
+    monkeypatch.setattr(readahead, "threading", types.SimpleNamespace(**{**vars(threading), "Semaphore": watched}))
 
     def messages():
         for k in range(5):
@@ -57,11 +92,10 @@ def test_the_reader_holds_at_most_one_message_beyond_the_one_being_handled():
 
     stream = read_ahead(messages(), lambda m: m)
     assert next(stream).message == 0
-    time.sleep(0.3)  # time enough for a reader that would run on
-    assert read == [0, 1]
+    # A reader that would run on is refused no slot before reading a third message, if ever.
+    assert slots[0].read_when_refused(2) == 2 and read == [0, 1]
     assert next(stream).message == 1
-    time.sleep(0.3)
-    assert read == [0, 1, 2]
+    assert slots[0].read_when_refused(3) == 3 and read == [0, 1, 2]
     assert [a.message for a in stream] == [2, 3, 4]
 
 

@@ -249,7 +249,7 @@ def test_the_response_gives_the_share_of_the_cloud_the_second_look_left_out(make
     # The preset's second look, and no mask cleaning before it.
     server = make_server(second_look=None, clean_masks=False)
     view = render(server)
-    run = server.estimator._estimate_batch
+    run = server.estimator.estimate_once
 
     def at_the_true_pose(batch):
         # The untrained test model's poses are anywhere: put every estimate at the true pose.
@@ -258,7 +258,7 @@ def test_the_response_gives_the_share_of_the_cloud_the_second_look_left_out(make
             res.hypotheses = [replace(h, R=view.R, t=view.t) for h in res.hypotheses]
         return results
 
-    server.estimator._estimate_batch = at_the_true_pose
+    server.estimator.estimate_once = at_the_true_pose
     depth = np.where(view.depth_mm > 0, view.depth_mm, 600).astype(np.uint16)  # a wall 60 cm away
     grown = binary_dilation(view.mask, iterations=4)  # a segmenter's grown mask takes in the wall
     wall_share = (grown & ~view.mask).sum() / grown.sum()

@@ -9,9 +9,9 @@ from client import Frame, InferenceParams, PoseClient, TrackingOptions
 from client.convert import frame_to_proto, tracking_to_proto
 from client.stubs import pose_estimator_pb2 as pb
 from model.data.pointcloud import backproject
-from model.inference.estimator import EstimationRequest
-from model.inference.estimator import InferenceParams as EngineParams
-from model.inference.estimator import WarmStart
+from model.inference.types import EstimationRequest
+from model.inference.types import InferenceParams as EngineParams
+from model.inference.types import WarmStart
 from service_helpers import BOX, CAMERA, box_pose, frame_of, raw_stub, render
 
 PARAMS = InferenceParams(particles=4, steps=6, seed=2)
@@ -92,7 +92,7 @@ def test_warm_start_off_mid_stream_forces_a_full_search(server):
 
 def test_warm_start_particles_start_around_the_given_pose(make_server):
     # Without the half turns, which would turn some particles over onto the box's twins
-    # (tests/model/test_refine.py); otherwise the shared server's settings.
+    # (tests/model/inference/test_refine.py); otherwise the shared server's settings.
     server = make_server(icp="flips=0")
     view = render(server)
     R, t = box_pose()

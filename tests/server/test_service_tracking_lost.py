@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 
 from client import InferenceParams, PoseClient, TrackingOptions
 from model.data.pointcloud import CameraIntrinsics
-from model.inference.estimator import EstimationResult, Hypothesis
+from model.inference.types import EstimationResult, Hypothesis, PoseMode
 from server.app import PoseServer
 from server.settings import ServerConfig
 from particlepose.bench.frames import moving_sequence, pose_errors, render_view, view_frame
@@ -29,7 +29,8 @@ def hypothesis(fit: float, score: float) -> Hypothesis:
 
 
 def result(fit: float, score: float, whole_cloud_fit: float | None = None) -> EstimationResult:
-    return EstimationResult([hypothesis(fit, score)], "joint", "denoising_error", 0, 0.0,
+    h = hypothesis(fit, score)
+    return EstimationResult([h], "joint", "denoising_error", 0, 0.0, modes=[PoseMode(h, 1, ())],
                             whole_cloud_fit=fit if whole_cloud_fit is None else whole_cloud_fit)
 
 
@@ -41,7 +42,7 @@ def result(fit: float, score: float, whole_cloud_fit: float | None = None) -> Es
 ])
 def test_a_warm_start_is_lost_when_it_fits_worse_than_the_ratio_or_scores_worse_when_asked(
         fit, score, score_ratio, fit_ratio, lost):
-    track = Track.of(result(0.002, 1.0), ())
+    track = Track.of(result(0.002, 1.0), CAMERA)
     assert is_lost(result(fit, score), track, score_ratio, fit_ratio) is lost
 
 
@@ -49,12 +50,12 @@ def test_the_fit_is_compared_on_whole_clouds_whatever_a_second_look_left_out():
     # The search's second look dropped background: 2 mm on the points it kept, 3.5 mm on the whole
     # cloud. A warm start (no second look) that fits the whole cloud as well is not lost.
     search = result(0.002, 1.0, whole_cloud_fit=0.0035)
-    track = Track.of(search, ())
+    track = Track.of(search, CAMERA)
     assert (track.reference_score, track.reference_fit) == (1.0, 0.0035)
     assert not is_lost(result(0.0036, 1.0), track, math.inf, 1.5)
     assert is_lost(result(0.006, 1.0), track, math.inf, 1.5)
     # A warm start carries the yardsticks of the track it continued on.
-    assert Track.of(result(0.0036, 1.0), (), continued=track).reference_fit == 0.0035
+    assert Track.of(result(0.0036, 1.0), CAMERA, continued=track).reference_fit == 0.0035
 
 
 @pytest.fixture(scope="module")

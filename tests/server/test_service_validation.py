@@ -1,6 +1,7 @@
 """Request checks: every refusal names its field; object problems stay on the object."""
 from __future__ import annotations
 
+import dataclasses
 import io
 import math
 
@@ -28,7 +29,7 @@ from server.validation import (
 )
 
 K = CameraIntrinsics(100.0, 100.0, 4.0, 3.0, 8, 6)
-DEFAULTS = Defaults(particles=4, steps=10, render_interval=1, selection="score", num_hypotheses=0)
+DEFAULTS = Defaults(particles=4, steps=10, render_interval=1, selection="score", num_hypotheses=0, max_modes=0)
 LIMITS = Limits(max_particles=16, max_steps=50, max_objects_per_request=4, max_batch_particles=32, min_scene_points=4)
 
 
@@ -72,7 +73,7 @@ def test_depth_unit_and_encoding_have_no_silent_default():
     assert fields(e.value) == ["depth.encoding", "depth.unit"]
 
 
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=25, deadline=None, derandomize=True)
 @given(arrays(np.bool_, (6, 8)), st.sampled_from(["png", "raw"]))
 def test_masks_round_trip_through_both_encodings(mask, encoding):
     np.testing.assert_array_equal(decode_mask(encode_mask(mask, encoding), K, "objects[0].mask"), mask)
@@ -100,12 +101,21 @@ def test_malformed_masks_are_refused_naming_the_field(mask, expected):
 
 
 def test_params_take_defaults_and_a_seed():
-    params = resolve_params(pb.InferenceParams(), DEFAULTS, LIMITS)
+    params, max_modes = resolve_params(pb.InferenceParams(), DEFAULTS, LIMITS)
     assert (params.particles, params.steps, params.render_interval, params.selection) == (4, 10, 1, "score")
-    assert params.num_hypotheses == 0
-    explicit = resolve_params(pb.InferenceParams(particles=8, selection=pb.SELECTION_RULE_LATENT, num_hypotheses=2,
-                                                 seed=7), DEFAULTS, LIMITS)
+    assert params.num_hypotheses == 0 and max_modes == 0
+    explicit, _ = resolve_params(pb.InferenceParams(particles=8, selection=pb.SELECTION_RULE_LATENT, num_hypotheses=2,
+                                                    seed=7), DEFAULTS, LIMITS)
     assert (explicit.particles, explicit.selection, explicit.num_hypotheses, explicit.seed) == (8, "latent", 2, 7)
+
+
+def test_max_modes_takes_the_servers_default_where_zero_and_a_negative_count_is_refused_naming_it():
+    assert resolve_params(pb.InferenceParams(), dataclasses.replace(DEFAULTS, max_modes=3), LIMITS)[1] == 3
+    assert resolve_params(pb.InferenceParams(max_modes=2), dataclasses.replace(DEFAULTS, max_modes=3), LIMITS)[1] == 2
+    with pytest.raises(RequestError) as e:
+        resolve_params(pb.InferenceParams(max_modes=-1), DEFAULTS, LIMITS)
+    assert e.value.code == grpc.StatusCode.INVALID_ARGUMENT
+    assert fields(e.value) == ["params.max_modes"]
 
 
 def test_params_beyond_limits_are_all_reported():
@@ -117,7 +127,7 @@ def test_params_beyond_limits_are_all_reported():
 
 
 def test_tracking_options_take_the_servers_defaults_where_zero_and_refuse_bad_ratios():
-    params = resolve_params(pb.InferenceParams(steps=40), DEFAULTS, LIMITS)
+    params, _ = resolve_params(pb.InferenceParams(steps=40), DEFAULTS, LIMITS)
     defaults = TrackingDefaults(start_time=0.15, lost_score_ratio=math.inf, lost_fit_ratio=1.5)
     settings_ = resolve_tracking(pb.TrackingOptions(warm_start=True), params, defaults, LIMITS)
     # The steps follow the full search's step density: ceil(0.15 × 40).

@@ -181,7 +181,7 @@ def test_object_cloud_uses_face_centroids_and_normals(models):
 def test_a_coarse_mesh_gets_points_all_over_its_surface_not_its_few_centroids():
     import trimesh
 
-    from model.inference.estimator import ObjectCloud
+    from model.inference.types import ObjectCloud
 
     box = trimesh.creation.box((0.06, 0.04, 0.03))  # 12 faces, as a CAD export gives
     obj = make_object(1, "box", box.vertices, box.faces)

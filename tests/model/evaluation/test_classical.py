@@ -11,7 +11,7 @@ from model.data.depth_render import Plane, PosedMesh, render
 from model.data.generate import DEFAULT_OBJECTS
 from model.data.objects import load_models
 from model.data.pointcloud import CameraIntrinsics
-from model.inference.estimator import EstimationRequest, InferenceParams, ObjectCloud
+from model.inference.types import EstimationRequest, InferenceParams, ObjectCloud
 from model.evaluation import classical
 from model.evaluation.pose_errors import pose_error
 from model.se3 import so3_exp

@@ -14,7 +14,7 @@ from particlepose.commands import main as cli
 from model.network.config import tiny
 from model.data.bop import iter_targets
 from model.data.objects import load_models
-from model.evaluation.run import TargetResult, load_records, read_csv, write_csv
+from model.evaluation.records import TargetResult, load_records, read_csv, write_csv
 from model.evaluation.mode_recall import RECALL_AT, mode_summary, target_modes, without_near_symmetry, write_modes_csv
 from model.evaluation.pose_errors import ACC_THRESHOLD, pose_error
 from model.inference.modes import ModeConfig, ModeShape

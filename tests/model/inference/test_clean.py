@@ -257,7 +257,7 @@ def test_the_support_planes_ransac_is_the_loop_it_replaces():
     all tie: the first of them wins), a wall with fewer, and more points exactly at their tolerance
     of it (not within it: the wall would win if they were), a repeated point (degenerate triples)
     and outliers."""
-    from model.inference.clean import _ransac
+    from model.inference.clean.plane import ransac
 
     def loop(points, tolerance, rng, iterations):
         best, best_count = None, 0
@@ -284,6 +284,6 @@ def test_the_support_planes_ransac_is_the_loop_it_replaces():
     tolerance = np.full(len(points), 0.005)
     tolerance[len(floor) + len(wall):][:len(edge)] = edge[:, 0] - 0.5  # the wall's distance, exactly
     for seed in range(20):
-        got = _ransac(points, tolerance, np.random.default_rng(seed), 64)
+        got = ransac(points, tolerance, np.random.default_rng(seed), 64)
         want = loop(points, tolerance, np.random.default_rng(seed), 64)
         assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])

@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from model.data.objects import load_models
-from model.inference.estimator import EstimationRequest, InferenceParams, ObjectCloud, PoseEstimator
+from model.inference.estimator import PoseEstimator
+from model.inference.types import EstimationRequest, InferenceParams, ObjectCloud
 from model.evaluation.run import DEFAULT_CHECKPOINT
 from model.inference.latent_cache import LatentCacheConfig
 from model.inference.refine import RefineConfig, icp

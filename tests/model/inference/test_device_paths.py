@@ -10,7 +10,8 @@ from fake_device import DEVICE, FakeDevice, OnDevice
 
 from model.data.pointcloud import CameraIntrinsics
 from model.data.objects import load_models
-from model.inference.estimator import EstimationRequest, InferenceParams, ObjectCloud, PoseEstimator
+from model.inference.estimator import PoseEstimator
+from model.inference.types import EstimationRequest, InferenceParams, ObjectCloud
 from model.evaluation.run import DEFAULT_CHECKPOINT
 from model.inference.latent_cache import LatentCacheConfig
 from model.inference.verify import DepthView

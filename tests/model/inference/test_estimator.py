@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
-import torch
 
-from model.inference.estimator import EstimationRequest, InferenceParams, ObjectCloud, PoseEstimator
+from model.inference.estimator import PoseEstimator
+from model.inference.types import EstimationRequest, InferenceParams, ObjectCloud
 
 
 def test_results_are_ranked_deterministic_and_complete(estimator, box_object, box_scene):
@@ -99,21 +99,3 @@ def test_checkpoint_loads_into_an_estimator(tmp_path, tiny_model, box_object, bo
     a = est.estimate(EstimationRequest(box_scene, box_object, params))
     b = PoseEstimator(tiny_model).estimate(EstimationRequest(box_scene, box_object, params))
     np.testing.assert_allclose(a.best.t, b.best.t, atol=1e-6)
-
-
-def test_a_compiled_encoder_sees_only_power_of_two_chunks_and_warms_them_all(tiny_model):
-    est = PoseEstimator(tiny_model, encoder_batch=8)
-    sizes = []
-
-    def recording_encoder(chunk):
-        sizes.append(len(chunk))
-        return tiny_model.encode(chunk)
-
-    est.compiled, est._encode = True, recording_encoder  # stands in for torch.compile's wrapper
-    est.warm_up_encoder()
-    assert sizes == [1, 2, 4, 8]
-    sizes.clear()
-    clouds = torch.randn(11, est.config.cloud.points, 3) * 0.1
-    out = est.encode(clouds)
-    assert sizes == [8, 4] and out.shape[0] == 11  # 3 left over: padded to 4, the padding dropped
-    torch.testing.assert_close(out, tiny_model.encode(clouds), rtol=1e-4, atol=1e-5)

@@ -9,7 +9,8 @@ import trimesh
 
 from particlepose.commands import main as cli
 from model.data.objects import load_models, make_object, save_models
-from model.inference.estimator import EstimationRequest, InferenceParams, ObjectCloud, PoseEstimator
+from model.inference.estimator import PoseEstimator
+from model.inference.types import EstimationRequest, InferenceParams, ObjectCloud
 from model.network.checkpoint import save_checkpoint
 from model.inference.latent_cache import (
     BuildProgress, DirectionGrid, LatentCacheConfig, fibonacci_sphere, posed_latents, tables_beside,
@@ -44,7 +45,8 @@ def test_fibonacci_directions_are_unit_and_evenly_spread():
 def test_lookup_at_a_table_direction_equals_render_and_encode(tiny_model, box_object):
     est = PoseEstimator(tiny_model, latent_cache=SMALL)
     table = est.prepare(box_object)
-    points, normals = est._object_tensors(box_object)
+    samples = est.objects.samples(box_object)
+    points, normals = samples.points, samples.normals
     unit = est.config.cloud.unit_m
     R = random_rotation(5, torch.Generator().manual_seed(3))
     camera = torch.tensor([0.2, -0.1, -1.4])
@@ -203,7 +205,7 @@ def test_the_shipped_tables_match_the_bundled_model_and_objects():
     """After a change of the encoder or a mesh, rerun tools/ship_tables.py (else every server
     start would encode all tables again)."""
     from model.data.objects import load_models
-    from model.inference.estimator import ObjectCloud
+    from model.inference.types import ObjectCloud
     from model.evaluation.run import DEFAULT_CHECKPOINT
 
     est = PoseEstimator.from_checkpoint(DEFAULT_CHECKPOINT, latent_cache=LatentCacheConfig())

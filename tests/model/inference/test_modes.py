@@ -12,7 +12,8 @@ from scipy.spatial.transform import Rotation
 from model.network.config import tiny
 from model.data.objects import ContinuousSymmetry, make_object
 from model.data.pointcloud import CameraIntrinsics
-from model.inference.estimator import EstimationRequest, InferenceParams, ObjectCloud, PoseEstimator
+from model.inference.estimator import PoseEstimator
+from model.inference.types import EstimationRequest, InferenceParams, ObjectCloud
 from model.inference.modes import Mode, ModeConfig, ModeShape, find_modes, first_modes, group, indistinguishable
 from model.network.score_model import ScoreModel
 from model.inference.verify import DepthView
@@ -324,19 +325,18 @@ def request(scene, obj, view=None, **params):
 
 @pytest.fixture(scope="module")
 def estimated(engine, view):
-    """One sampler run for three requests of the same particles: every hypothesis, only the best
-    one, and only the first mode."""
+    """One sampler run for two requests of the same particles: every hypothesis, and only the best
+    one."""
     mesh = trimesh.creation.box((0.10, 0.06, 0.04))  # conftest's box_object and box_scene
     points, faces = trimesh.sample.sample_surface(mesh, 600, seed=0)
     obj = ObjectCloud(points.astype(np.float32), mesh.face_normals[faces].astype(np.float32))
     scene = obj.points[obj.normals[:, 2] < 0] + np.array([0.01, -0.02, 0.7], dtype=np.float32)
-    whole, one, cut = engine.estimate_batch([request(scene, obj, view), request(scene, obj, view, num_hypotheses=1),
-                                             request(scene, obj, view, max_modes=1)])
-    return obj, whole, one, cut
+    whole, one = engine.estimate_batch([request(scene, obj, view), request(scene, obj, view, num_hypotheses=1)])
+    return obj, whole, one
 
 
 def test_the_engines_modes_are_find_modes_of_every_ranked_particle(engine, estimated):
-    obj, result, _, _ = estimated
+    obj, result, _ = estimated
     hyps = result.hypotheses
     assert len(hyps) == 10
     violation = np.array([h.free_space_violation for h in hyps])
@@ -361,8 +361,8 @@ def test_the_engines_modes_are_find_modes_of_every_ranked_particle(engine, estim
     assert ranks == sorted(ranks)
 
 
-def test_modes_cover_every_particle_when_the_hypotheses_are_cut_and_max_modes_cuts_the_modes(estimated):
-    _, whole, one, cut = estimated
+def test_modes_cover_every_particle_when_the_hypotheses_are_cut_and_first_modes_cuts_the_modes(estimated):
+    _, whole, one = estimated
     assert len(one.hypotheses) == 1
     assert sum(m.support for m in one.modes) == 10  # from all the particles, not the one returned
     np.testing.assert_array_equal(one.modes[0].hypothesis.R, one.hypotheses[0].R)
@@ -373,16 +373,12 @@ def test_modes_cover_every_particle_when_the_hypotheses_are_cut_and_max_modes_cu
         np.testing.assert_allclose(a.hypothesis.R, b.hypothesis.R, atol=1e-5)
         np.testing.assert_allclose(a.hypothesis.t, b.hypothesis.t, atol=1e-5)
     assert len(whole.modes) > 1
-    assert len(cut.hypotheses) == 10 and len(cut.modes) == 1
-    assert cut.modes[0].support == whole.modes[0].support
-    assert cut.modes[0].indistinguishable_from == ()
-    np.testing.assert_allclose(cut.modes[0].hypothesis.R, whole.modes[0].hypothesis.R, atol=1e-5)
-
-
-def test_negative_max_modes_is_refused_naming_it():
-    with pytest.raises(ValueError, match="max_modes"):
-        InferenceParams(max_modes=-1)
-    assert InferenceParams(max_modes=0).max_modes == 0
+    # What a response that asks for one mode keeps (server.servicer): the first, flagged alone.
+    cut = first_modes(whole.modes, 1)
+    assert len(cut) == 1 and len(whole.hypotheses) == 10
+    assert cut[0].support == whole.modes[0].support
+    assert cut[0].indistinguishable_from == ()
+    np.testing.assert_allclose(cut[0].hypothesis.R, whole.modes[0].hypothesis.R, atol=1e-5)
 
 
 def test_the_engine_groups_by_its_config_and_the_objects_shape(tiny_model, box_object, box_scene):

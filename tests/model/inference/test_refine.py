@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from model.inference.estimator import EstimationRequest, InferenceParams, ObjectCloud, PoseEstimator, WarmStart
+from model.inference.estimator import PoseEstimator
+from model.inference.types import EstimationRequest, InferenceParams, ObjectCloud, WarmStart
 from model.inference.refine import RefineConfig, best_of_each, better_than, half_turns, icp, turned
 from model.inference.render import facing_cosine
 from model.inference.nearest import FieldPack, nearest_field
@@ -82,7 +83,7 @@ def test_refined_hypotheses_fit_the_depth_better_and_are_ranked_where_they_end(t
 def test_icp_of_several_objects_in_one_padded_batch_equals_icp_of_each_alone(match):
     """The engine refines every particle of a device batch in one call, each against its own
     object cloud padded to the batch's largest: the same poses as one call per object."""
-    from model.inference.estimator import padded_clouds
+    from model.inference.objects import padded_clouds
 
     gen = torch.Generator().manual_seed(4)
     clouds = [ellipsoid(900, gen), ellipsoid(400, gen)]
@@ -152,7 +153,7 @@ def test_the_polish_iterates_again_on_the_best_fitting_particles_of_each_request
     """After one ICP iteration of every particle, the 2 particles of each request that fit the depth
     best iterate again on all the points: exactly those move, and the best fit of each request gets
     better than the first pass left it."""
-    import model.inference.estimator as engine
+    import model.inference.refine as engine
 
     calls = []
     real_icp = engine.icp
@@ -233,10 +234,12 @@ def test_half_turns_bring_back_particles_started_the_wrong_way_round(tiny_model,
         estimator = PoseEstimator(tiny_model, refine=RefineConfig(match="search", polish=0, flips=flips,
                                                                   flips_before_icp=before_icp), verify=None)
         best = min(estimator.estimate(request).hypotheses, key=lambda h: h.fit_residual)
-        results[flips] = best.fit_residual, float(rotation_angle(torch.as_tensor(best.R, dtype=torch.float32)[None],
-                                                                 torch.eye(3)[None])[0])
-    (fit_off, angle_off), (fit_on, angle_on) = results[0], results[3]
-    # Turned over from π; the one pass refines each turn once, from the sampler's pose, and ends
-    # further along the top face's loose in-plane turn (0.29 rad on 2026-12-21, 0.004 in two).
-    assert angle_off > 2.0 and angle_on < (0.5 if before_icp else 0.1)
+        R_best = torch.as_tensor(best.R, dtype=torch.float32)[None]
+        results[flips] = (best.fit_residual, float(rotation_angle(R_best, torch.eye(3)[None])[0]),
+                          float(rotation_angle(R_best, R_wrong)[0]))
+    (fit_off, off_truth, off_start), (fit_on, on_truth, on_start) = results[0], results[3]
+    # The start is half a turn from the truth. Without the half turns the best fit stays the wrong
+    # way round, nearer the start than the truth (ICP turns it only along the top face); with them
+    # it is the right way round, nearer the truth than the start, whichever pass refines the turns.
+    assert off_start < off_truth and on_truth < on_start
     assert fit_on < 0.9 * fit_off

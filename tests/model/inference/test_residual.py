@@ -43,8 +43,9 @@ def test_the_residual_follows_the_pose_and_ranks_the_true_pose_first():
 
 def test_each_object_gets_one_distance_field_and_one_table_however_many_requests(tiny_model, box_object, box_scene,
                                                                                   monkeypatch, tmp_path):
-    from model.inference import estimator as engine
-    from model.inference.estimator import EstimationRequest, InferenceParams, PoseEstimator
+    from model.inference import objects as engine
+    from model.inference.estimator import PoseEstimator
+    from model.inference.types import EstimationRequest, InferenceParams
     from model.inference.latent_cache import LatentCacheConfig
 
     built = []
@@ -54,4 +55,4 @@ def test_each_object_gets_one_distance_field_and_one_table_however_many_requests
     params = InferenceParams(particles=3, steps=4, seed=1)
     est.estimate_batch([EstimationRequest(box_scene, box_object, params)] * 2)
     est.estimate(EstimationRequest(box_scene, box_object, params))
-    assert len(built) == 1 and len(est._tables) == 1
+    assert len(built) == 1 and len(est.objects.tables) == 1

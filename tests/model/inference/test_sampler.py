@@ -5,7 +5,7 @@ import torch
 
 from model.network.config import DiffusionConfig, tiny
 from model.network.encoder import equivariant_latent
-from model.inference.estimator import EstimationRequest, InferenceParams
+from model.inference.types import EstimationRequest, InferenceParams
 from model.inference.render import partial_render
 from model.inference.sampler import SamplerConfig, initial_particles, langevin, step_noise
 from model.se3 import random_rotation, rotation_angle, so3_exp, so3_log, transform_points

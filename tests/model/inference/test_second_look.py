@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from model.inference.estimator import EstimationRequest, InferenceParams, PoseEstimator
+from model.inference.estimator import PoseEstimator
+from model.inference.types import EstimationRequest, InferenceParams
 from model.inference.residual import diameter, distance_field
 from model.inference.second_look import SecondLookConfig, explained, second_cloud
 from model.se3 import so3_exp
@@ -73,7 +74,7 @@ def test_the_estimator_looks_again_at_the_points_its_best_poses_explain(tiny_mod
                 EstimationRequest(box_scene, box_object, params)]
     estimator = PoseEstimator(tiny_model, second_look=SecondLookConfig())
     runs = []
-    run = estimator._estimate_batch
+    run = estimator.estimate_once
 
     def first_estimate_at_the_truth(batch):
         # The untrained model's poses are anywhere: put the first run's at the true pose.
@@ -84,7 +85,7 @@ def test_the_estimator_looks_again_at_the_points_its_best_poses_explain(tiny_mod
                 res.hypotheses = [dataclasses.replace(h, R=truth[0], t=truth[1]) for h in res.hypotheses]
         return results
 
-    monkeypatch.setattr(estimator, "_estimate_batch", first_estimate_at_the_truth)
+    monkeypatch.setattr(estimator, "estimate_once", first_estimate_at_the_truth)
     first, second = estimator.estimate_batch(requests)
     assert len(runs) == 2 and len(runs[1]) == 1  # only the cloud with background ran again
     np.testing.assert_array_equal(runs[1][0], box_scene)  # every box point kept, the background gone
@@ -93,8 +94,8 @@ def test_the_estimator_looks_again_at_the_points_its_best_poses_explain(tiny_mod
     assert first.seconds > 0 and set(first.stage_seconds) >= {"steps", "encode"}
     # The second look's residuals leave the background out; the whole-cloud fit, which a track
     # compares with the next frame's, counts it (each of its points at the cap).
-    assert first.whole_cloud_fit == pytest.approx(estimator._whole_cloud_fit(requests[0], first.best), abs=1e-9)
-    assert first.whole_cloud_fit > estimator._whole_cloud_fit(requests[1], first.best) + 1e-4
+    assert first.whole_cloud_fit == pytest.approx(estimator.whole_cloud_fit(requests[0], first.best), abs=1e-9)
+    assert first.whole_cloud_fit > estimator.whole_cloud_fit(requests[1], first.best) + 1e-4
 
 
 def test_without_a_second_look_the_whole_cloud_fit_is_the_best_poses_own(tiny_model, box_object, box_scene):
@@ -104,14 +105,14 @@ def test_without_a_second_look_the_whole_cloud_fit_is_the_best_poses_own(tiny_mo
     assert result.second_look_dropped == 0.0
     assert result.whole_cloud_fit == result.best.fit_residual
     # Measured again the way the estimate sampled the cloud, it is the same number.
-    assert estimator._whole_cloud_fit(request, result.best) == pytest.approx(result.best.fit_residual, rel=1e-5)
+    assert estimator.whole_cloud_fit(request, result.best) == pytest.approx(result.best.fit_residual, rel=1e-5)
 
 
 def test_without_a_second_look_the_estimator_runs_once(tiny_model, box_object, box_scene, monkeypatch):
     estimator = PoseEstimator(tiny_model)
     calls = []
-    run = estimator._estimate_batch
-    monkeypatch.setattr(estimator, "_estimate_batch", lambda batch: calls.append(1) or run(batch))
+    run = estimator.estimate_once
+    monkeypatch.setattr(estimator, "estimate_once", lambda batch: calls.append(1) or run(batch))
     far = np.concatenate([box_scene, box_scene[:150] + np.float32(0.3)])
     result = estimator.estimate(EstimationRequest(far, box_object, InferenceParams(particles=4, steps=3)))
     assert calls == [1] and result.second_look_dropped == 0.0
@@ -120,7 +121,8 @@ def test_without_a_second_look_the_estimator_runs_once(tiny_model, box_object, b
 @pytest.mark.parametrize("light", [True, False])
 def test_a_light_warm_start_leaves_out_the_second_look_and_the_polish(tiny_model, box_object, box_scene, monkeypatch,
                                                                       light):
-    import model.inference.estimator as engine
+    import model.inference.refine as engine
+    from model.inference.types import WarmStart
 
     truth = np.eye(3), np.array([0.01, -0.02, 0.7])
     background = box_scene[:150] + np.array([0.0, 0.0, 0.3], dtype=np.float32)
@@ -130,7 +132,7 @@ def test_a_light_warm_start_leaves_out_the_second_look_and_the_polish(tiny_model
     monkeypatch.setattr(engine, "icp", lambda *a: polishes.append(a[6].iterations == a[6].polish_iterations
                                                                    and a[6].scene_points == a[6].polish_scene_points)
                         or icp(*a))
-    run = estimator._estimate_batch
+    run = estimator.estimate_once
 
     def at_the_truth(batch):
         runs.append(len(batch))
@@ -139,10 +141,10 @@ def test_a_light_warm_start_leaves_out_the_second_look_and_the_polish(tiny_model
             res.hypotheses = [dataclasses.replace(h, R=truth[0], t=truth[1]) for h in res.hypotheses]
         return results
 
-    monkeypatch.setattr(estimator, "_estimate_batch", at_the_truth)
+    monkeypatch.setattr(estimator, "estimate_once", at_the_truth)
     request = EstimationRequest(np.concatenate([box_scene, background]), box_object,
                                 InferenceParams(particles=4, steps=3, seed=1),
-                                warm_start=engine.WarmStart(truth[0], truth[1], 0.15, 1))
+                                warm_start=WarmStart(truth[0], truth[1], 0.15, 1))
     result = estimator.estimate(request)
     assert (runs, result.second_look_dropped == 0.0) == (([1], True) if light else ([1, 1], False))
     assert any(polishes) is not light  # the polish's own settings reached ICP only for the full warm start

@@ -5,7 +5,8 @@ import trimesh
 
 from model.data.depth_render import Plane, PosedMesh, render
 from model.data.pointcloud import CameraIntrinsics, backproject
-from model.inference.estimator import EstimationRequest, InferenceParams, ObjectCloud, PoseEstimator
+from model.inference.estimator import PoseEstimator
+from model.inference.types import EstimationRequest, InferenceParams, ObjectCloud
 from model.se3 import so3_exp
 from model.inference.selection import verified
 from model.inference.verify import DepthView, VerifyConfig, free_space_violation
@@ -93,7 +94,7 @@ def test_the_engine_ranks_by_the_verified_key_when_the_request_has_its_depth(tin
 def test_the_check_of_several_objects_in_one_padded_batch_equals_each_alone(box, scene):
     """The objects of one frame are checked in one call, each particle against its own cloud
     padded to the largest with its padding marked invalid: the same fractions as one call each."""
-    from model.inference.estimator import padded_clouds
+    from model.inference.objects import padded_clouds
 
     _, points, normals = box
     depth, _ = scene

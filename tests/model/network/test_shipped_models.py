@@ -8,8 +8,10 @@ import pytest
 
 from model.network.bundle import bundled
 from particlepose.commands import main as cli
-from model.inference.estimator import InferenceParams, PoseEstimator
-from model.evaluation.run import run_evaluation, summarise
+from model.inference.estimator import PoseEstimator
+from model.inference.types import InferenceParams
+from model.evaluation.report import summarise
+from model.evaluation.run import run_evaluation
 from model.inference.latent_cache import LatentCacheConfig
 from model.inference.refine import RefineConfig
 from model.inference.verify import VerifyConfig

@@ -12,7 +12,7 @@ from safetensors.torch import load_file
 from model.network import bundle as bundle_module
 from model.network.bundle import BundleError, bundled, load_bundle, resolve_bundle
 from model.network.checkpoint import save_checkpoint
-from model.inference import estimator as engine
+from model.inference import objects as engine
 from particlepose.commands import main as cli
 from model.network.config import tiny
 from model.data.objects import make_object, save_models

@@ -8,7 +8,8 @@ import torch
 from model.network.checkpoint import load_checkpoint, save_checkpoint
 from particlepose.commands import main as cli
 from model.network.config import ModelConfig, tiny
-from model.inference.estimator import EstimationRequest, InferenceParams, PoseEstimator
+from model.inference.estimator import PoseEstimator
+from model.inference.types import EstimationRequest, InferenceParams
 from model.inference.latent_cache import LatentCacheConfig, encoder_digest
 from model.network.score_model import ScoreModel
 from model.training.scene_adapt import SceneAdaptConfig, adapt_scene_encoder, with_scene_encoder

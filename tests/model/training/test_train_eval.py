@@ -17,7 +17,8 @@ from particlepose.commands import main as cli
 from model.network.config import tiny
 from model.data.bop import iter_targets
 from model.data.objects import load_models
-from model.evaluation.run import load_records, read_csv, summarise, write_csv
+from model.evaluation.records import load_records, read_csv, write_csv
+from model.evaluation.report import summarise
 from model.evaluation.pose_errors import ACC_THRESHOLD, pose_error, recall
 from model.network.score_model import ScoreModel
 from model.training.train import TrainConfig, Trainer, fit, make_batch
@@ -296,7 +297,8 @@ def test_evaluate_with_mask_noise_corrupts_each_target_alike_on_every_run(datase
 
 def test_a_target_whose_mask_the_cleaning_empties_counts_as_failed(dataset, tmp_path, monkeypatch):
     import model.evaluation.run as evaluate
-    from model.inference.estimator import InferenceParams, PoseEstimator
+    from model.inference.estimator import PoseEstimator
+    from model.inference.types import InferenceParams
 
     calls = []
     real = evaluate.observed_cloud
