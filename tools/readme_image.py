@@ -12,8 +12,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import numpy as np
-
 from client.overlay import depth_image, draw_outlines
 from model.network.bundle import resolve_bundle
 from model.data.bop import iter_targets

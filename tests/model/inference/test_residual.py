@@ -43,13 +43,13 @@ def test_the_residual_follows_the_pose_and_ranks_the_true_pose_first():
 
 def test_each_object_gets_one_distance_field_and_one_table_however_many_requests(tiny_model, box_object, box_scene,
                                                                                   monkeypatch, tmp_path):
-    from model.inference import objects as engine
+    from model.inference import objects as object_store
     from model.inference.estimator import PoseEstimator
     from model.inference.types import EstimationRequest, InferenceParams
     from model.inference.latent_cache import LatentCacheConfig
 
     built = []
-    monkeypatch.setattr(engine, "distance_field", lambda points: built.append(1) or distance_field(points))
+    monkeypatch.setattr(object_store, "distance_field", lambda points: built.append(1) or distance_field(points))
     est = PoseEstimator(tiny_model, latent_cache=LatentCacheConfig(directions=64, cache_dir=tmp_path))
     est.prepare(box_object)
     params = InferenceParams(particles=3, steps=4, seed=1)

@@ -6,7 +6,6 @@ import torch
 
 from model.network.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from model.network.config import ModelConfig, cpu, load_config, paper, tiny
-from model.network.score_model import ScoreModel
 
 
 def outputs(model):

@@ -3,7 +3,6 @@ import json
 import shutil
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 import trimesh
@@ -12,7 +11,7 @@ from safetensors.torch import load_file
 from model.network import bundle as bundle_module
 from model.network.bundle import BundleError, bundled, load_bundle, resolve_bundle
 from model.network.checkpoint import save_checkpoint
-from model.inference import objects as engine
+from model.inference import objects as object_store
 from particlepose.commands import main as cli
 from model.network.config import tiny
 from model.data.objects import make_object, save_models
@@ -124,7 +123,7 @@ def test_a_generalist_fit_serves_objects_it_never_trained_on(tiny_bundle, tmp_pa
     shutil.copytree(tiny_bundle, start)
     ship_tables(start / "model", start / "objects", compile=False)  # the starting bundle's tables
     built = []
-    monkeypatch.setattr(engine, "build_table", lambda *a, **k: built.append(1) or build_table(*a, **k))
+    monkeypatch.setattr(object_store, "build_table", lambda *a, **k: built.append(1) or build_table(*a, **k))
     val = tmp_path / "val"
     assert cli(["make-dataset", "--objects", str(served), "--out", str(val), "--split", "test",
                 "--images-per-object", "1", "--seed", "3"]) == 0
