@@ -16,7 +16,8 @@ them again where the first estimate leaves part of the cloud unexplained.
 
 Every random draw of a request (scene subsampling, initial particles, Langevin noise) comes
 from a generator seeded by that request's own seed, so a result does not depend on which other
-requests shared its batch.
+requests shared its batch, up to float rounding: batched matrix products round differently for
+another batch size, and the Langevin steps amplify it (docs/service.md#memory-under-load).
 """
 from __future__ import annotations
 
