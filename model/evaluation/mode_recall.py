@@ -6,6 +6,11 @@ a resumed run and an old run's records are scored alike. Recall@k is the share o
 true pose (ADD(-S) below 0.1 diameters) is within the first k modes' poses; the oracle is the
 share with any right particle. A target whose first mode is wrong but whose truth lies in a mode
 flagged indistinguishable from the first is one where the depth could not have told, and said so.
+
+Set recall scores what a caller is told to act on: the first mode and every mode flagged
+indistinguishable from it (:func:`first_set`). It is the share of targets whose truth lies in that
+set, beside the set's mean size; ``sets.csv`` holds each target's set, so that any BOP scorer can
+compute it.
 """
 from __future__ import annotations
 
@@ -36,6 +41,17 @@ def target_modes(result: TargetResult, shape: ModeShape, rule: str,
     return order, find_modes(result.R[order], result.t[order], residual, violation, shape, config)
 
 
+def first_set(modes: list[Mode]) -> list[int]:
+    """The indices in ``modes`` (best first) of the set a caller must act on: the first mode and
+    every mode flagged indistinguishable from it, in rank order. Empty without modes.
+
+    >>> from model.inference.modes import Mode
+    >>> first_set([Mode((0, 3), (2,)), Mode((1,), ()), Mode((2,), (0,))])
+    [0, 2]
+    """
+    return [0, *sorted(set(modes[0].indistinguishable_from) - {0})] if modes else []
+
+
 def write_modes_csv(path: Path, results: list[TargetResult], shapes: dict[int, ModeShape], rule: str,
                     config: ModeConfig = ModeConfig()) -> None:
     """BOP results CSV with one row per mode, best first; ``score`` is 1 / (1 + the rule's key) of
@@ -51,6 +67,21 @@ def write_modes_csv(path: Path, results: list[TargetResult], shapes: dict[int, M
                 w.writerow(csv_row(r, i, float(key[i])))
 
 
+def write_sets_csv(path: Path, results: list[TargetResult], shapes: dict[int, ModeShape], rule: str,
+                   config: ModeConfig = ModeConfig()) -> None:
+    """BOP results CSV with one row per pose of each target's :func:`first_set`, in rank order,
+    scored as ``modes.csv`` scores them."""
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["scene_id", "im_id", "obj_id", "score", "R", "t", "time"])
+        for r in results:
+            order, modes = target_modes(r, shapes[r.obj_id], rule, config)
+            key = r.ranking_key(rule) * (MM if rule == "latent" else 1.0)
+            for j in first_set(modes):
+                i = order[modes[j].members[0]]
+                w.writerow(csv_row(r, i, float(key[i])))
+
+
 def without_near_symmetry(models: dict[int, ObjectModel], obj_ids: set[int]) -> set[int]:
     """The objects among ``obj_ids`` neither declared symmetric nor with a turn of their shape
     onto itself (:func:`~model.evaluation.shape_symmetry.shape_symmetries`)."""
@@ -60,16 +91,21 @@ def without_near_symmetry(models: dict[int, ObjectModel], obj_ids: set[int]) -> 
 def mode_summary(results: list[TargetResult], shapes: dict[int, ModeShape], plain: set[int], rule: str,
                  config: ModeConfig = ModeConfig()) -> dict:
     """summary.json's ``modes``: recall@1-3 and the oracle over targets, the mean count of modes,
+    set recall (:func:`first_set`) pooled over targets, averaged over objects and per object, with
+    the sets' mean size,
     how often a wrong first mode has the truth in a mode indistinguishable from it, and for the
     objects in ``plain`` (no near-symmetry) the share of targets whose first mode, and whose every
     mode, lists no indistinguishable mode."""
     hits = {k: [] for k in RECALL_AT}
     oracle, counts, first_wrong, told, first_empty, all_empty = [], [], 0, 0, [], []
+    sets: dict[int, list[tuple[bool, int]]] = {}  # object -> (truth in the set, set size) per target
     for r in results:
         order, modes = target_modes(r, shapes[r.obj_id], rule, config)
         right = [bool(r.errors[order[m.members[0]]] < ACC_THRESHOLD) for m in modes]
         for k in RECALL_AT:
             hits[k].append(any(right[:k]))
+        members = first_set(modes)
+        sets.setdefault(r.obj_id, []).append((any(right[j] for j in members), len(members)))
         oracle.append(bool((r.errors < ACC_THRESHOLD).any()))
         counts.append(len(modes))
         if modes and not right[0]:
@@ -84,6 +120,12 @@ def mode_summary(results: list[TargetResult], shapes: dict[int, ModeShape], plai
         **{f"recall@{k}": float(np.mean(v)) for k, v in hits.items()},
         "oracle": float(np.mean(oracle)),
         "mean_modes": float(np.mean(counts)),
+        "set_recall": float(np.mean([hit for rows in sets.values() for hit, _ in rows])),
+        "mean_set_size": float(np.mean([size for rows in sets.values() for _, size in rows])),
+        "set_recall_mean_over_objects": float(np.mean([np.mean([hit for hit, _ in rows]) for rows in sets.values()])),
+        "set_per_object": {str(o): {"targets": len(rows), "set_recall": float(np.mean([hit for hit, _ in rows])),
+                                    "mean_set_size": float(np.mean([size for _, size in rows]))}
+                           for o, rows in sorted(sets.items())},
         "first_wrong": first_wrong,
         "truth_indistinguishable_from_first": told,
         "truth_indistinguishable_share_of_first_wrong": told / first_wrong if first_wrong else float("nan"),
@@ -100,6 +142,7 @@ def format_modes(summary: dict) -> str:
     plain = summary["no_near_symmetry"]
     return (f"modes: recall@1 {100 * summary['recall@1']:.1f}%, @2 {100 * summary['recall@2']:.1f}%, "
             f"@3 {100 * summary['recall@3']:.1f}% (oracle {100 * summary['oracle']:.1f}%), "
-            f"{summary['mean_modes']:.1f} a target; the truth indistinguishable from a wrong first mode in "
+            f"{summary['mean_modes']:.1f} a target; set recall {100 * summary['set_recall']:.1f}% "
+            f"({summary['mean_set_size']:.2f} modes a set); the truth indistinguishable from a wrong first mode in "
             f"{summary['truth_indistinguishable_from_first']} of {summary['first_wrong']}; objects without a "
             f"near-symmetry: first mode alone in {100 * plain['first_mode_empty']:.1f}% of {plain['targets']}")

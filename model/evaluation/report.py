@@ -9,7 +9,8 @@ import numpy as np
 
 from model.data.objects import load_models
 from model.evaluation import bop19
-from model.evaluation.mode_recall import format_modes, mode_summary, without_near_symmetry, write_modes_csv
+from model.evaluation.mode_recall import (format_modes, mode_summary, without_near_symmetry, write_modes_csv,
+                                          write_sets_csv)
 from model.evaluation.pose_errors import ACC_THRESHOLD, AUC_THRESHOLDS, auc, rank_correlation, recall, recall_curve
 from model.evaluation.records import RULES, TargetResult
 from model.inference.modes import ModeConfig, ModeShape
@@ -98,12 +99,13 @@ def format_table(summary: dict) -> str:
 
 def modes_into(path: Path, data: Path, results: list[TargetResult], rule: str,
                config: ModeConfig = ModeConfig()) -> dict:
-    """Write ``modes.csv`` and return summary.json's ``modes`` (:mod:`model.evaluation.mode_recall`),
-    with the estimator's tolerances ``config``."""
+    """Write ``modes.csv`` at ``path`` and ``sets.csv`` beside it, and return summary.json's
+    ``modes`` (:mod:`model.evaluation.mode_recall`), with the estimator's tolerances ``config``."""
     ids = {r.obj_id for r in results}
     models = load_models(data / "models", sorted(ids))
     shapes = {k: ModeShape.of(m) for k, m in models.items()}
     write_modes_csv(path, results, shapes, rule, config)
+    write_sets_csv(path.with_name("sets.csv"), results, shapes, rule, config)
     return mode_summary(results, shapes, without_near_symmetry(models, ids), rule, config)
 
 

@@ -6,8 +6,9 @@ t in mm, one row per target for the hypothesis chosen by ``--selection``), ``sum
 particle, oracle; plus each rule's rank correlation with the true ranking of the particles, and its
 ACC-0.1 up to the symmetries of each object's shape, :mod:`model.evaluation.shape_symmetry`), and
 ``recall.png`` (recall against threshold), and ``modes.csv`` (the same format, one row per mode of
-:mod:`model.inference.modes`, best first; summary.json's ``modes`` has their recall@1-3,
-:mod:`model.evaluation.mode_recall`). summary.json's ``bop19`` holds BOP19's AR of
+:mod:`model.inference.modes`, best first; summary.json's ``modes`` has their recall@1-3 and set
+recall, :mod:`model.evaluation.mode_recall`), and ``sets.csv`` (the same format: each target's first
+mode and the modes flagged indistinguishable from it). summary.json's ``bop19`` holds BOP19's AR of
 results.csv (:mod:`model.evaluation.bop19`: VSD, MSSD, MSPD, overall and per object). Each
 finished image's targets are also kept under ``targets/``
 (:func:`~model.evaluation.records.save_records`), so ``--resume`` carries an interrupted run on

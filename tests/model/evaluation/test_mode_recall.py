@@ -15,7 +15,8 @@ from model.network.config import tiny
 from model.data.bop import iter_targets
 from model.data.objects import load_models
 from model.evaluation.records import TargetResult, load_records, read_csv, write_csv
-from model.evaluation.mode_recall import RECALL_AT, mode_summary, target_modes, without_near_symmetry, write_modes_csv
+from model.evaluation.mode_recall import (RECALL_AT, mode_summary, target_modes, without_near_symmetry, write_modes_csv,
+                                          write_sets_csv)
 from model.evaluation.pose_errors import ACC_THRESHOLD, pose_error
 from model.inference.modes import ModeConfig, ModeShape
 from model.network.score_model import ScoreModel
@@ -214,3 +215,40 @@ def test_objects_declared_symmetric_or_with_a_turn_of_their_shape_have_near_symm
     assert models[6].symmetric and not models[1].symmetric
     assert without_near_symmetry(models, {1, 6}) == {1}
     assert without_near_symmetry(models, {6}) == set()
+
+
+def test_set_recall_counts_the_truth_in_the_first_mode_or_a_mode_flagged_indistinguishable_from_it(tmp_path):
+    # The first target's modes: 0 {0, 3} wrong, 1 {1} wrong and fitting worse, 2 {2, 4} right and fitting
+    # as well as mode 0: its set is modes 0 and 2, and holds the truth. The second's first mode is
+    # right and stands alone (its other mode fits far worse).
+    R = [z(0), z(90), z(200), z(5), z(204)]
+    wrong_first = target([0.5, 0.3, 0.02, 0.5, 0.04], [1, 2, 3, 4, 5], R, residual=[2e-3, 9e-3, 2.01e-3, 2e-3, 2e-3])
+    right_first = target([0.01, 0.5, 0.5], [1, 2, 3], [z(0), z(1), z(90)], residual=[2e-3, 2e-3, 5e-3], im_id=1)
+    # A third whose truth lies only in a mode the depth tells apart from the first: outside the set.
+    told_apart = target([0.5, 0.01], [1, 2], [z(0), z(90)], residual=[2e-3, 9e-3], im_id=2)
+    s = mode_summary([wrong_first, right_first, told_apart], SHAPES, {1}, "score", config=TOL)
+    assert s["recall@1"] == pytest.approx(1 / 3) and s["set_recall"] == pytest.approx(2 / 3)
+    assert s["mean_set_size"] == pytest.approx((2 + 1 + 1) / 3)
+    assert s["set_per_object"] == {"1": {"targets": 3, "set_recall": pytest.approx(2 / 3),
+                                         "mean_set_size": pytest.approx(4 / 3)}}
+    assert s["set_recall_mean_over_objects"] == pytest.approx(2 / 3)
+    # sets.csv: each target's set in rank order, the poses of the modes' best particles.
+    write_sets_csv(tmp_path / "sets.csv", [wrong_first, right_first, told_apart], SHAPES, "score", config=TOL)
+    rows = read_csv(tmp_path / "sets.csv")
+    assert [r["im_id"] for r in rows] == [0, 0, 1, 2]
+    np.testing.assert_allclose(rows[1]["R"], z(200), atol=1e-8)  # mode 2's best particle, not particle 4
+
+
+def test_evaluate_writes_each_targets_set_beside_its_modes(evaluated):
+    out, summary, records = evaluated
+    modes = {k: list(g) for k, g in groupby(read_csv(out / "modes.csv"), key=key)}
+    sets = {k: list(g) for k, g in groupby(read_csv(out / "sets.csv"), key=key)}
+    assert set(sets) == set(modes)
+    for k, rows in sets.items():
+        # The set starts with the first mode and takes its poses from the modes, in their order.
+        poses = [tuple(np.round(r["R"].ravel(), 8)) for r in modes[k]]
+        picked = [poses.index(tuple(np.round(r["R"].ravel(), 8))) for r in rows]
+        assert picked[0] == 0 and picked == sorted(picked)
+    s = summary["modes"]
+    assert s["mean_set_size"] == pytest.approx(sum(len(v) for v in sets.values()) / len(sets))
+    assert s["recall@1"] <= s["set_recall"] <= s["oracle"]
