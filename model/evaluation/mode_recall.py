@@ -15,6 +15,7 @@ compute it.
 from __future__ import annotations
 
 import csv
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 import numpy as np
@@ -56,28 +57,27 @@ def write_modes_csv(path: Path, results: list[TargetResult], shapes: dict[int, M
                     config: ModeConfig = ModeConfig()) -> None:
     """BOP results CSV with one row per mode, best first; ``score`` is 1 / (1 + the rule's key) of
     the mode's pose, falling with rank."""
-    with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["scene_id", "im_id", "obj_id", "score", "R", "t", "time"])
-        for r in results:
-            order, modes = target_modes(r, shapes[r.obj_id], rule, config)
-            key = r.ranking_key(rule) * (MM if rule == "latent" else 1.0)  # as results.csv scores it
-            for m in modes:
-                i = order[m.members[0]]
-                w.writerow(csv_row(r, i, float(key[i])))
+    write_poses_csv(path, results, shapes, rule, config, lambda modes: range(len(modes)))
 
 
 def write_sets_csv(path: Path, results: list[TargetResult], shapes: dict[int, ModeShape], rule: str,
                    config: ModeConfig = ModeConfig()) -> None:
     """BOP results CSV with one row per pose of each target's :func:`first_set`, in rank order,
     scored as ``modes.csv`` scores them."""
+    write_poses_csv(path, results, shapes, rule, config, first_set)
+
+
+def write_poses_csv(path: Path, results: list[TargetResult], shapes: dict[int, ModeShape], rule: str,
+                    config: ModeConfig, pick: Callable[[list[Mode]], Iterable[int]]) -> None:
+    """BOP results CSV of the modes ``pick`` chooses of each target's (their indices, best
+    first): a row per mode, the pose of its best particle, scored as results.csv scores it."""
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["scene_id", "im_id", "obj_id", "score", "R", "t", "time"])
         for r in results:
             order, modes = target_modes(r, shapes[r.obj_id], rule, config)
-            key = r.ranking_key(rule) * (MM if rule == "latent" else 1.0)
-            for j in first_set(modes):
+            key = r.ranking_key(rule) * (MM if rule == "latent" else 1.0)  # as results.csv scores it
+            for j in pick(modes):
                 i = order[modes[j].members[0]]
                 w.writerow(csv_row(r, i, float(key[i])))
 
