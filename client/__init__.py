@@ -9,12 +9,15 @@ Example:
 """
 from client.api import PoseClient, PoseServiceError, TlsConfig
 from client.types import (
+    Axis,
     FieldViolation,
     Frame,
     FrameResult,
     Hypothesis,
     InferenceParams,
     Intrinsics,
+    Mode,
+    NearSymmetries,
     ObjectInfo,
     ObjectQuery,
     ObjectResult,
@@ -25,7 +28,7 @@ from client.types import (
 )
 
 __all__ = [
-    "FieldViolation", "Frame", "FrameResult", "Hypothesis", "InferenceParams", "Intrinsics", "ObjectInfo",
-    "ObjectQuery", "ObjectResult", "PoseClient", "PoseServiceError", "ServerInfo", "ServerLimits", "Timing",
-    "TlsConfig", "TrackingOptions",
+    "Axis", "FieldViolation", "Frame", "FrameResult", "Hypothesis", "InferenceParams", "Intrinsics", "Mode",
+    "NearSymmetries", "ObjectInfo", "ObjectQuery", "ObjectResult", "PoseClient", "PoseServiceError", "ServerInfo",
+    "ServerLimits", "Timing", "TlsConfig", "TrackingOptions",
 ]

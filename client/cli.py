@@ -1,6 +1,6 @@
 """``particlepose-client``: estimate poses from files through a running server.
 
-    particlepose-client estimate --depth D.png --mask M.png --object 1 --intrinsics fx,fy,cx,cy
+    particlepose-client estimate --depth D.png --mask M.png --object 1 --intrinsics fx,fy,cx,cy [--show-modes]
     particlepose-client stream --bop-scene DATASET/test/000001 --output results.csv --track
     particlepose-client objects | info
 """
@@ -19,9 +19,9 @@ import numpy as np
 
 from client.api import PoseClient, PoseServiceError, TlsConfig
 from client.bop import SceneFrame, csv_rows, read_png, read_scene, write_csv
-from client.convert import SELECTIONS, result_to_dict
+from client.convert import SELECTIONS, object_info_to_dict, result_to_dict
 from client.overlay import draw_overlay
-from client.types import Frame, InferenceParams, Intrinsics, ObjectQuery, TrackingOptions
+from client.types import Frame, InferenceParams, Intrinsics, ObjectQuery, ObjectResult, TrackingOptions
 
 TOKEN_ENV = "PARTICLEPOSE_AUTH_TOKEN"  # the variable the server reads too
 
@@ -56,7 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help=f"file holding the server's bearer token (default: ${TOKEN_ENV}, if set)")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    est = sub.add_parser("estimate", help="one frame from files, results as JSON")
+    est = sub.add_parser("estimate", help="one frame from files, results as JSON (or the modes to act on)")
     est.add_argument("--depth", type=Path, required=True, help="depth image: 16-bit PNG, or .npy (uint16 or float)")
     est.add_argument("--depth-unit", choices=("mm", "m"), default="mm", help="unit of depth × scale (default: mm)")
     est.add_argument("--depth-scale", type=float, default=1.0, help="BOP depth_scale (default: 1)")
@@ -64,8 +64,11 @@ def build_parser() -> argparse.ArgumentParser:
     est.add_argument("--object", type=int, action="append", required=True, help="object id, one per --mask")
     est.add_argument("--intrinsics", required=True, help="fx,fy,cx,cy in pixels")
     est.add_argument("--request-id", default="")
-    est.add_argument("--output", type=Path, help="JSON file (default: stdout)")
+    est.add_argument("--output", type=Path, help="JSON file (default: stdout, without --show-modes)")
     est.add_argument("--overlay", type=Path, help="PNG of the selected poses drawn on the depth image")
+    est.add_argument("--show-modes", action="store_true",
+                     help="print each object's modes to act on, as text, instead of the JSON (--output still "
+                          "writes it): the first mode and those the depth cannot tell from it")
     _add_params(est)
 
     stream = sub.add_parser("stream", help="stream a BOP scene's frames, results as a BOP CSV")
@@ -79,7 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
     stream.add_argument("--lost-fit-ratio", type=float, default=0.0, help="0: server's")
     _add_params(stream)
 
-    sub.add_parser("objects", help="the server's objects, as JSON")
+    sub.add_parser("objects", help="the server's objects and their near-symmetries, as JSON")
     sub.add_parser("info", help="the server's model, limits and defaults, as JSON")
     return parser
 
@@ -88,6 +91,36 @@ def _read_depth(path: Path) -> np.ndarray:
     if path.suffix == ".npy":
         return np.load(path)
     return read_png(path)
+
+
+def _numbers(v: np.ndarray, decimals: int, sign: bool = False) -> str:
+    """``v``'s numbers with ``decimals`` decimals, space-separated."""
+    # Rounded first, and + 0.0, so that a value a hair below zero prints as 0.0 rather than -0.0.
+    return " ".join(format(x, f"{'+' if sign else ''}.{decimals}f") for x in np.round(v, decimals) + 0.0)
+
+
+def modes_text(obj: ObjectResult) -> list[str]:
+    """The lines ``estimate --show-modes`` prints for one object: its first set
+    (:attr:`ObjectResult.first_set`), each mode's pose (t in mm, R row by row), fit residual and
+    support, and what max_modes left out of the set."""
+    head = f"object {obj.object_id} instance {obj.instance}"
+    if not obj.ok:
+        return [f"{head}: {obj.code.name}: {obj.message}"]
+    if not obj.modes:
+        return [f"{head}: no modes (a server before protocol revision 5)"]
+    chosen = obj.first_set
+    lines = [f"{head}: act on {len(chosen)} of {len(obj.modes)} modes, which the depth cannot tell apart"
+             if len(chosen) > 1 else f"{head}: act on mode 1 of {len(obj.modes)}"]
+    for m in chosen:
+        lines.append(f"  mode {m.rank}: support {m.support}, fit residual {m.fit_residual * 1000:.2f} mm, "
+                     f"t = [{_numbers(m.t * 1000, 1)}] mm, R = [{'; '.join(_numbers(row, 4, True) for row in m.R)}]")
+        if m.free_axis is not None:
+            lines.append(f"    every turn about the axis along [{_numbers(m.free_axis.direction, 3, True)}] "
+                         f"through [{_numbers(m.free_axis.point * 1000, 1)}] mm (object frame) fits as well")
+    left_out = chosen[0].indistinguishable_left_out
+    if left_out:
+        lines.append(f"  {left_out} more indistinguishable mode{'s' if left_out > 1 else ''} left out by max_modes")
+    return lines
 
 
 def _estimate(client: PoseClient, args: argparse.Namespace) -> int:
@@ -108,7 +141,9 @@ def _estimate(client: PoseClient, args: argparse.Namespace) -> int:
     text = json.dumps(result_to_dict(result), indent=2)
     if args.output:
         args.output.write_text(text + "\n")
-    else:
+    if args.show_modes:
+        print("\n".join(line for o in result.objects for line in modes_text(o)))
+    elif not args.output:
         print(text)
     if args.overlay:
         infos = {o.object_id: o for o in client.list_objects()}
@@ -166,8 +201,7 @@ def main(argv: list[str] | None = None) -> int:
                 return _stream(client, args)
             if args.command == "objects":
                 objects = client.list_objects()
-                print(json.dumps([{"object_id": o.object_id, "name": o.name, "diameter": o.diameter,
-                                   "symmetric": o.symmetric} for o in objects], indent=2))
+                print(json.dumps([object_info_to_dict(o) for o in objects], indent=2))
                 return 0
             info = client.server_info()
             print(json.dumps({"server_version": info.server_version, "model": info.model_name,

@@ -15,6 +15,7 @@ from PIL import Image
 
 from client.stubs import pose_estimator_pb2 as pb
 from client.types import (
+    Axis,
     FieldViolation,
     Frame,
     FrameResult,
@@ -22,6 +23,7 @@ from client.types import (
     InferenceParams,
     Mode,
     ModeTolerances,
+    NearSymmetries,
     ObjectInfo,
     ObjectResult,
     ServerInfo,
@@ -33,7 +35,7 @@ from client.types import (
 MaskEncoding = Literal["png", "raw"]
 
 # The protocol revision this package speaks (ServerInfo.protocol_revision; the .proto's notes).
-PROTOCOL_REVISION = 6
+PROTOCOL_REVISION = 7
 SELECTIONS: dict[str, int] = {"score": pb.SELECTION_RULE_SCORE, "latent": pb.SELECTION_RULE_LATENT,
                               "joint": pb.SELECTION_RULE_JOINT}
 RANK_KEY_KINDS: dict[str, int] = {
@@ -81,6 +83,21 @@ def pose_from_proto(pose: pb.Pose) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"pose: expected 9 rotation and 3 translation numbers, "
                          f"got {len(pose.rotation)} and {len(pose.translation)}")
     return np.array(pose.rotation, dtype=np.float64).reshape(3, 3), np.array(pose.translation, dtype=np.float64)
+
+
+def axis_from_proto(axis: pb.Axis) -> Axis:
+    """Raises ValueError unless direction and point hold 3 numbers each."""
+    if len(axis.direction) != 3 or len(axis.point) != 3:
+        raise ValueError(f"axis: expected 3 direction and 3 point numbers, "
+                         f"got {len(axis.direction)} and {len(axis.point)}")
+    return Axis(np.array(axis.direction, dtype=np.float64), np.array(axis.point, dtype=np.float64))
+
+
+def _transform_from_proto(pose: pb.Pose) -> np.ndarray:
+    """``(4, 4)`` from a Pose message."""
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = pose_from_proto(pose)
+    return T
 
 
 def params_to_proto(params: InferenceParams) -> pb.InferenceParams:
@@ -176,7 +193,9 @@ def _mode(msg: pb.Mode) -> Mode:
     return Mode(R=R, t=t, rank=msg.rank, rank_key=msg.rank_key, hypothesis_rank=msg.hypothesis_rank,
                 support=msg.support, fit_residual=msg.fit_residual,
                 free_space_violation=msg.free_space_violation if msg.HasField("free_space_violation") else None,
-                indistinguishable_from=tuple(msg.indistinguishable_from))
+                indistinguishable_from=tuple(msg.indistinguishable_from),
+                free_axis=axis_from_proto(msg.free_axis) if msg.HasField("free_axis") else None,
+                indistinguishable_left_out=msg.indistinguishable_left_out)
 
 
 def object_result_from_proto(msg: pb.ObjectResult) -> ObjectResult:
@@ -209,11 +228,24 @@ def frame_result_from_proto(msg: pb.EstimatePoseResponse) -> FrameResult:
     )
 
 
+def near_symmetries_from_proto(msg: pb.NearSymmetries) -> NearSymmetries:
+    """Raises ValueError for a turn or an axis with the wrong count of numbers."""
+    axis = msg.HasField("free_axis")
+    return NearSymmetries(
+        turns=np.stack([_transform_from_proto(T) for T in msg.turns]) if msg.turns else np.zeros((0, 4, 4)),
+        displacement=tuple(msg.displacement),
+        free_axis=axis_from_proto(msg.free_axis) if axis else None,
+        free_axis_displacement=msg.free_axis_displacement if axis else None,
+        tolerance=msg.tolerance,
+    )
+
+
 def object_info_from_proto(msg: pb.ObjectInfo) -> ObjectInfo:
     return ObjectInfo(
         object_id=msg.object_id, name=msg.name, diameter=msg.diameter, symmetric=msg.symmetric,
         bbox_min=np.array(msg.bbox_min, dtype=np.float64), bbox_size=np.array(msg.bbox_size, dtype=np.float64),
         cloud_points=msg.cloud_points,
+        near_symmetries=near_symmetries_from_proto(msg.near_symmetries) if msg.HasField("near_symmetries") else None,
     )
 
 
@@ -239,9 +271,30 @@ def server_info_from_proto(msg: pb.ServerInfo) -> ServerInfo:
         protocol_revision=msg.protocol_revision,
         preset=msg.preset,
         mode_tolerances=ModeTolerances(msg.mode_tolerances.rotation_deg, msg.mode_tolerances.translation,
-                                       msg.mode_tolerances.residual, msg.mode_tolerances.violation)
+                                       msg.mode_tolerances.residual, msg.mode_tolerances.violation,
+                                       msg.mode_tolerances.near_symmetric_only)
         if msg.HasField("mode_tolerances") else None,
     )
+
+
+def axis_to_dict(axis: Axis | None) -> dict | None:
+    """``{"direction": [3], "point": [3]}`` (object frame, metres), or None without an axis."""
+    return None if axis is None else {"direction": axis.direction.tolist(), "point": axis.point.tolist()}
+
+
+def object_info_to_dict(info: ObjectInfo) -> dict:
+    """A JSON-ready view of an object (metres, object frame; each near-symmetry a 4×4 nested list,
+    near_symmetries null from a server before revision 7)."""
+    near = info.near_symmetries
+    return {
+        "object_id": info.object_id, "name": info.name, "diameter": info.diameter, "symmetric": info.symmetric,
+        "bbox_min": info.bbox_min.tolist(), "bbox_size": info.bbox_size.tolist(), "cloud_points": info.cloud_points,
+        "near_symmetries": None if near is None else {
+            "turns": near.turns.tolist(), "displacement": list(near.displacement),
+            "free_axis": axis_to_dict(near.free_axis), "free_axis_displacement": near.free_axis_displacement,
+            "tolerance": near.tolerance,
+        },
+    }
 
 
 def result_to_dict(result: FrameResult) -> dict:
@@ -256,7 +309,8 @@ def result_to_dict(result: FrameResult) -> dict:
         return {"rank": m.rank, "R": m.R.reshape(9).tolist(), "t": m.t.tolist(), "rank_key": m.rank_key,
                 "hypothesis_rank": m.hypothesis_rank, "support": m.support, "fit_residual": m.fit_residual,
                 "free_space_violation": m.free_space_violation,
-                "indistinguishable_from": list(m.indistinguishable_from)}
+                "indistinguishable_from": list(m.indistinguishable_from), "free_axis": axis_to_dict(m.free_axis),
+                "indistinguishable_left_out": m.indistinguishable_left_out}
 
     def obj(o: ObjectResult) -> dict:
         return {

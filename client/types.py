@@ -6,6 +6,7 @@ short strings, and statuses are :class:`grpc.StatusCode`.
 """
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
@@ -122,10 +123,34 @@ class Hypothesis:
     @property
     def matrix(self) -> np.ndarray:
         """The 4×4 homogeneous pose."""
-        H = np.eye(4)
-        H[:3, :3] = self.R
-        H[:3, 3] = self.t
-        return H
+        return _homogeneous(self.R, self.t)
+
+
+def _homogeneous(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """``(4, 4)`` from ``R (3, 3)`` and ``t (3,)``."""
+    H = np.eye(4)
+    H[:3, :3] = R
+    H[:3, 3] = t
+    return H
+
+
+@dataclass(frozen=True)
+class Axis:
+    """A line in the object frame (revision 7): ``direction (3,)`` unit, ``point (3,)`` on it,
+    metres."""
+
+    direction: np.ndarray
+    point: np.ndarray
+
+    def turn(self, angle_rad: float) -> np.ndarray:
+        """``(4, 4)`` the rotation by ``angle_rad`` about this line, right-handed about
+        ``direction``: ``x -> R x + (point - R point)``, so the line's points stay in place."""
+        u = np.asarray(self.direction, dtype=np.float64)
+        u = u / np.linalg.norm(u)  # a server's unit vector, rounded on the wire
+        p = np.asarray(self.point, dtype=np.float64)
+        K = np.array([[0.0, -u[2], u[1]], [u[2], 0.0, -u[0]], [-u[1], u[0], 0.0]])
+        R = np.eye(3) + math.sin(angle_rad) * K + (1.0 - math.cos(angle_rad)) * (K @ K)  # Rodrigues
+        return _homogeneous(R, p - R @ p)
 
 
 @dataclass(frozen=True)
@@ -144,6 +169,27 @@ class Mode:
     # The ranks of the other modes that fit the depth as well within the sensor's noise: only
     # another cue (colour, a grasp that works for all) can choose between them.
     indistinguishable_from: tuple[int, ...] = ()
+    # Object frame: every turn of the pose about it fits the depth as well (a can's axis), so the
+    # pose is one of a family (:meth:`family`); None: no free axis, or a server before revision 7.
+    free_axis: Axis | None = None
+    indistinguishable_left_out: int = 0  # modes indistinguishable from this one that max_modes cut off
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """The 4×4 homogeneous pose."""
+        return _homogeneous(self.R, self.t)
+
+    def family(self, step_deg: float = 10.0) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The poses ``(R (3, 3), t (3,))`` that fit as well as this one: ``H·T`` for ``T`` the
+        turn about the free axis every ``step_deg`` degrees from 0 to 360 (this pose first), or
+        this pose alone without a free axis."""
+        if not step_deg > 0:
+            raise ValueError(f"step_deg: expected > 0, got {step_deg!r}")
+        if self.free_axis is None:
+            return [(self.R, self.t)]
+        H = self.matrix
+        poses = [H @ self.free_axis.turn(math.radians(a)) for a in np.arange(0.0, 360.0, step_deg)]
+        return [(P[:3, :3], P[:3, 3]) for P in poses]
 
 
 @dataclass(frozen=True)
@@ -152,6 +198,9 @@ class ModeTolerances:
     translation: float  # ... and this distance between object centres, in diameters
     residual: float  # indistinguishable: fit residuals within this share of the smaller ...
     violation: float  # ... and free-space violations within this much
+    # ... and one the other turned by a near-symmetry of the object (ObjectInfo.near_symmetries);
+    # False from a server before revision 7.
+    near_symmetric_only: bool = False
 
 
 @dataclass(frozen=True)
@@ -172,6 +221,15 @@ class ObjectResult:
     @property
     def ok(self) -> bool:
         return self.code == grpc.StatusCode.OK
+
+    @property
+    def first_set(self) -> list[Mode]:
+        """The modes a caller must act on: the first and every returned mode flagged
+        indistinguishable from it, in rank order. Empty without modes."""
+        if not self.modes:
+            return []
+        first = self.modes[0]
+        return [first, *(m for m in self.modes[1:] if m.rank in first.indistinguishable_from)]
 
     @property
     def best(self) -> Hypothesis | None:
@@ -209,6 +267,21 @@ class FrameResult:
 
 
 @dataclass(frozen=True)
+class NearSymmetries:
+    """The turns of an object's shape that move its surface by at most ``tolerance`` metres on
+    average (revision 7): ``turns (S, 4, 4)`` transforms ``T`` of the object frame, metres, such that
+    pose ``H`` and ``H·T`` cast the same depth within the sensor's noise; ``displacement`` each
+    turn's mean surface displacement, metres; ``free_axis`` a line every turn about which moves the
+    surface by at most ``free_axis_displacement`` metres, both None without one."""
+
+    turns: np.ndarray
+    displacement: tuple[float, ...]
+    free_axis: Axis | None
+    free_axis_displacement: float | None
+    tolerance: float
+
+
+@dataclass(frozen=True)
 class ObjectInfo:
     object_id: int
     name: str
@@ -217,6 +290,7 @@ class ObjectInfo:
     bbox_min: np.ndarray  # (3,) metres, object frame
     bbox_size: np.ndarray  # (3,) metres
     cloud_points: int
+    near_symmetries: NearSymmetries | None = None  # None from a server before revision 7
 
 
 @dataclass(frozen=True)

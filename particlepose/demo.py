@@ -2,7 +2,8 @@
 
 Starts the server with its defaults (bundled objects, bundled trained model) on a free port,
 renders one view of a bundled object, sends it through the client library over a real socket,
-prints the ranked hypotheses beside the true pose with their ADD errors, and stops the server.
+prints the ranked hypotheses beside the true pose with their ADD errors, then the modes they
+group into and the set a robot would act on, and stops the server.
 """
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import sys
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from client import InferenceParams
+from client import Axis, InferenceParams
 from model.data.pointcloud import CameraIntrinsics
 from model.inference.pipeline import PRESETS
 from model.inference.selection import RULES
@@ -52,6 +53,13 @@ def _axis_angle(R: np.ndarray) -> str:
 
 def _mm(t: np.ndarray) -> str:
     return "[" + " ".join(f"{v * 1000:7.1f}" for v in t) + "]"
+
+
+def _axis(axis: Axis) -> str:
+    # Rounded first, and + 0.0, so that a component a hair below zero prints as 0 rather than -0.
+    direction = " ".join(f"{v:+.2f}" for v in np.round(axis.direction, 2) + 0.0)
+    point = " ".join(f"{v:.1f}" for v in np.round(axis.point * 1000, 1) + 0.0)
+    return f"along [{direction}] through [{point}] mm"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -107,6 +115,20 @@ def run(args: argparse.Namespace) -> int:
     print()
     print(f"selected (rank 1): {metric} {best.add_m * 1000:.1f} mm = {best.add_m / obj.diameter:.3f} × diameter "
           f"({'correct' if best.correct else 'not correct'} at 0.1 × diameter)")
+    print()
+    print(f"{'mode':>4}  {'support':>7}  {'fit mm':>6}  {metric + ' mm':>9}  {'indistinguishable from':<22}  "
+          f"free axis (object frame)")
+    for m in out.modes:
+        e = pose_errors(obj, m.R, m.t, view.R, view.t)
+        twins = ",".join(str(r) for r in m.indistinguishable_from) or "-"
+        axis = "-" if m.free_axis is None else _axis(m.free_axis)
+        print(f"{m.rank:>4}  {m.support:>7}  {m.fit_residual * 1000:>6.2f}  {e.add_m * 1000:>9.1f}  {twins:<22}  "
+              f"{axis}")
+    chosen = out.first_set
+    left_out = chosen[0].indistinguishable_left_out
+    print(f"act on   mode{'s' if len(chosen) > 1 else ''} {', '.join(str(m.rank) for m in chosen)}: "
+          + ("the depth cannot tell them apart" if len(chosen) > 1 else "no other returned mode fits the depth as well")
+          + (f"; {left_out} more indistinguishable left out by max_modes" if left_out else ""))
     return 0
 
 

@@ -32,7 +32,7 @@ from client.stubs import pose_estimator_pb2 as pb
 from client.stubs import pose_estimator_pb2_grpc as pb_grpc
 from model.inference.clean import CleanConfig
 from model.inference.types import InferenceParams
-from model.inference.latent_cache import table_label
+from model.inference.latent_cache import symmetry_folders, table_label
 from model.inference.pipeline import pipeline
 
 from server import auth, logs
@@ -103,7 +103,8 @@ class PoseServer:
             config.checkpoint, resolve_device(config.device), config.bf16, latent_cache_config(config), config.compile,
             pipeline(config.preset, config.sampler, config.refine, config.verify, config.icp, config.second_look),
             config.modes, config.tracking_light)
-        self.objects = load_objects(config.objects, self.estimator.config.cloud.object_points)
+        self.objects = load_objects(config.objects, self.estimator.config.cloud.object_points,
+                                    symmetry_folders(self.estimator.latent_cache))
         self.metrics = Metrics()
         self.batcher = Batcher(
             functools.partial(run_jobs, self.estimator),
@@ -176,7 +177,8 @@ class PoseServer:
             protocol_revision=PROTOCOL_REVISION,
             preset=c.preset,
             mode_tolerances=pb.ModeTolerances(rotation_deg=c.mode_rotation_deg, translation=c.mode_translation,
-                                              residual=c.mode_residual, violation=c.mode_violation),
+                                              residual=c.mode_residual, violation=c.mode_violation,
+                                              near_symmetric_only=c.mode_near_symmetric_only),
         )
 
     def _bind(self) -> int:

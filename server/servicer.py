@@ -17,6 +17,7 @@ import grpc
 from grpc_status import rpc_status
 
 from client.convert import RANK_KEY_KINDS, pose_to_proto
+from server.objects import axis_to_proto
 from client.stubs import pose_estimator_pb2 as pb
 from client.stubs import pose_estimator_pb2_grpc as pb_grpc
 from model.data.pointcloud import CameraIntrinsics
@@ -313,5 +314,6 @@ class PoseEstimatorServicer(pb_grpc.PoseEstimatorServicer):
             msg.modes.append(pb.Mode(pose=pose_to_proto(h.R, h.t), rank=rank, rank_key=h.rank_key,
                                      hypothesis_rank=h.rank, support=m.support, fit_residual=h.fit_residual,
                                      free_space_violation=h.free_space_violation,
-                                     indistinguishable_from=[j + 1 for j in m.indistinguishable_from]))
+                                     indistinguishable_from=[j + 1 for j in m.indistinguishable_from],
+                                     free_axis=axis_to_proto(m.free_axis), indistinguishable_left_out=m.left_out))
         return msg

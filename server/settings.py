@@ -104,6 +104,8 @@ class ServerConfig:
     mode_residual: float = _opt(ModeConfig.residual, "modes whose fit residuals differ by at most this share of the "
                                                      "smaller are indistinguishable ...")
     mode_violation: float = _opt(ModeConfig.violation, "... if their free-space violations differ by at most this")
+    mode_near_symmetric_only: bool = _opt(ModeConfig.near_symmetric_only, "... and one is the other turned by a "
+                                                                          "near-symmetry of the object's shape")
     tracking_start_time: float = _opt(0.15, "diffusion time a warm start begins at, in (0, 1]")
     tracking_lost_fit_ratio: float = _opt(1.5, "a warm start whose best pose's fit residual exceeds this ratio times "
                                                "the track's last full search's is lost (inf: never)")
@@ -207,7 +209,8 @@ class ServerConfig:
     @property
     def modes(self) -> ModeConfig:
         """The mode tolerances (model.inference.modes)."""
-        return ModeConfig(self.mode_rotation_deg, self.mode_translation, self.mode_residual, self.mode_violation)
+        return ModeConfig(self.mode_rotation_deg, self.mode_translation, self.mode_residual, self.mode_violation,
+                          self.mode_near_symmetric_only)
 
     @property
     def tls(self) -> bool:

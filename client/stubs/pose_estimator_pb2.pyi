@@ -196,7 +196,7 @@ class Hypothesis(_message.Message):
     def __init__(self, pose: _Optional[_Union[Pose, _Mapping]] = ..., score_norm: _Optional[float] = ..., latent_distance: _Optional[float] = ..., rank: _Optional[int] = ..., free_space_violation: _Optional[float] = ..., rank_key: _Optional[float] = ..., rank_key_kind: _Optional[_Union[RankKeyKind, str]] = ..., denoising_error: _Optional[float] = ..., fit_residual: _Optional[float] = ...) -> None: ...
 
 class Mode(_message.Message):
-    __slots__ = ("pose", "rank", "rank_key", "hypothesis_rank", "support", "fit_residual", "free_space_violation", "indistinguishable_from")
+    __slots__ = ("pose", "rank", "rank_key", "hypothesis_rank", "support", "fit_residual", "free_space_violation", "indistinguishable_from", "free_axis", "indistinguishable_left_out")
     POSE_FIELD_NUMBER: _ClassVar[int]
     RANK_FIELD_NUMBER: _ClassVar[int]
     RANK_KEY_FIELD_NUMBER: _ClassVar[int]
@@ -205,6 +205,8 @@ class Mode(_message.Message):
     FIT_RESIDUAL_FIELD_NUMBER: _ClassVar[int]
     FREE_SPACE_VIOLATION_FIELD_NUMBER: _ClassVar[int]
     INDISTINGUISHABLE_FROM_FIELD_NUMBER: _ClassVar[int]
+    FREE_AXIS_FIELD_NUMBER: _ClassVar[int]
+    INDISTINGUISHABLE_LEFT_OUT_FIELD_NUMBER: _ClassVar[int]
     pose: Pose
     rank: int
     rank_key: float
@@ -213,7 +215,31 @@ class Mode(_message.Message):
     fit_residual: float
     free_space_violation: float
     indistinguishable_from: _containers.RepeatedScalarFieldContainer[int]
-    def __init__(self, pose: _Optional[_Union[Pose, _Mapping]] = ..., rank: _Optional[int] = ..., rank_key: _Optional[float] = ..., hypothesis_rank: _Optional[int] = ..., support: _Optional[int] = ..., fit_residual: _Optional[float] = ..., free_space_violation: _Optional[float] = ..., indistinguishable_from: _Optional[_Iterable[int]] = ...) -> None: ...
+    free_axis: Axis
+    indistinguishable_left_out: int
+    def __init__(self, pose: _Optional[_Union[Pose, _Mapping]] = ..., rank: _Optional[int] = ..., rank_key: _Optional[float] = ..., hypothesis_rank: _Optional[int] = ..., support: _Optional[int] = ..., fit_residual: _Optional[float] = ..., free_space_violation: _Optional[float] = ..., indistinguishable_from: _Optional[_Iterable[int]] = ..., free_axis: _Optional[_Union[Axis, _Mapping]] = ..., indistinguishable_left_out: _Optional[int] = ...) -> None: ...
+
+class Axis(_message.Message):
+    __slots__ = ("direction", "point")
+    DIRECTION_FIELD_NUMBER: _ClassVar[int]
+    POINT_FIELD_NUMBER: _ClassVar[int]
+    direction: _containers.RepeatedScalarFieldContainer[float]
+    point: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, direction: _Optional[_Iterable[float]] = ..., point: _Optional[_Iterable[float]] = ...) -> None: ...
+
+class NearSymmetries(_message.Message):
+    __slots__ = ("turns", "displacement", "free_axis", "free_axis_displacement", "tolerance")
+    TURNS_FIELD_NUMBER: _ClassVar[int]
+    DISPLACEMENT_FIELD_NUMBER: _ClassVar[int]
+    FREE_AXIS_FIELD_NUMBER: _ClassVar[int]
+    FREE_AXIS_DISPLACEMENT_FIELD_NUMBER: _ClassVar[int]
+    TOLERANCE_FIELD_NUMBER: _ClassVar[int]
+    turns: _containers.RepeatedCompositeFieldContainer[Pose]
+    displacement: _containers.RepeatedScalarFieldContainer[float]
+    free_axis: Axis
+    free_axis_displacement: float
+    tolerance: float
+    def __init__(self, turns: _Optional[_Iterable[_Union[Pose, _Mapping]]] = ..., displacement: _Optional[_Iterable[float]] = ..., free_axis: _Optional[_Union[Axis, _Mapping]] = ..., free_axis_displacement: _Optional[float] = ..., tolerance: _Optional[float] = ...) -> None: ...
 
 class ObjectResult(_message.Message):
     __slots__ = ("object_id", "instance", "status", "hypotheses", "selected_pose", "tracking", "scene_points", "object_renders", "second_look_dropped", "modes")
@@ -276,7 +302,7 @@ class ListObjectsRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class ObjectInfo(_message.Message):
-    __slots__ = ("object_id", "name", "diameter", "symmetric", "bbox_min", "bbox_size", "cloud_points")
+    __slots__ = ("object_id", "name", "diameter", "symmetric", "bbox_min", "bbox_size", "cloud_points", "near_symmetries")
     OBJECT_ID_FIELD_NUMBER: _ClassVar[int]
     NAME_FIELD_NUMBER: _ClassVar[int]
     DIAMETER_FIELD_NUMBER: _ClassVar[int]
@@ -284,6 +310,7 @@ class ObjectInfo(_message.Message):
     BBOX_MIN_FIELD_NUMBER: _ClassVar[int]
     BBOX_SIZE_FIELD_NUMBER: _ClassVar[int]
     CLOUD_POINTS_FIELD_NUMBER: _ClassVar[int]
+    NEAR_SYMMETRIES_FIELD_NUMBER: _ClassVar[int]
     object_id: int
     name: str
     diameter: float
@@ -291,7 +318,8 @@ class ObjectInfo(_message.Message):
     bbox_min: _containers.RepeatedScalarFieldContainer[float]
     bbox_size: _containers.RepeatedScalarFieldContainer[float]
     cloud_points: int
-    def __init__(self, object_id: _Optional[int] = ..., name: _Optional[str] = ..., diameter: _Optional[float] = ..., symmetric: _Optional[bool] = ..., bbox_min: _Optional[_Iterable[float]] = ..., bbox_size: _Optional[_Iterable[float]] = ..., cloud_points: _Optional[int] = ...) -> None: ...
+    near_symmetries: NearSymmetries
+    def __init__(self, object_id: _Optional[int] = ..., name: _Optional[str] = ..., diameter: _Optional[float] = ..., symmetric: _Optional[bool] = ..., bbox_min: _Optional[_Iterable[float]] = ..., bbox_size: _Optional[_Iterable[float]] = ..., cloud_points: _Optional[int] = ..., near_symmetries: _Optional[_Union[NearSymmetries, _Mapping]] = ...) -> None: ...
 
 class ListObjectsResponse(_message.Message):
     __slots__ = ("objects",)
@@ -369,13 +397,15 @@ class ServerInfo(_message.Message):
     def __init__(self, server_version: _Optional[str] = ..., model: _Optional[_Union[ModelInfo, _Mapping]] = ..., objects: _Optional[_Iterable[_Union[ObjectInfo, _Mapping]]] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ..., defaults: _Optional[_Union[InferenceParams, _Mapping]] = ..., tracking_defaults: _Optional[_Union[TrackingOptions, _Mapping]] = ..., protocol_revision: _Optional[int] = ..., preset: _Optional[str] = ..., mode_tolerances: _Optional[_Union[ModeTolerances, _Mapping]] = ...) -> None: ...
 
 class ModeTolerances(_message.Message):
-    __slots__ = ("rotation_deg", "translation", "residual", "violation")
+    __slots__ = ("rotation_deg", "translation", "residual", "violation", "near_symmetric_only")
     ROTATION_DEG_FIELD_NUMBER: _ClassVar[int]
     TRANSLATION_FIELD_NUMBER: _ClassVar[int]
     RESIDUAL_FIELD_NUMBER: _ClassVar[int]
     VIOLATION_FIELD_NUMBER: _ClassVar[int]
+    NEAR_SYMMETRIC_ONLY_FIELD_NUMBER: _ClassVar[int]
     rotation_deg: float
     translation: float
     residual: float
     violation: float
-    def __init__(self, rotation_deg: _Optional[float] = ..., translation: _Optional[float] = ..., residual: _Optional[float] = ..., violation: _Optional[float] = ...) -> None: ...
+    near_symmetric_only: bool
+    def __init__(self, rotation_deg: _Optional[float] = ..., translation: _Optional[float] = ..., residual: _Optional[float] = ..., violation: _Optional[float] = ..., near_symmetric_only: _Optional[bool] = ...) -> None: ...

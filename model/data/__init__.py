@@ -3,7 +3,8 @@
 Modules, one concept each: ``pointcloud`` (camera intrinsics, back-projection, point sampling),
 ``objects`` (BOP models folders: meshes, models_info, object clouds), ``bop`` (BOP scene files and
 a target iterator), ``depth_render`` (CPU z-buffer for posed meshes), ``sensor`` (depth-sensor
-noise), ``scene`` (random table-top and free-floating scenes), ``generate`` (the ``make-dataset``
+noise), ``shape_symmetry`` (the turns
+that map a mesh onto itself, exactly or within the depth's noise), ``scene`` (random table-top and free-floating scenes), ``generate`` (the ``make-dataset``
 command).
 
 Conventions: a pose maps model coordinates to OpenCV camera coordinates (x right, y down,

@@ -8,13 +8,15 @@ share with any right particle. A target whose first mode is wrong but whose trut
 flagged indistinguishable from the first is one where the depth could not have told, and said so.
 
 Set recall scores what a caller is told to act on: the first mode and every mode flagged
-indistinguishable from it (:func:`first_set`). It is the share of targets whose truth lies in that
-set, beside the set's mean size; ``sets.csv`` holds each target's set, so that any BOP scorer can
-compute it.
+indistinguishable from it (:func:`first_set`), and where the shape has a free axis every turn of
+those about it (every 10°: ``TargetResult.family_errors``). It is the share of targets whose truth
+lies in that set, beside the set's mean size (a family counts as one); ``sets.csv`` holds each
+target's set, a family as its poses every 10°, so that any BOP scorer can compute it.
 """
 from __future__ import annotations
 
 import csv
+from dataclasses import asdict
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
@@ -23,10 +25,11 @@ import numpy as np
 from model.data.objects import ObjectModel
 from model.evaluation.pose_errors import ACC_THRESHOLD
 from model.evaluation.records import MM, TargetResult, csv_row
-from model.evaluation.shape_symmetry import shape_symmetries
+from model.data.shape_symmetry import near_symmetries_or_none
 from model.inference.modes import Mode, ModeConfig, ModeShape, find_modes
 
 RECALL_AT = (1, 2, 3)
+FAMILY_STEP_DEG = 10.0  # a free axis's family as poses every this many degrees
 
 
 def target_modes(result: TargetResult, shape: ModeShape, rule: str,
@@ -63,29 +66,35 @@ def write_modes_csv(path: Path, results: list[TargetResult], shapes: dict[int, M
 def write_sets_csv(path: Path, results: list[TargetResult], shapes: dict[int, ModeShape], rule: str,
                    config: ModeConfig = ModeConfig()) -> None:
     """BOP results CSV with one row per pose of each target's :func:`first_set`, in rank order,
-    scored as ``modes.csv`` scores them."""
-    write_poses_csv(path, results, shapes, rule, config, first_set)
+    scored as ``modes.csv`` scores them; where the shape has a free axis, each mode's pose turned
+    about it every :data:`FAMILY_STEP_DEG` (the mode's own pose first)."""
+    write_poses_csv(path, results, shapes, rule, config, first_set, families=True)
 
 
 def write_poses_csv(path: Path, results: list[TargetResult], shapes: dict[int, ModeShape], rule: str,
-                    config: ModeConfig, pick: Callable[[list[Mode]], Iterable[int]]) -> None:
+                    config: ModeConfig, pick: Callable[[list[Mode]], Iterable[int]], families: bool = False) -> None:
     """BOP results CSV of the modes ``pick`` chooses of each target's (their indices, best
-    first): a row per mode, the pose of its best particle, scored as results.csv scores it."""
+    first): a row per mode, the pose of its best particle, scored as results.csv scores it, and
+    with ``families`` a row per turn of it about the shape's free axis."""
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["scene_id", "im_id", "obj_id", "score", "R", "t", "time"])
         for r in results:
-            order, modes = target_modes(r, shapes[r.obj_id], rule, config)
+            shape = shapes[r.obj_id]
+            turns = (shape.free_axis.turns(FAMILY_STEP_DEG) if families and shape.free_axis is not None
+                     else np.eye(4)[None])
+            order, modes = target_modes(r, shape, rule, config)
             key = r.ranking_key(rule) * (MM if rule == "latent" else 1.0)  # as results.csv scores it
             for j in pick(modes):
                 i = order[modes[j].members[0]]
-                w.writerow(csv_row(r, i, float(key[i])))
+                for T in turns:
+                    w.writerow(csv_row(r, i, float(key[i]), T))
 
 
 def without_near_symmetry(models: dict[int, ObjectModel], obj_ids: set[int]) -> set[int]:
-    """The objects among ``obj_ids`` neither declared symmetric nor with a turn of their shape
-    onto itself (:func:`~model.evaluation.shape_symmetry.shape_symmetries`)."""
-    return {o for o in obj_ids if not models[o].symmetric and len(shape_symmetries(models[o])) == 0}
+    """The objects among ``obj_ids`` neither declared symmetric nor with a near-symmetry of their
+    shape (:func:`~model.data.shape_symmetry.near_symmetries`)."""
+    return {o for o in obj_ids if not models[o].symmetric and near_symmetries_or_none(models[o]).count == 0}
 
 
 def mode_summary(results: list[TargetResult], shapes: dict[int, ModeShape], plain: set[int], rule: str,
@@ -102,10 +111,11 @@ def mode_summary(results: list[TargetResult], shapes: dict[int, ModeShape], plai
     for r in results:
         order, modes = target_modes(r, shapes[r.obj_id], rule, config)
         right = [bool(r.errors[order[m.members[0]]] < ACC_THRESHOLD) for m in modes]
+        in_family = [r.right(order[m.members[0]], ACC_THRESHOLD) for m in modes]  # or a turn about a free axis
         for k in RECALL_AT:
             hits[k].append(any(right[:k]))
         members = first_set(modes)
-        sets.setdefault(r.obj_id, []).append((any(right[j] for j in members), len(members)))
+        sets.setdefault(r.obj_id, []).append((any(in_family[j] for j in members), len(members)))
         oracle.append(bool((r.errors < ACC_THRESHOLD).any()))
         counts.append(len(modes))
         if modes and not right[0]:
@@ -132,8 +142,7 @@ def mode_summary(results: list[TargetResult], shapes: dict[int, ModeShape], plai
         "no_near_symmetry": {"objects": sorted(plain), "targets": len(first_empty),
                              "first_mode_empty": float(np.mean(first_empty)) if first_empty else float("nan"),
                              "every_mode_empty": float(np.mean(all_empty)) if all_empty else float("nan")},
-        "config": {"rotation_deg": config.rotation_deg, "translation": config.translation,
-                   "residual": config.residual, "violation": config.violation},
+        "config": asdict(config),
     }
 
 

@@ -11,12 +11,17 @@ from pathlib import Path
 
 import numpy as np
 
+from model.inference.modes import ModeConfig
+from model.inference.refine import RefineConfig
 from model.inference.selection import RULES as SELECTION_RULES
 from model.inference.selection import rank_key
+from model.inference.twins import below_seeds
 
 # The rules a target's pick is reported for: the engine's, a single particle, and the oracle.
 RULES = (*SELECTION_RULES, "single", "oracle")
 MM = 1000.0  # metres to the millimetres of BOP's files
+# How the engine of evaluate ranks its twins (model.inference.twins.below_seeds).
+TWIN_BETTER, TWIN_VIOLATION = RefineConfig().twin_better, ModeConfig().violation
 
 
 @dataclass
@@ -36,7 +41,7 @@ class TargetResult:
     violation: np.ndarray | None = None  # (P,) free-space violation, when the ranking was verified
     verify_weight: float = 0.0
     stages: dict[str, float] = field(default_factory=dict)  # the image's wall time by stage (EstimationResult)
-    # (P,) the errors up to the shape's own symmetries (model.evaluation.shape_symmetry): a box turned by 180°
+    # (P,) the errors up to the shape's own symmetries (model.data.shape_symmetry): a box turned by 180°
     # casts the same depth, which ADD counts as a miss where the object is not declared symmetric
     shape_errors: np.ndarray | None = None
     # (P,) the fit residual (model.inference.residual), metres; older records have none, and the
@@ -45,6 +50,13 @@ class TargetResult:
     # Share of the cloud the second look left out (EstimationResult.second_look_dropped): 0.0
     # where the first estimate stood, and in older records
     second_look_dropped: float = 0.0
+    # (P,) the errors of each particle's pose turned about the shape's free axis, the smallest
+    # every 10° (model.data.shape_symmetry.near_symmetries): None without a free axis, or in older records
+    family_errors: np.ndarray | None = None
+    # (P,) the errors up to the shape's near-symmetries, its free axis's turns included; None in older records
+    near_errors: np.ndarray | None = None
+    # (P,) the particle each one is a twin of (Hypothesis.twin_of), -1 for none; None in older records
+    twin_of: np.ndarray | None = None
 
     @property
     def failed(self) -> bool:
@@ -69,11 +81,30 @@ class TargetResult:
         shape = self.errors if self.shape_errors is None else self.shape_errors
         return float(shape.min() if rule == "oracle" else shape[self.pick(rule)])
 
+    def near_error(self, rule: str) -> float:
+        """The error up to the shape's near-symmetries of the particle ``rule`` picks (NaN in older
+        records; the oracle picks by that error)."""
+        if self.near_errors is None:
+            return float("nan")
+        return float(self.near_errors.min() if rule == "oracle" else self.near_errors[self.pick(rule)])
+
+    def right(self, particle: int, threshold: float) -> bool:
+        """Whether the particle's pose, or a turn of it about the shape's free axis, is within
+        ``threshold`` diameters of the truth."""
+        error = self.errors[particle]
+        if self.family_errors is not None:
+            error = min(error, self.family_errors[particle])
+        return bool(error < threshold)
+
     def ranking_key(self, rule: str) -> np.ndarray:
         if self.failed:
             return np.full(len(self.errors), np.inf)
         if rule in SELECTION_RULES:
-            return rank_key(rule, self.score_key, self.latent, self.violation, self.verify_weight, self.residual)
+            key = rank_key(rule, self.score_key, self.latent, self.violation, self.verify_weight, self.residual)
+            twins = {} if self.twin_of is None else {i: int(s) for i, s in enumerate(self.twin_of) if s >= 0}
+            if twins and self.residual is not None:  # as the engine ranked its twins
+                key = below_seeds(key, self.residual, self.violation, twins, TWIN_BETTER, TWIN_VIOLATION)
+            return key
         return {"single": np.arange(len(self.errors)), "oracle": self.errors}[rule]
 
 
@@ -111,6 +142,12 @@ def save_records(path: Path, results: list[TargetResult]) -> None:
         "has_residual": np.array([r.residual is not None for r in results]),
         "residual": np.stack([nan if r.residual is None else r.residual for r in results]),
         "second_look_dropped": np.array([r.second_look_dropped for r in results]),
+        "has_family": np.array([r.family_errors is not None for r in results]),
+        "family_errors": np.stack([nan if r.family_errors is None else r.family_errors for r in results]),
+        "has_twins": np.array([r.twin_of is not None for r in results]),
+        "twin_of": np.stack([np.full(P, -1) if r.twin_of is None else r.twin_of for r in results]),
+        "has_near": np.array([r.near_errors is not None for r in results]),
+        "near_errors": np.stack([nan if r.near_errors is None else r.near_errors for r in results]),
     }
     tmp = path.with_name(path.name + ".part")
     with open(tmp, "wb") as fh:
@@ -128,7 +165,10 @@ def load_records(path: Path) -> list[TargetResult]:
                      a["violation"][i] if a["verified"][i] else None, float(a["verify_weight"][i]),
                      json.loads(str(a["stages"][i])), a["shape_errors"][i] if a["shaped"][i] else None,
                      a["residual"][i] if "residual" in a and a["has_residual"][i] else None,
-                     float(a["second_look_dropped"][i]) if "second_look_dropped" in a else 0.0)
+                     float(a["second_look_dropped"][i]) if "second_look_dropped" in a else 0.0,
+                     a["family_errors"][i] if "has_family" in a and a["has_family"][i] else None,
+                     a["near_errors"][i] if "has_near" in a and a["has_near"][i] else None,
+                     a["twin_of"][i] if "has_twins" in a and a["has_twins"][i] else None)
         for i, ids in enumerate(a["ids"])
     ]
 
@@ -146,10 +186,14 @@ def write_csv(path: Path, results: list[TargetResult], rule: str) -> None:
             w.writerow(csv_row(r, i, float(key)))
 
 
-def csv_row(r: TargetResult, i: int, key: float) -> list:
-    """The BOP results row of particle ``i`` of a target, scored 1 / (1 + ``key``)."""
-    return [r.scene_id, r.im_id, r.obj_id, f"{1.0 / (1.0 + key):.6g}", " ".join(f"{v:.8f}" for v in r.R[i].reshape(-1)),
-            " ".join(f"{v:.4f}" for v in r.t[i] * MM), f"{r.seconds:.4f}"]
+def csv_row(r: TargetResult, i: int, key: float, turn: np.ndarray | None = None) -> list:
+    """The BOP results row of particle ``i`` of a target, scored 1 / (1 + ``key``); its pose with
+    the object turned by ``turn (4, 4)`` (object frame, metres) first where given."""
+    R, t = r.R[i], r.t[i]
+    if turn is not None:
+        R, t = R @ turn[:3, :3], R @ turn[:3, 3] + t
+    return [r.scene_id, r.im_id, r.obj_id, f"{1.0 / (1.0 + key):.6g}", " ".join(f"{v:.8f}" for v in R.reshape(-1)),
+            " ".join(f"{v:.4f}" for v in t * MM), f"{r.seconds:.4f}"]
 
 
 def read_csv(path: Path) -> list[dict]:

@@ -40,6 +40,8 @@ def summarise(results: list[TargetResult]) -> dict:
         }
         shape = np.array([r.shape_error(rule) for r in results])
         shape_per_object = {str(o): recall(shape[ids == o], ACC_THRESHOLD) for o in obj_ids}
+        near = np.array([r.near_error(rule) for r in results])
+        near_per_object = {str(o): recall(near[ids == o], ACC_THRESHOLD) for o in obj_ids}
         corr = np.array([(np.nan, np.nan) if r.failed else rank_correlation(r.ranking_key(rule), r.errors)
                          for r in results])
         summary["rules"][rule] = {
@@ -50,6 +52,9 @@ def summarise(results: list[TargetResult]) -> dict:
             "kendall": float(np.nanmean(corr[:, 1])) if np.isfinite(corr[:, 1]).any() else float("nan"),
             "per_object": per_object,
             "shape": {"mean": {"acc": float(np.mean(list(shape_per_object.values())))}, "per_object": shape_per_object},
+            # up to the near-symmetries (model.data.shape_symmetry.near_symmetries): NaN for older records
+            "near": {"mean": {"acc": float(np.mean(list(near_per_object.values()))) if np.isfinite(near).all()
+                              else float("nan")}, "per_object": near_per_object},
         }
     return summary
 
@@ -78,10 +83,12 @@ def plot_recall(path: Path, results: list[TargetResult]) -> None:
 def format_table(summary: dict) -> str:
     """The printed table of a summary: per rule ACC-0.1, AUC, the rank correlations and ACC-0.1 up
     to shape; then the timings, the second look, the modes and BOP19."""
-    lines = [f"{'rule':<8} {'ACC-0.1':>8} {'AUC':>7} {'spearman':>9} {'kendall':>8} {'up to shape':>12}"]
+    lines = [f"{'rule':<8} {'ACC-0.1':>8} {'AUC':>7} {'spearman':>9} {'kendall':>8} {'up to shape':>12} "
+             f"{'up to near':>11}"]
     for rule, v in summary["rules"].items():
         lines.append(f"{rule:<8} {100 * v['mean']['acc']:>7.1f}% {v['mean']['auc']:>7.3f} "
-                     f"{v['spearman']:>9.3f} {v['kendall']:>8.3f} {100 * v['shape']['mean']['acc']:>11.1f}%")
+                     f"{v['spearman']:>9.3f} {v['kendall']:>8.3f} {100 * v['shape']['mean']['acc']:>11.1f}% "
+                     f"{100 * v['near']['mean']['acc']:>10.1f}%")
     lines.append(f"{summary['targets']} targets, {summary['seconds_per_target']:.2f} s per target "
                  f"({summary['seconds_per_image']:.2f} s per image)")
     if summary["second_look"]["share_of_targets"]:

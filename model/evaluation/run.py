@@ -4,7 +4,7 @@ Writes ``results.csv`` (BOP results format: ``scene_id,im_id,obj_id,score,R,t,ti
 t in mm, one row per target for the hypothesis chosen by ``--selection``), ``summary.json``
 (ACC-0.1 and AUC per object and on average, for five selection rules: score, latent, joint, single
 particle, oracle; plus each rule's rank correlation with the true ranking of the particles, and its
-ACC-0.1 up to the symmetries of each object's shape, :mod:`model.evaluation.shape_symmetry`), and
+ACC-0.1 up to the symmetries of each object's shape, :mod:`model.data.shape_symmetry`), and
 ``recall.png`` (recall against threshold), and ``modes.csv`` (the same format, one row per mode of
 :mod:`model.inference.modes`, best first; summary.json's ``modes`` has their recall@1-3 and set
 recall, :mod:`model.evaluation.mode_recall`), and ``sets.csv`` (the same format: each target's first
@@ -35,11 +35,12 @@ from model.evaluation.classical import ClassicalConfig, ClassicalEstimator
 from model.evaluation.pose_errors import ACC_THRESHOLD, metric_points, pose_error, recall
 from model.evaluation.records import TargetResult, failed_target, load_records, record_name, save_records, write_csv
 from model.evaluation.report import bop19_summary, format_table, modes_into, plot_recall, summarise
-from model.evaluation.shape_symmetry import errors_up_to, shape_symmetries
+from model.data.shape_symmetry import errors_up_to, shape_symmetries
+from model.evaluation.mode_recall import FAMILY_STEP_DEG
 from model.inference.clean import CleanConfig, observed_cloud
 from model.inference.estimator import PoseEstimator
 from model.inference.latent_cache import LatentCacheConfig, default_cache_dir
-from model.inference.modes import ModeConfig
+from model.inference.modes import ModeConfig, ModeShape
 from model.inference.pipeline import PRESETS, Pipeline, pipeline
 from model.inference.refine import RefineConfig
 from model.inference.sampler import SamplerConfig
@@ -49,6 +50,21 @@ from model.inference.verify import DepthView
 from model.network.config import from_settings
 
 DEFAULT_CHECKPOINT = ASSETS / "model" / "default"
+
+
+def near_errors(R: np.ndarray, t: np.ndarray, truth, points: np.ndarray, shape: ModeShape, errors: np.ndarray,
+                diameter: float) -> tuple[np.ndarray | None, np.ndarray]:
+    """Each particle's error (``R (P, 3, 3), t (P, 3)`` against ``truth.R, truth.t``, on the metric
+    ``points``, in diameters) turned about the shape's free axis every 10° (``None`` without one),
+    and up to its near-symmetries with those turns: ``-> family (P,) | None, near (P,)``, each no
+    larger than ``errors (P,)`` (ADD-S for a declared-symmetric object)."""
+    family_turns = shape.free_axis.turns(FAMILY_STEP_DEG) if shape.free_axis is not None else np.eye(4)[None]
+    family = None
+    if shape.free_axis is not None:
+        family = np.minimum(errors, errors_up_to(R, t, truth.R, truth.t, points, family_turns[1:]) / diameter)
+    turns = [T @ F for T in [np.eye(4), *shape.twins] for F in family_turns][1:]
+    near = np.minimum(errors, errors_up_to(R, t, truth.R, truth.t, points, np.stack(turns)) / diameter) if turns else errors
+    return family, near
 
 
 def run_evaluation(
@@ -139,12 +155,14 @@ def run_evaluation(
                 symmetries[g.obj_id] = shape_symmetries(model)
             turns = symmetries.get(g.obj_id, ())  # none kept for a declared-symmetric object (ADD-S)
             shape = errors_up_to(R, t, g.R, g.t, points[g.obj_id], turns) / model.diameter if len(turns) else errors
+            family, near = near_errors(R, t, g, points[g.obj_id], clouds[g.obj_id].shape, errors, model.diameter)
             results.append(TargetResult(
                 scene_id, im_id, g.obj_id, model.symmetric, errors,
                 np.array([h.score_key for h in hyps]), np.array([h.latent_distance for h in hyps]), R, t, seconds,
                 np.array([h.free_space_violation for h in hyps]) if checked else None,
                 estimator.verify.weight if checked else 0.0, stages, shape,
-                np.array([h.fit_residual for h in hyps]), out.second_look_dropped,
+                np.array([h.fit_residual for h in hyps]), out.second_look_dropped, family, near,
+                np.array([-1 if h.twin_of is None else h.twin_of for h in hyps]),
             ))
         if records is not None and not truncated:  # an image cut short by the limit is not complete
             save_records(records / f"{image}.npz", results[first:])

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from model.inference.encoding import Encoder
-from model.inference.hypotheses import pose_modes, ranked_hypotheses
+from model.inference.hypotheses import first_mode_poses, pose_modes, ranked_hypotheses
 from model.inference.latent_cache import LatentCacheConfig, LatentTable, posed_latents, with_shipped_tables
 from model.inference.modes import ModeConfig
 from model.inference.nearest import FieldPack
@@ -39,7 +39,9 @@ from model.inference.pipeline import Pipeline
 from model.inference.refine import IcpBatch, RefineConfig, refine_batch, run_starts
 from model.inference.render import partial_render
 from model.inference.residual import residual, residuals_by_run
-from model.inference.sampler import SamplerConfig, clock, initial_particles, langevin, step_noise, warm_particles
+from model.inference import twins
+from model.inference.sampler import (LatentFn, SamplerConfig, SamplerResult, ScoreFn, clock, initial_particles, langevin,
+                                     rank_moved, step_noise, warm_particles)
 from model.inference.scene_cloud import scene_sample
 from model.inference.schedule import by_schedule
 from model.inference.second_look import SecondLookConfig, second_cloud_in_metres
@@ -282,50 +284,114 @@ class PoseEstimator:
         clouds = (padded_clouds([(s.points, s.normals) for s in objects])
                   if refine is not None or self.verify is not None else None)
 
-        def latent_fn(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-            if tables is not None:
-                return posed_latents(tables, R, t, particle_cameras, counts)
-            renders = [
-                partial_render(s.points, s.normals, Rg, tg, cloud.points, camera=cam.expand(len(tg), 3))
-                for s, Rg, tg, cam in zip(objects, R.split(counts), t.split(counts), cameras)
-            ]
-            self.object_encodes += 1
-            return self.encode(torch.cat(renders))
+        def latents_of(rows: torch.Tensor | None) -> LatentFn:
+            """The latent function of the particles ``rows`` (ascending; all where None)."""
+            sizes = counts if rows is None else torch.bincount(groups[rows], minlength=len(requests)).tolist()
+            row_cameras = particle_cameras if rows is None else particle_cameras[rows]
 
-        def score_fn(z_o, R, t, time):
-            scene = z_s if len(R) == len(z_s) else z_s.repeat(len(R) // len(z_s), 1, 1)
-            return self.model.score(scene, z_o, R, t, time, self._paired_heads)
+            def latent_fn(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+                if tables is not None:
+                    return posed_latents(tables, R, t, row_cameras, sizes)
+                renders = [
+                    partial_render(s.points, s.normals, Rg, tg, cloud.points, camera=cam.expand(len(tg), 3))
+                    for s, Rg, tg, cam in zip(objects, R.split(sizes), t.split(sizes), cameras) if len(tg)
+                ]
+                self.object_encodes += 1
+                return self.encode(torch.cat(renders))
+            return latent_fn
 
-        def refine_fn(R: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-            pack = FieldPack.of([self.objects.nearest(s) for s in objects])
-            batch = IcpBatch(scene_batch, clouds[0], clouds[1], [s.points for s in objects], fields, pack, groups,
-                             particle_cameras, counts)
-            return refine_batch(batch, R, t, refine)
+        def scores_of(rows: torch.Tensor | None) -> ScoreFn:
+            """The score function of the particles ``rows`` (all where None)."""
+            z_rows = z_s if rows is None else z_s[rows]
+
+            def score_fn(z_o, R, t, time):
+                scene = z_rows if len(R) == len(z_rows) else z_rows.repeat(len(R) // len(z_rows), 1, 1)
+                return self.model.score(scene, z_o, R, t, time, self._paired_heads)
+            return score_fn
+
+        pack = FieldPack.of([self.objects.nearest(s) for s in objects]) if refine is not None else None
+        icp_batch = (IcpBatch(scene_batch, clouds[0], clouds[1], [s.points for s in objects], fields, pack, groups,
+                              particle_cameras, counts) if refine is not None else None)
 
         # The Langevin steps, ending in the ICP stage, and the ranking keys.
         out = langevin(
-            score_fn, latent_fn, torch.cat(R0).to(dev), torch.cat(t0).to(dev),
+            scores_of(None), latents_of(None), torch.cat(R0).to(dev), torch.cat(t0).to(dev),
             torch.cat(noise, dim=1), groups, sampler, diffusion,
-            refine_fn=refine_fn if refine is not None else None,
+            refine_fn=(lambda R, t: refine_batch(icp_batch, R, t, refine)) if refine is not None else None,
         )
+        stages = {"encode": encode_s, "steps": out.seconds["steps"], "icp": out.seconds["refine"],
+                  "ranking": out.seconds["ranking"]}
+        # Check the poses against the depth, measure their fit, and rank each request's particles.
+        checks = self._checks(requests, clouds, fields, scene_batch, groups, counts, out.R, out.t, centroid_t, stages)
+        ranked = self._ranked(requests, out, z_s, centroid_t, groups, counts, checks)
+        # The twins of the first modes, refined and ranked with the same keys (model.inference.twins).
+        built = None
+        if refine is not None and refine.twins and any(len(s.twins) for s in objects):
+            start = clock(dev)
+            starts = run_starts(counts)
+            seeds = [[first + h.particle for h in first_mode_poses(hyps, req.obj, self.modes, refine.twins)]
+                     for req, hyps, first in zip(requests, ranked, starts)]
+            built = twins.plan(out.R, out.t, [[first + h.particle for h in hyps] for hyps, first in zip(ranked, starts)],
+                               seeds, [s.twins for s in objects], [s.points for s in objects], refine.twin_reach_deg)
+            if len(built.rows):
+                rows = built.rows
+                R_c, t_c = icp_batch.icp(rows, built.R, built.t, refine)
+                if refine.polish:  # as precise as the polished poses they were turned from
+                    R_c, t_c = icp_batch.icp(rows, R_c, t_c, refine.polishing())
+                rank_c, norm_c, z_c, renders = rank_moved(scores_of(rows), latents_of(rows), R_c, t_c,
+                                                          torch.cat(noise, dim=1)[sampler.steps:, rows.cpu()], sampler,
+                                                          diffusion)
+                out.R[rows], out.t[rows], out.rank_key[rows], out.score_norm[rows], out.z_o[rows] = (
+                    R_c, t_c, rank_c, norm_c, z_c)
+                out.encodes += renders
+                sizes = torch.bincount(groups[rows], minlength=len(requests)).tolist()
+                twin_checks = self._checks(requests, clouds, fields, scene_batch, groups[rows], sizes, R_c, t_c,
+                                           centroid_t, stages)
+                for g, (first, n) in enumerate(zip(starts, counts)):
+                    local = rows[(rows >= first) & (rows < first + n)] - first
+                    for full, part in zip(checks, twin_checks):
+                        if full[g] is not None and len(local):
+                            full[g][local] = part[g]
+                stages["twins"] = clock(dev) - start
+                ranked = self._ranked(requests, out, z_s, centroid_t, groups, counts, checks, built, refine.twin_better)
+        return [EstimationResult(hyps[: req.params.num_hypotheses or len(hyps)], req.params.selection,
+                                 SCORE_KEY_KINDS[sampler.rank_units], 0 if tables is not None else out.encodes, 0.0,
+                                 stages, modes=pose_modes(hyps, req.obj, self.modes))
+                for req, hyps in zip(requests, ranked)]
+
+    def _checks(self, requests: list[EstimationRequest], clouds, fields, scene_batch: torch.Tensor, groups: torch.Tensor,
+                counts: list[int], R: torch.Tensor, t: torch.Tensor, centroid_t: torch.Tensor,
+                stages: dict[str, float]) -> tuple[list[torch.Tensor | None], list[torch.Tensor]]:
+        """Each request's free-space violations (``None`` unchecked) and fit residuals (metres) at
+        the poses ``R (C, 3, 3), t (C, 3)`` (network frame; the requests' poses in runs of
+        ``counts``, ``groups (C,)`` each one's request): ``-> (violations, residuals)``, a
+        ``(counts[g],)`` tensor each. The time goes to ``stages['check']``."""
+        unit = self.config.cloud.unit_m
+        start = clock(self.device)
+        t_cam = (t + centroid_t[groups]) * unit
+        views = [req.view if n else None for req, n in zip(requests, counts)]
+        violations = ([None] * len(requests) if self.verify is None else
+                      violations_by_image(views, clouds[0] * unit, clouds[1], clouds[2], groups, counts, R, t_cam,
+                                          self.verify.margin_m))
+        residuals = [r * unit for r in residuals_by_run(fields, scene_batch, R, t, counts)]
+        stages["check"] = stages.get("check", 0.0) + clock(self.device) - start
+        return violations, residuals
+
+    def _ranked(self, requests: list[EstimationRequest], out: SamplerResult, z_s: torch.Tensor, centroid_t: torch.Tensor,
+                groups: torch.Tensor, counts: list[int], checks: tuple[list[torch.Tensor | None], list[torch.Tensor]],
+                built: twins.TwinPlan | None = None, twin_better: float = 0.0) -> list[list[Hypothesis]]:
+        """Each request's particles ranked by its rule (the ``built`` twins below the poses they were
+        turned from unless they fit clearly better), with the depth's ``checks`` (:meth:`_checks`)."""
+        unit = self.config.cloud.unit_m
         latent_dist = latent_distance(z_s, out.z_o) * unit
         t_cam = (out.t + centroid_t[groups]) * unit
-        # Check the poses against the depth, and measure their fit.
-        start = clock(dev)
-        violations = ([None] * len(requests) if self.verify is None else
-                      violations_by_image([req.view for req in requests], clouds[0] * unit, clouds[1], clouds[2],
-                                          groups, counts, out.R, t_cam, self.verify.margin_m))
-        residuals = [r * unit for r in residuals_by_run(fields, scene_batch, out.R, out.t, counts)]
-        stages = {"encode": encode_s, "steps": out.seconds["steps"], "icp": out.seconds["refine"],
-                  "ranking": out.seconds["ranking"], "check": clock(dev) - start}
-        # Rank each request's particles and group them into modes.
+        violations, residuals = checks
         weight = self.verify.weight if self.verify else 0.0
-        results = []
+        ranked = []
         for g, (req, first) in enumerate(zip(requests, run_starts(counts))):
             sl = slice(first, first + counts[g])
-            hyps = ranked_hypotheses(req.params.selection, out.rank_key[sl], out.score_norm[sl], latent_dist[sl],
-                                     residuals[g], violations[g], weight, out.R[sl], t_cam[sl])
-            results.append(EstimationResult(
-                hyps[: req.params.num_hypotheses or len(hyps)], req.params.selection, SCORE_KEY_KINDS[sampler.rank_units],
-                0 if tables is not None else out.encodes, 0.0, stages, modes=pose_modes(hyps, req.obj, self.modes)))
-        return results
+            ranked.append(ranked_hypotheses(req.params.selection, out.rank_key[sl], out.score_norm[sl], latent_dist[sl],
+                                            residuals[g], violations[g], weight, out.R[sl], t_cam[sl],
+                                            built.of_request(first, counts[g]) if built is not None else None,
+                                            twin_better, self.modes))
+        return ranked

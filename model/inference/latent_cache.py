@@ -336,6 +336,15 @@ def with_shipped_tables(config: LatentCacheConfig | None, checkpoint: str | Path
     return replace(config, read_only_dirs=(*config.read_only_dirs, shipped))
 
 
+def symmetry_folders(config: LatentCacheConfig | None) -> tuple[tuple[Path, ...], Path | None]:
+    """Where objects' near-symmetries (:func:`~model.data.shape_symmetry.cached_near_symmetries`)
+    are read from and written to: beside the tables, read-only where those shipped with a model
+    are, written in the cache folder; none without a latent cache."""
+    if config is None:
+        return (), None
+    return tuple(Path(d) for d in config.read_only_dirs), None if config.cache_dir is None else Path(config.cache_dir)
+
+
 def default_cache_dir() -> Path:
     """``$PARTICLEPOSE_CACHE_DIR``, else ``$XDG_CACHE_HOME/particlepose/latents``."""
     import os

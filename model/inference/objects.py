@@ -26,12 +26,14 @@ from model.network.config import CloudConfig
 class ObjectSamples:
     """An object cloud as the stages read it: ``points, normals (M, 3)``, network units, object
     frame, on the estimator's device; ``memo`` its :func:`cloud_memo`, ``source`` its
-    ``ObjectCloud.source``."""
+    ``ObjectCloud.source``; ``twins (S, 4, 4)`` its shape's near-symmetries that are not declared
+    symmetries (``ModeShape.twins``), network units."""
 
     points: torch.Tensor
     normals: torch.Tensor
     memo: bytes
     source: str
+    twins: torch.Tensor
 
 
 def cloud_memo(obj: ObjectCloud) -> bytes:
@@ -91,7 +93,11 @@ class ObjectStore:
         normals = torch.as_tensor(obj.normals, dtype=torch.float32)
         order = torch.randperm(len(points), generator=torch.Generator().manual_seed(0))
         order = order[: self.cloud.object_points]
-        return ObjectSamples(points[order].to(self.device), normals[order].to(self.device), cloud_memo(obj), obj.source)
+        twins = torch.as_tensor(obj.shape.twins if obj.shape is not None else np.zeros((0, 4, 4)), dtype=torch.float32)
+        twins = twins.clone()
+        twins[:, :3, 3] /= self.cloud.unit_m
+        return ObjectSamples(points[order].to(self.device), normals[order].to(self.device), cloud_memo(obj), obj.source,
+                             twins.to(self.device))
 
     def field(self, s: ObjectSamples) -> DistanceField:
         """The object's distance field (:mod:`model.inference.residual`)."""

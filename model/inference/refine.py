@@ -80,6 +80,15 @@ class RefineConfig:
     # ICP pass, instead of turning the refined particles and refining the turns in a second pass:
     # half the ICP overhead, for warm starts (tracking), whose particles start near their answer.
     flips_before_icp: bool = False
+    # Twins by construction (model.inference.twins): the first modes of each request, turned by
+    # every near-symmetry of its object's shape, refined and ranked with the rest; twin_reach_deg is
+    # how near a particle must be to a twin to count as that twin already. 0 turns them off.
+    twins: int = 2
+    twin_reach_deg: float = 15.0
+    # A twin ranks above the pose it was turned from only where its fit residual is lower by more
+    # than this share: at 0.1 one held-out YCB-V target of 371 took a wrong twin, at 0.2 none did,
+    # and none was won either way (docs/evaluation.md, "Modes").
+    twin_better: float = 0.2
 
     def __post_init__(self):
         if self.match not in ("lookup", "search"):
@@ -97,6 +106,9 @@ class RefineConfig:
             raise ValueError(f"refine flips must be ≥ 0 particles, got {self.flips}")
         if self.polish < 0:
             raise ValueError(f"refine polish must be ≥ 0 particles, got {self.polish}")
+        if self.twins < 0 or not self.twin_reach_deg > 0 or not 0 <= self.twin_better < 1:
+            raise ValueError(f"refine twins must be ≥ 0 modes, twin_reach_deg > 0 and twin_better in [0, 1), got "
+                             f"{self.twins}, {self.twin_reach_deg}, {self.twin_better}")
         if self.polish and (self.polish_iterations < 1 or self.polish_scene_points < 3 or self.polish_model_points < 3):
             raise ValueError(f"refine polish_iterations must be ≥ 1 and polish_scene_points, polish_model_points ≥ 3, "
                              f"got {self.polish_iterations}, {self.polish_scene_points}, {self.polish_model_points}")

@@ -84,7 +84,7 @@ def residuals_by_run(fields: list[DistanceField], scenes: torch.Tensor, R: torch
     """Each request's :func:`residual` ``(P_g,)`` at the poses ``R (P, 3, 3), t (P, 3)``, the
     requests' particles lying one after another in runs of ``counts``: ``scenes (G, N, 3)`` and
     ``fields`` one a request, in the same order."""
-    return [residual(field, scenes[g], R_g, t_g)
+    return [residual(field, scenes[g], R_g, t_g) if len(R_g) else R_g.new_zeros(0)
             for g, (field, R_g, t_g) in enumerate(zip(fields, R.split(counts), t.split(counts)))]
 
 

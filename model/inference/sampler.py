@@ -219,35 +219,66 @@ def langevin(
             delta = delta + torch.sqrt(2.0 * alpha) * config.noise_scale * noise[step].to(device, dtype)
         t = t + delta[:, :3]
         R = R @ so3_exp(delta[:, 3:])
-    # After the steps, latents are seen as the steps see them: rendered at k = 1, else moved from
-    # the last render. The ranking's draws take them so.
-    def final_latent(R_final: torch.Tensor, t_final: torch.Tensor) -> torch.Tensor:
-        nonlocal encodes
-        if config.render_interval > 1:
-            return transform_points(R_final, t_final, L_ref)
-        encodes += 1
-        return latent_fn(R_final, t_final)
-
     seconds = {"steps": clock(device) - start, "refine": 0.0}
     if refine_fn is not None:
         start = clock(device)
         R, t = refine_fn(R, t)
         seconds["refine"] = clock(device) - start
-        # ICP moved the poses off the last render, whose visible set is then stale: render again.
-        z_o = latent_fn(R, t)
-        encodes += 1
-        L_ref = to_hypothesis_frame(z_o, R, t)
-    start = clock(device)
-    final_time = torch.full((P,), config.rank_time or diffusion.t_min, dtype=dtype, device=device)
-    s = score_fn(z_o, R, t, final_time)
-    score_norm = s.norm(dim=-1)
-    if config.rank_units == "denoising":
-        rank_key = denoising_error(score_fn, final_latent, R, t, noise[config.steps:].to(device, dtype), config, diffusion)
+        start = clock(device)
+        rank_key, score_norm, z_o, renders = rank_moved(score_fn, latent_fn, R, t, noise[config.steps:], config, diffusion)
+        encodes += renders
     else:
-        rank_key = ranking_norm(s, noise_scales(final_time, diffusion).to(s.dtype), config.rank_units)
+        start = clock(device)
+        draws = DrawLatents(latent_fn, L_ref, config)
+        rank_key, score_norm = ranking_keys(score_fn, draws, z_o, R, t, noise[config.steps:], config, diffusion)
+        encodes += draws.renders
     seconds["ranking"] = clock(device) - start
     return SamplerResult(R=R, t=t, rank_key=rank_key, score_norm=score_norm, z_o=z_o, encodes=encodes,
                          seconds=seconds)
+
+
+def rank_moved(score_fn: ScoreFn, latent_fn: LatentFn, R: torch.Tensor, t: torch.Tensor, noise: torch.Tensor,
+               config: SamplerConfig, diffusion: DiffusionConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
+    """The ranking keys of poses ``R (P, 3, 3), t (P, 3)`` that left the sampler's last render (ICP
+    moved them, or they were built after it: :mod:`model.inference.twins`): rendered anew, since
+    the last render's visible set is stale, the ranking's draws then seen as the steps see them
+    (rendered at k = 1, moved from that render at k > 1). ``noise (config.rank_noise_rows, P, 6)``.
+    ``-> rank_key (P,), score_norm (P,), z_o (P, D, 3), renders``."""
+    z_o = latent_fn(R, t)
+    draws = DrawLatents(latent_fn, to_hypothesis_frame(z_o, R, t), config)
+    rank_key, score_norm = ranking_keys(score_fn, draws, z_o, R, t, noise, config, diffusion)
+    return rank_key, score_norm, z_o, 1 + draws.renders
+
+
+class DrawLatents:
+    """The latents of the ranking's noisy draws, seen as the steps see them: rendered at k = 1
+    (``renders`` counts them), else moved from the object-frame latent ``L_ref (P, D, 3)`` of the
+    last render. A :data:`LatentFn`."""
+
+    def __init__(self, latent_fn: LatentFn, L_ref: torch.Tensor, config: SamplerConfig):
+        self.latent_fn, self.L_ref, self.config = latent_fn, L_ref, config
+        self.renders = 0
+
+    def __call__(self, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        if self.config.render_interval > 1:
+            return transform_points(R, t, self.L_ref)
+        self.renders += 1
+        return self.latent_fn(R, t)
+
+
+def ranking_keys(score_fn: ScoreFn, latent_fn: LatentFn, z_o: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
+                 noise: torch.Tensor, config: SamplerConfig, diffusion: DiffusionConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """What ranks the poses ``R (P, 3, 3), t (P, 3)`` with their latent ``z_o (P, D, 3)`` by score
+    (``config.rank_units``), and the final score's norm: ``-> rank_key (P,), score_norm (P,)``.
+    ``latent_fn`` gives the denoising ranking's noisy draws their latents; ``noise
+    (config.rank_noise_rows, P, 6)`` its draws."""
+    final_time = torch.full((len(t),), config.rank_time or diffusion.t_min, dtype=t.dtype, device=t.device)
+    s = score_fn(z_o, R, t, final_time)
+    if config.rank_units == "denoising":
+        rank_key = denoising_error(score_fn, latent_fn, R, t, noise.to(t.device, t.dtype), config, diffusion)
+    else:
+        rank_key = ranking_norm(s, noise_scales(final_time, diffusion).to(s.dtype), config.rank_units)
+    return rank_key, s.norm(dim=-1)
 
 
 def denoising_error(

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from model.data.objects import ObjectModel, is_coarse, object_cloud
+from model.data.shape_symmetry import FreeAxis, NearSymmetries
 from model.inference.modes import ModeShape
 from model.inference.pipeline import PRESETS
 from model.inference.selection import RULES
@@ -50,15 +51,16 @@ class ObjectCloud:
     shape: ModeShape | None = None
 
     @classmethod
-    def of(cls, model: ObjectModel, max_points: int) -> "ObjectCloud":
+    def of(cls, model: ObjectModel, max_points: int, near: NearSymmetries | None = None) -> "ObjectCloud":
         """The cloud :func:`~model.data.objects.object_cloud` samples from a mesh, its source the
         mesh's digest: the same mesh finds the same latent table on any CPU, though the samples'
-        last bits differ between CPUs."""
+        last bits differ between CPUs. ``near``: the mesh's near-symmetries, found now where None
+        (:meth:`ModeShape.of`)."""
         points, normals = object_cloud(model, max_points)
         # A coarse mesh's samples come from its surface, no longer its face centroids: a key of
         # their own, so that no table of the centroids is reused.
         drawn = "/surface" if is_coarse(model, max_points) else ""
-        return cls(points, normals, source=f"{model.digest}/{max_points}{drawn}", shape=ModeShape.of(model))
+        return cls(points, normals, source=f"{model.digest}/{max_points}{drawn}", shape=ModeShape.of(model, near))
 
     def __post_init__(self):
         for name in ("points", "normals"):
@@ -135,6 +137,8 @@ class Hypothesis:
     particle: int  # index of the particle in the request's draw (rank-independent)
     free_space_violation: float | None = None  # fraction of the posed surface the depth contradicts (model.inference.verify)
     fit_residual: float = 0.0  # observed points to the posed model, capped mean, metres (model.inference.residual)
+    # The particle this one is a twin of, built by turning it (model.inference.twins), or None.
+    twin_of: int | None = None
 
 
 @dataclass(frozen=True)
@@ -144,6 +148,9 @@ class PoseMode:
     hypothesis: Hypothesis  # the mode's pose: its best-ranked particle
     support: int  # particles in the mode
     indistinguishable_from: tuple[int, ...]  # indices in EstimationResult.modes of the modes that fit as well
+    # Object frame: every turn of the pose about it fits the depth as well (the shape's free axis), or None.
+    free_axis: FreeAxis | None = None
+    left_out: int = 0  # modes indistinguishable from this one that a cut (first_modes) left out
 
 
 @dataclass

@@ -104,7 +104,8 @@ def run(args) -> int:
     if args.json:
         print(json.dumps([{"name": b.name, "description": b.description, "checkpoint": str(b.checkpoint),
                            "objects": str(b.objects), "training_data": b.training_data, "figures": b.figures,
-                           "report": str(b.report) if b.report.is_file() else None}
+                           "report": str(b.report) if b.report.is_file() else None,
+                           "near_symmetries": {str(i): near.to_json() for i, near in near_symmetries_of(b).items()}}
                           for b in bundles], indent=2))
         return 0
     print("\n\n".join(describe(b) for b in bundles))
@@ -121,11 +122,39 @@ def describe(bundle: Bundle) -> str:
              textwrap.fill(f"objects: {len(names)} ({objects}) in {_shown(bundle.objects)}", width=100,
                            initial_indent="  ", subsequent_indent="    ", break_long_words=False,
                            break_on_hyphens=False).replace("\0", " "),
+             textwrap.fill(f"near-symmetries {near_listing(near_symmetries_of(bundle))}", width=100,
+                           initial_indent="  ", subsequent_indent="    ", break_long_words=False,
+                           break_on_hyphens=False),
              f"  training data: {bundle.training_data or 'not recorded'}",
              "  figures:" if bundle.figures else "  figures: none recorded",
              *(f"    {label}: {value}" for label, value in bundle.figures.items()),
              f"  report: {_shown(bundle.report) if bundle.report.is_file() else 'none'}"]
     return "\n".join(lines)
+
+
+def near_symmetries_of(bundle: Bundle) -> dict:
+    """Id -> the near-symmetries of each of the bundle's objects
+    (:func:`~model.data.shape_symmetry.near_symmetries`): read where ``build-tables`` left them
+    beside the bundle's tables, else found now (about 0.1-1.6 s an object)."""
+    from model.data.objects import load_models
+    from model.data.shape_symmetry import cached_near_symmetries
+    from model.network.checkpoint import checkpoint_paths
+
+    shipped = checkpoint_paths(bundle.checkpoint)[0].with_suffix(".latents")
+    return {i: cached_near_symmetries(m, (shipped,)) for i, m in load_models(bundle.objects).items()}
+
+
+def near_listing(near: dict) -> str:
+    """``near_symmetries_of``'s objects as ``within T mm: N objects (turns: id:count ...; free axes:
+    id ...)``, or ``none``."""
+    tolerance = next(iter(near.values())).tolerance_mm if near else 0.0
+    turns = " ".join(f"{i}:{len(n.turns)}" for i, n in near.items() if len(n.turns))
+    axes = " ".join(str(i) for i, n in near.items() if n.free_axis is not None)
+    listed = sum(n.count > 0 for n in near.values())
+    if not listed:
+        return f"within {tolerance:g} mm: none"
+    return (f"within {tolerance:g} mm: {listed} object{'s' if listed != 1 else ''} (turns: {turns or 'none'}; "
+            f"free axes: {axes or 'none'})")
 
 
 def _object_names(objects: Path) -> dict[int, str]:

@@ -9,7 +9,7 @@ every object with a visible mask, as ``particlepose-client stream --bop-scene`` 
 each scene once per mode, the order of the two modes alternating from scene to scene, and scores
 every object of every frame against ``scene_gt.json``: ADD(-S) < 0.1 diameter (ADD-S for the
 objects models_info declares symmetric), and the same up to the symmetries of the object's shape
-(:mod:`model.evaluation.shape_symmetry`). ``--out OUT`` writes the rows to ``OUT/bench_tracking.json``.
+(:mod:`model.data.shape_symmetry`). ``--out OUT`` writes the rows to ``OUT/bench_tracking.json``.
 """
 from __future__ import annotations
 
@@ -241,7 +241,7 @@ class Scored:
     state: str  # the result's tracking field, "full" for a per-frame search, "failed" for no pose
     add_mm: float  # ADD(-S) of the first-ranked pose; inf when the object failed
     correct: bool  # ADD(-S) < 0.1 diameter
-    shape_correct: bool  # the same, up to the symmetries of the shape (model.evaluation.shape_symmetry)
+    shape_correct: bool  # the same, up to the symmetries of the shape (model.data.shape_symmetry)
 
 
 class Scorer:
@@ -257,7 +257,7 @@ class Scorer:
 
     def score(self, frame: VideoFrame, result: FrameResult) -> list[Scored]:
         from model.evaluation.pose_errors import ACC_THRESHOLD, pose_error
-        from model.evaluation.shape_symmetry import errors_up_to, shape_symmetries
+        from model.data.shape_symmetry import errors_up_to, shape_symmetries
 
         answers = {(o.object_id, o.instance): o for o in result.objects} if result.ok else {}
         scored = []

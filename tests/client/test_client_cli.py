@@ -11,7 +11,9 @@ import pytest
 from PIL import Image
 
 from client import Hypothesis, ObjectInfo
-from client.cli import main
+from client.cli import main, modes_text
+from client.convert import object_result_from_proto
+from client.stubs import pose_estimator_pb2 as pb
 from client.overlay import draw_overlay
 from model.data import generate
 from service_helpers import BOX, INTRINSICS, box_pose, render
@@ -36,6 +38,62 @@ def test_estimate_writes_json_and_an_overlay(server, tmp_path, capsys):
     assert obj["modes"][0]["R"] == obj["selected"]["R"] and obj["modes"][0]["rank"] == 1
     overlay = Image.open(tmp_path / "overlay.png")
     assert overlay.size == (160, 120) and overlay.mode == "RGB"
+
+
+def test_estimate_show_modes_prints_the_first_set_and_still_writes_the_json(server, tmp_path, capsys):
+    view = render(server)
+    Image.fromarray(view.depth_mm).save(tmp_path / "depth.png")
+    Image.fromarray(view.mask.astype(np.uint8) * 255).save(tmp_path / "mask.png")
+    args = ["--target", f"127.0.0.1:{server.port}", "estimate", "--depth", str(tmp_path / "depth.png"),
+            "--mask", str(tmp_path / "mask.png"), "--object", str(BOX), "--intrinsics", "150,150,80,60",
+            "--particles", "5", "--steps", "3", "--seed", "4", "--show-modes"]
+    assert main([*args, "--output", str(tmp_path / "out.json")]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    (obj,) = json.loads((tmp_path / "out.json").read_text())["objects"]
+    chosen = [1, *obj["modes"][0]["indistinguishable_from"]]
+    assert lines[0].startswith(f"object {BOX} instance 0: act on ")
+    assert [int(line.split()[1].rstrip(":")) for line in lines if line.startswith("  mode ")] == chosen
+    first = obj["modes"][0]
+    assert f"support {first['support']}, fit residual {first['fit_residual'] * 1000:.2f} mm" in lines[1]
+    assert main(args) == 0  # without --output, the text alone
+    assert capsys.readouterr().out.splitlines() == lines
+
+
+def _pose(t: list[float]) -> pb.Pose:
+    return pb.Pose(rotation=[1, 0, 0, 0, 1, 0, 0, 0, 1], translation=t)
+
+
+def test_show_modes_lists_the_first_set_its_free_axis_and_what_max_modes_left_out():
+    msg = pb.ObjectResult(object_id=2, instance=1, modes=[
+        pb.Mode(pose=_pose([0.01, 0.0, 0.4]), rank=1, support=7, fit_residual=0.0012, indistinguishable_from=[3],
+                free_axis=pb.Axis(direction=[0, 0, 1], point=[0.0, 0.005, 0.0]), indistinguishable_left_out=2),
+        pb.Mode(pose=_pose([0.2, 0.0, 0.4]), rank=2, support=2, fit_residual=0.009),
+        pb.Mode(pose=_pose([0.01, 0.0, 0.41]), rank=3, support=1, fit_residual=0.00125, indistinguishable_from=[1]),
+    ])
+    assert modes_text(object_result_from_proto(msg)) == [
+        "object 2 instance 1: act on 2 of 3 modes, which the depth cannot tell apart",
+        "  mode 1: support 7, fit residual 1.20 mm, t = [10.0 0.0 400.0] mm, "
+        "R = [+1.0000 +0.0000 +0.0000; +0.0000 +1.0000 +0.0000; +0.0000 +0.0000 +1.0000]",
+        "    every turn about the axis along [+0.000 +0.000 +1.000] through [0.0 5.0 0.0] mm (object frame) "
+        "fits as well",
+        "  mode 3: support 1, fit residual 1.25 mm, t = [10.0 0.0 410.0] mm, "
+        "R = [+1.0000 +0.0000 +0.0000; +0.0000 +1.0000 +0.0000; +0.0000 +0.0000 +1.0000]",
+        "  2 more indistinguishable modes left out by max_modes",
+    ]
+    msg.modes[0].ClearField("indistinguishable_from")
+    msg.modes[0].ClearField("free_axis")
+    msg.modes[0].indistinguishable_left_out = 1
+    lines = modes_text(object_result_from_proto(msg))
+    assert lines[0] == "object 2 instance 1: act on mode 1 of 3"
+    assert len(lines) == 3 and lines[2] == "  1 more indistinguishable mode left out by max_modes"
+
+
+def test_show_modes_says_why_an_object_has_none():
+    failed = pb.ObjectResult(object_id=9, status={"code": 5, "message": "unknown object 9"})
+    assert modes_text(object_result_from_proto(failed)) == ["object 9 instance 0: NOT_FOUND: unknown object 9"]
+    old = pb.ObjectResult(object_id=1, hypotheses=[pb.Hypothesis(pose=_pose([0, 0, 0.4]), rank=1)])
+    assert modes_text(object_result_from_proto(old)) == [
+        "object 1 instance 0: no modes (a server before protocol revision 5)"]
 
 
 def test_estimate_reports_a_refused_frame(server, tmp_path, capsys):
@@ -96,11 +154,14 @@ def test_stream_a_bop_scene_to_a_bop_csv(server, bop_scene, tmp_path):
 
 def test_objects_and_info_commands(server, capsys):
     assert main(["--target", f"127.0.0.1:{server.port}", "objects"]) == 0
-    assert [o["name"] for o in json.loads(capsys.readouterr().out)] == ["box", "cylinder"]
+    objects = json.loads(capsys.readouterr().out)
+    assert [o["name"] for o in objects] == ["box", "cylinder"]
+    assert objects[0]["bbox_size"] == pytest.approx([0.06, 0.04, 0.03]) and all("near_symmetries" in o for o in objects)
     assert main(["--target", f"127.0.0.1:{server.port}", "info"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["model"] == "tiny" and info["limits"]["max_particles"] == 256
-    assert info["protocol_revision"] == 6 and info["mode_tolerances"]["residual"] == server.config.mode_residual
+    assert info["protocol_revision"] == 7 and info["mode_tolerances"]["residual"] == server.config.mode_residual
+    assert isinstance(info["mode_tolerances"]["near_symmetric_only"], bool)
     # Strict JSON: the default score ratio, infinite (never lost by the score), is null.
     assert info["tracking_defaults"]["lost_score_ratio"] is None
     assert info["tracking_defaults"]["lost_fit_ratio"] == server.config.tracking_lost_fit_ratio

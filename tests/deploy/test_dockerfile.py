@@ -175,7 +175,10 @@ def test_entrypoint_paths_are_the_bundled_assets_in_the_runtime_image():
     objects = [p for p in files if p.startswith(config.objects + "/")]
     assert {files[p].name for p in objects} >= {"models_info.json", "obj_000001.ply"}
     tables = [p for p in files if p.startswith(weights.removesuffix(".safetensors") + ".latents/")]
-    assert tables and all(files[p].parent == REPO / "assets/model/default.latents" for p in tables)
+    # The tables, and the objects' near-symmetries in their symmetries/ folder.
+    assert tables and all(files[p].parent == REPO / "assets/model/default.latents" for p in tables
+                          if p.endswith(".safetensors"))
+    assert any(files[p].parent == REPO / "assets/model/default.latents/symmetries" for p in tables)
     for path in (weights, *objects, *tables):
         assert any(path.startswith(c.rstrip("/") + "/") for c in copied), f"{path} is not copied into the runtime stage"
 

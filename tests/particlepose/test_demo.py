@@ -7,15 +7,22 @@ from particlepose import demo
 from particlepose.bench import tracking as bench_tracking
 
 
-def test_demo_prints_ranked_hypotheses_beside_the_true_pose(checkpoint, objects_dir, capsys):
+def test_demo_prints_ranked_hypotheses_beside_the_true_pose_then_the_modes(checkpoint, objects_dir, capsys):
     code = demo.main(["--checkpoint", str(checkpoint), "--objects", str(objects_dir), "--particles", "5",
                       "--steps", "3", "--torch-threads", "1", "--device", "cpu"])
     out = capsys.readouterr().out
     assert code == 0, out
     assert "true     t = [" in out and "box (id 1)" in out
-    ranks = [int(line.split()[0]) for line in out.splitlines() if re.match(r"^\s+\d+\s+\S+\s+\S+\s+\S+", line)]
-    assert ranks == [1, 2, 3, 4, 5]
+    hypotheses, modes = out.split("\nmode  support")
+    row = re.compile(r"^\s+\d+\s+\S+\s+\S+\s+\S+")
+    assert [int(line.split()[0]) for line in hypotheses.splitlines() if row.match(line)] == [1, 2, 3, 4, 5]
     assert "ADD mm" in out and "depth f" in out and "selected (rank 1): ADD" in out
+    rows = [line.split() for line in modes.splitlines() if row.match(line)]
+    assert [int(r[0]) for r in rows] == list(range(1, len(rows) + 1)) and sum(int(r[1]) for r in rows) == 5
+    twins = {int(r[0]): r[4] for r in rows}  # "-" or the ranks, comma-separated
+    (act,) = [line for line in modes.splitlines() if line.startswith("act on   mode")]
+    chosen = act.split(":")[0].split("mode")[1].lstrip("s").replace(" ", "").split(",")
+    assert chosen == ["1", *([] if twins[1] == "-" else twins[1].split(","))]
 
 
 def test_demo_without_the_trained_model_says_what_it_needs(tmp_path, objects_dir, capsys, monkeypatch):

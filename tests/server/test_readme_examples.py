@@ -78,3 +78,19 @@ def test_the_modes_example_runs_on_a_real_response(server):
     np.testing.assert_array_equal(scope["choose_pose"](o), o.best.matrix)
     H = scope["choose_pose"](o, lambda R, t: float(t[2]))
     assert any(np.array_equal(H[:3, 3], m.t) for m in o.modes)
+
+
+def test_the_grasp_example_holds_for_every_turn_about_a_free_axis():
+    from client.types import Axis
+
+    scope: dict = {}
+    exec(readme_function("choose_pose"), scope)  # noqa: S102 - the project's own README
+    can = Mode(R=np.eye(3), t=np.array([0.0, 0.0, 0.5]), rank=1, rank_key=1.0, hypothesis_rank=1, support=1,
+               fit_residual=0.002, free_space_violation=0.0, indistinguishable_from=(),
+               free_axis=Axis(np.array([0.0, 0.0, 1.0]), np.array([0.01, 0.0, 0.0])))
+    o = _with_modes([can])
+    on_axis, off_axis = np.eye(4), np.eye(4)
+    on_axis[:3, 3] = [0.01, 0.0, 0.04]  # on the axis: the same point whichever turn is true
+    off_axis[:3, 3] = [0.03, 0.0, 0.04]  # 2 cm off it: swept round a circle by the turns
+    assert scope["grasp_for_all"](o, [off_axis]) is None
+    np.testing.assert_array_equal(scope["grasp_for_all"](o, [off_axis, on_axis]), o.best.matrix @ on_axis)

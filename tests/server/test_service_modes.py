@@ -10,11 +10,13 @@ import json
 import grpc
 import numpy as np
 import pytest
+import trimesh
 
 from client import InferenceParams, PoseClient, TrackingOptions
 from client.api import PoseServiceError
 from client.convert import result_to_dict
 from client.types import Frame, Intrinsics, ObjectQuery
+from model.data.objects import make_object, save_models
 from model.data.pointcloud import backproject
 from model.inference.types import EstimationRequest, EstimationResult, Hypothesis, PoseMode, WarmStart
 from model.inference.types import InferenceParams as EngineParams
@@ -152,9 +154,12 @@ def test_warm_starts_put_particles_around_the_indistinguishable_modes_too(server
     assert [r.objects[0].tracking for r in results] == ["initialised", "tracked"]
     assert results[1].objects[0].modes[0].hypothesis_rank == 1
     assert len(results[0].objects[0].modes) == 1 and tuple(results[0].objects[0].modes[0].indistinguishable_from) == ()
-    (_, (first,)), ((warm,), _) = seen
+    (_, (first,)), ((warm,), (tracked,)) = seen
     twins = [first.modes[j].hypothesis for j in first.modes[0].indistinguishable_from]
     assert twins and warm.warm_start is not None
+    # The warm start builds the twins of its first modes too, so the track keeps them alive.
+    assert any(h.twin_of is not None for h in tracked.hypotheses) or any(
+        m.indistinguishable_from for m in tracked.modes[:1])
     assert len(warm.warm_start.others) == len(twins)
     for (R, t), h in zip(warm.warm_start.others, twins):
         np.testing.assert_array_equal(R, h.R)
@@ -193,3 +198,71 @@ def test_the_server_config_takes_the_tolerances():
     assert config.modes.residual == 0.05 and config.default_max_modes == 3
     with pytest.raises(ConfigError, match="default_max_modes"):
         ServerConfig(default_max_modes=-1)
+
+
+# -------------------------------------------------------------------------- near-symmetries (revision 7)
+
+
+def test_list_objects_says_each_objects_near_symmetries_in_metres(server, client):
+    objects = {o.object_id: o for o in client.list_objects()}
+    box, cylinder = objects[BOX].near_symmetries, objects[CYLINDER].near_symmetries
+    assert box is not None and cylinder is not None
+    # A cuboid's three half turns, no free axis; a cylinder's axis (z) and its turn end over end.
+    assert len(box.turns) == 3 and box.free_axis is None
+    for T in box.turns:
+        assert abs(np.trace(T[:3, :3]) + 1.0) < 1e-6  # a half turn
+    assert cylinder.free_axis is not None and abs(abs(cylinder.free_axis.direction[2]) - 1.0) < 1e-6
+    assert len(cylinder.turns) == 1
+    assert box.tolerance == pytest.approx(0.002) and all(d <= box.tolerance for d in box.displacement)
+    # The same as the server holds.
+    np.testing.assert_allclose(box.turns, server.objects[BOX].near.turns, atol=1e-12)
+
+
+def test_every_mode_of_a_can_says_its_free_axis_and_a_box_none(server, client):
+    depth, masks = two_objects(server)
+    frame = Frame(depth=depth, depth_unit="mm", intrinsics=INTRINSICS,
+                  objects=[ObjectQuery(BOX, masks[BOX]), ObjectQuery(CYLINDER, masks[CYLINDER])], params=PARAMS)
+    box, cylinder = client.estimate(frame).objects
+    assert box.modes and all(m.free_axis is None for m in box.modes)
+    axis = server.objects[CYLINDER].near.free_axis
+    assert cylinder.modes
+    for m in cylinder.modes:
+        np.testing.assert_allclose(m.free_axis.direction, axis.direction, atol=1e-12)
+        np.testing.assert_allclose(m.free_axis.point, axis.point, atol=1e-12)
+
+
+def test_max_modes_says_how_many_indistinguishable_modes_it_left_out(server, client):
+    # A set of two or more is made sure of by tolerances that flag every twin found.
+    loose = dataclasses.replace(server.config, mode_residual=10.0, mode_violation=10.0)
+    server.estimator.modes = loose.modes
+    try:
+        every = client.estimate(frame_of(render(server), params=PARAMS)).objects[0].modes
+        first = [m for m in every if m.rank == 1][0]
+        assert first.indistinguishable_from, "the box's first mode has no twin among the modes"
+        cut = client.estimate(frame_of(render(server), params=dataclasses.replace(PARAMS, max_modes=1)))
+        kept = cut.objects[0].modes
+    finally:
+        server.estimator.modes = server.config.modes
+    assert len(kept) == 1 and kept[0].indistinguishable_from == ()
+    assert kept[0].indistinguishable_left_out == len(first.indistinguishable_from)
+    assert first.indistinguishable_left_out == 0
+
+
+def test_a_degenerate_mesh_loads_with_no_near_symmetries_and_a_log_line_naming_it(make_server, base_config,
+                                                                               tmp_path, caplog):
+    folder = tmp_path / "objects"
+    box = trimesh.creation.box((0.06, 0.04, 0.03))
+    save_models(folder, [
+        make_object(1, "box", box.vertices, box.faces),
+        # Three collinear points: a mesh without area.
+        make_object(2, "needle", np.array([[0.0, 0, 0], [0.05, 0, 0], [0.1, 0, 0]]), np.array([[0, 1, 2]])),
+        make_object(3, "sheet", np.array([[0.0, 0, 0], [0.05, 0, 0], [0.05, 0.05, 0], [0, 0.05, 0]]),
+                    np.array([[0, 1, 2], [0, 2, 3]])),
+    ])
+    try:
+        server = make_server(objects=str(folder), start=False)
+    except ConfigError as e:  # a mesh the cloud sampler cannot read is refused naming it, not a crash
+        assert "object 2" in str(e)
+        return
+    assert server.objects[2].near.count == 0 and "object 2 (needle)" in caplog.text
+    assert server.objects[1].near.count == 3

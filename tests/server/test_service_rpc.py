@@ -165,7 +165,7 @@ def test_list_objects_and_server_info(server, client):
     assert info.tracking_defaults.start_time == pytest.approx(0.15)
     assert (info.tracking_defaults.lost_fit_ratio, info.tracking_defaults.lost_score_ratio) == (1.5, math.inf)
     assert [o.object_id for o in info.objects] == [BOX, CYLINDER]
-    assert info.protocol_revision == 6 and info.preset == "default"
+    assert info.protocol_revision == 7 and info.preset == "default"
     assert info.defaults.render_interval == 1  # this server renders (no latent cache)
 
 
@@ -198,14 +198,17 @@ def test_without_mask_cleaning_the_server_takes_the_mask_as_it_is(make_server):
         assert obj.ok and obj.scene_points == int(specks.sum())
 
 
-def test_a_rendering_server_echoes_its_k_and_counts_the_renders_it_ran(server, client):
+@pytest.mark.parametrize("twins, built", [(0, 0), (2, 1)])
+def test_a_rendering_server_echoes_its_k_and_counts_the_renders_it_ran(make_server, twins, built):
+    server = make_server(icp=f"twins={twins}")
     frame = frame_of(render(server), params=InferenceParams(particles=3, steps=6, render_interval=3, seed=1))
-    result = client.estimate(frame)
+    with PoseClient(f"127.0.0.1:{server.port}", timeout=30) as c:
+        result = c.estimate(frame)
     (obj,) = result.objects
     # ⌊6/3⌋ + 1 renders over the steps and one at the ICP-refined poses; the denoising ranking's
-    # draws at k > 1 move the last render.
+    # draws at k > 1 move the last render. The box's twins, where built, are rendered once more.
     assert result.params.render_interval == 3
-    assert obj.object_renders == result.timing.object_renders == 6 // 3 + 1 + 1
+    assert obj.object_renders == result.timing.object_renders == 6 // 3 + 1 + 1 + built
 
 
 def test_a_cached_server_echoes_k_0_and_no_renders_whatever_k_was_asked(make_server, tmp_path):

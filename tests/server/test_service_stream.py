@@ -47,9 +47,12 @@ def test_a_frame_the_client_cannot_encode_raises_its_own_error(server, client):
     assert client.estimate(frames[0]).ok  # the connection is still good
 
 
-def test_warm_start_tracks_from_the_previous_pose(server, client):
+def test_warm_start_tracks_from_the_previous_pose(make_server):
+    # Without the twins, which render once more where built (test_service_rpc.py counts them).
+    server = make_server(icp="twins=0")
     encodes_before = server.estimator.object_encodes
-    results = list(client.stream(sequence(server, 4), TrackingOptions()))
+    with PoseClient(f"127.0.0.1:{server.port}", timeout=30) as client:
+        results = list(client.stream(sequence(server, 4), TrackingOptions()))
     assert [r.objects[0].tracking for r in results] == ["initialised", "tracked", "tracked", "tracked"]
     # Render interval 1: the full search encodes at each of its 6 steps and at the end (7); each
     # warm start runs ceil(0.15 × 6) = 1 step, so 2 encodes; each run renders its refined poses
@@ -91,9 +94,9 @@ def test_warm_start_off_mid_stream_forces_a_full_search(server):
 
 
 def test_warm_start_particles_start_around_the_given_pose(make_server):
-    # Without the half turns, which would turn some particles over onto the box's twins
-    # (tests/model/inference/test_refine.py); otherwise the shared server's settings.
-    server = make_server(icp="flips=0")
+    # Without the half turns and the twins, which would turn some particles over onto the box's
+    # twins (tests/model/inference/test_refine.py, test_twins.py); otherwise the shared server's settings.
+    server = make_server(icp="flips=0,twins=0")
     view = render(server)
     R, t = box_pose()
     cloud = server.objects[BOX].cloud

@@ -14,7 +14,8 @@ from particlepose.commands import main as cli
 from model.network.config import tiny
 from model.data.bop import iter_targets
 from model.data.objects import load_models
-from model.evaluation.records import TargetResult, load_records, read_csv, write_csv
+from model.data.shape_symmetry import FreeAxis
+from model.evaluation.records import TargetResult, load_records, read_csv, save_records, write_csv
 from model.evaluation.mode_recall import (RECALL_AT, mode_summary, target_modes, without_near_symmetry, write_modes_csv,
                                           write_sets_csv)
 from model.evaluation.pose_errors import ACC_THRESHOLD, pose_error
@@ -115,7 +116,8 @@ def target(errors, score_key, R, residual=None, violation=None, obj_id=1, im_id=
 
 
 SHAPES = {1: ModeShape(np.zeros(3), 0.1, np.eye(3)[None])}
-TOL = ModeConfig(residual=0.02, violation=0.02)  # the hand-made fits are made for these, whatever the defaults
+# The hand-made fits are made for these, whatever the defaults; any two modes that fit alike are flagged.
+TOL = ModeConfig(residual=0.02, violation=0.02, near_symmetric_only=False)
 
 
 def z(deg: float) -> np.ndarray:
@@ -252,3 +254,57 @@ def test_evaluate_writes_each_targets_set_beside_its_modes(evaluated):
     s = summary["modes"]
     assert s["mean_set_size"] == pytest.approx(sum(len(v) for v in sets.values()) / len(sets))
     assert s["recall@1"] <= s["set_recall"] <= s["oracle"]
+
+
+# ------------------------------------------------------------------------- free axes and twins
+
+
+CAN = {1: ModeShape(np.zeros(3), 0.1, np.eye(3)[None], axis=np.array([0.0, 0.0, 1.0]),
+                    free_axis=FreeAxis(np.array([0.0, 0.0, 1.0]), np.array([0.01, 0.0, 0.0])))}
+
+
+def test_set_recall_counts_the_truth_turned_about_the_free_axis_and_sets_csv_holds_the_family(tmp_path):
+    # The first mode is wrong by ADD, right once turned about the can's axis; the second, turned
+    # across the axis, is a mode of its own.
+    across = Rotation.from_euler("x", 90, degrees=True).as_matrix()
+    t = target([0.4, 0.5], [1.0, 2.0], [z(0), across], residual=[2e-3, 9e-3])
+    t.family_errors = np.array([0.02, 0.5])
+    s = mode_summary([t], CAN, set(), "score", config=TOL)
+    assert s["recall@1"] == 0.0 and s["set_recall"] == 1.0 and s["mean_set_size"] == 1.0
+    write_sets_csv(tmp_path / "sets.csv", [t], CAN, "score", config=TOL)
+    rows = read_csv(tmp_path / "sets.csv")
+    assert len(rows) == 36  # every 10°, the mode's own pose first
+    np.testing.assert_allclose(rows[0]["R"], z(0), atol=1e-8)
+    np.testing.assert_allclose(rows[0]["t"], [0.0, 0.0, 700.0], atol=1e-3)
+    axis_point = np.array([0.01, 0.0, 0.0])
+    for k, row in enumerate(rows):
+        np.testing.assert_allclose(row["R"], z(10 * k), atol=1e-6)
+        # H·T keeps the axis's point where H puts it.
+        np.testing.assert_allclose(row["R"] @ axis_point + row["t"] / 1000, axis_point + [0.0, 0.0, 0.7], atol=1e-6)
+    write_modes_csv(tmp_path / "modes.csv", [t], CAN, "score", config=TOL)
+    assert len(read_csv(tmp_path / "modes.csv")) == 2  # modes.csv: one row a mode, no family
+
+
+def test_a_twin_ranks_below_its_seed_in_the_records_unless_it_fits_clearly_better():
+    # Particle 1 is a twin built from particle 0: the model's key prefers it, the depth does not.
+    alike = target([0.5, 0.01], [2.0, 1.0], [z(0), z(180)], residual=[2e-3, 2e-3])
+    alike.twin_of = np.array([-1, 0])
+    assert alike.pick("score") == 0
+    better = target([0.5, 0.01], [2.0, 1.0], [z(0), z(180)], residual=[2e-3, 1.5e-3])
+    better.twin_of = np.array([-1, 0])
+    assert better.pick("score") == 1
+    alike.twin_of = None  # a record of no twins: the keys alone
+    assert alike.pick("score") == 1
+
+
+def test_records_keep_the_family_near_and_twin_fields(tmp_path):
+    t = target([0.4, 0.5], [1.0, 2.0], [z(0), z(90)], residual=[2e-3, 9e-3])
+    t.family_errors, t.near_errors, t.twin_of = np.array([0.02, 0.5]), np.array([0.01, 0.3]), np.array([-1, 0])
+    plain = target([0.4, 0.5], [1.0, 2.0], [z(0), z(90)], residual=[2e-3, 9e-3], obj_id=2)
+    save_records(tmp_path / "r.npz", [t, plain])
+    a, b = load_records(tmp_path / "r.npz")
+    np.testing.assert_array_equal(a.family_errors, t.family_errors)
+    np.testing.assert_array_equal(a.near_errors, t.near_errors)
+    np.testing.assert_array_equal(a.twin_of, t.twin_of)
+    assert b.family_errors is None and b.near_errors is None and b.twin_of is None
+    assert a.near_error("joint") == pytest.approx(0.01) and np.isnan(b.near_error("joint"))

@@ -1,3 +1,4 @@
+import json
 import logging
 import re
 from pathlib import Path
@@ -266,12 +267,15 @@ def test_build_tables_builds_each_table_once_where_the_server_looks(tmp_path, ti
     first = capsys.readouterr().out.splitlines()
     assert first[0].startswith("obj 1 box: built in ") and first[-1].startswith("1 tables, 1 built; serve with ")
     (table,) = (tmp_path / "cache").glob("*.safetensors")
-    assert first[0].endswith(str(table))
+    assert first[0].endswith(f"{table}; 3 near-symmetric turns")  # a cuboid's half turns
+    # The near-symmetries lie beside the tables, where the server reads them.
+    (near,) = (tmp_path / "cache" / "symmetries").glob("*.json")
+    assert len(json.loads(near.read_text())["turns"]) == 3
     assert re.fullmatch(r"latent table obj 1: 256/300 directions, \d+ s elapsed, ETA \d+ s", caplog.messages[0])
     assert caplog.messages[-1].startswith("latent table obj 1: 300 directions in ")
 
     assert cli(args) == 0
-    assert capsys.readouterr().out.splitlines()[0] == f"obj 1 box: found {table}"
+    assert capsys.readouterr().out.splitlines()[0] == f"obj 1 box: found {table}; 3 near-symmetric turns"
     # The server's estimator finds the same table: nothing to encode at its start.
     served = PoseEstimator.from_checkpoint(tmp_path / "bundle" / "model", latent_cache=LatentCacheConfig(
         directions=300, cache_dir=tmp_path / "cache"))

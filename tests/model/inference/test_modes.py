@@ -1,7 +1,7 @@
 """model.inference.modes: ranked particles grouped into modes up to the object's symmetries, modes flagged
 indistinguishable by their fit, and the engine's EstimationResult.modes."""
 import math
-from dataclasses import fields
+from dataclasses import fields, replace
 
 import numpy as np
 import pytest
@@ -11,16 +11,19 @@ from scipy.spatial.transform import Rotation
 
 from model.network.config import tiny
 from model.data.objects import ContinuousSymmetry, make_object
+from model.data.shape_symmetry import NearSymmetries
 from model.data.pointcloud import CameraIntrinsics
 from model.inference.estimator import PoseEstimator
 from model.inference.types import EstimationRequest, InferenceParams, ObjectCloud
-from model.inference.modes import Mode, ModeConfig, ModeShape, find_modes, first_modes, group, indistinguishable
+from model.inference.modes import (Mode, ModeConfig, ModeShape, find_modes, first_modes, group, indistinguishable,
+                                   twin_pairs)
 from model.network.score_model import ScoreModel
 from model.inference.verify import DepthView
 
 CONFIG = ModeConfig()
 TOL = ModeConfig(residual=0.02, violation=0.02)  # for hand-made fits, whatever the defaults
 PLAIN = ModeShape(centre=np.zeros(3), diameter=0.1, rotations=np.eye(3)[None])  # no symmetry
+FIT = ModeConfig(near_symmetric_only=False)  # any two modes that fit alike are flagged
 CAMERA = CameraIntrinsics(fx=143.1, fy=143.4, cx=81.3, cy=60.5, width=160, height=120)
 
 
@@ -176,8 +179,8 @@ def test_a_continuous_symmetry_groups_turns_by_any_angle_about_its_axis(offset):
     t = np.stack([t0 + R0 @ (o - turn("z", a) @ o) for a in angles])  # turned about the axis through o
     residual = np.full(len(angles), 2e-3)
     assert members(find_modes(R, t, residual, None, shape)) == [tuple(range(len(angles)))]
-    # Without the symmetry every turn by more than rotation_deg is a mode of its own; 3.7° is not.
-    plain = ModeShape.of(cylinder(offset, symmetric=False))
+    # Without the symmetry (declared or near) every turn by more than rotation_deg is a mode of its own; 3.7° is not.
+    plain = ModeShape.of(cylinder(offset, symmetric=False), NearSymmetries.none())
     assert len(plain.rotations) == 1
     assert members(find_modes(R, t, residual, None, plain)) == [(0, 4), (1,), (2,), (3,), (5,), (6,), (7,)]
     # A turn across the axis is no symmetry of it.
@@ -252,11 +255,36 @@ def test_find_modes_flags_modes_by_their_seeds_fit_and_indexes_the_modes():
     # Seeds 0, 1 and 4 (modes 0, 1, 2); the members 2 and 3 fit far worse, which is not what counts.
     residual = np.array([2e-3, 2.01e-3, 9e-3, 9e-3, 2.02e-3])
     violation = np.array([0.0, 0.01, 0.5, 0.5, 0.3])
-    modes = find_modes(R, t, residual, violation, PLAIN, TOL)
+    fit_only = replace(TOL, near_symmetric_only=False)
+    modes = find_modes(R, t, residual, violation, PLAIN, fit_only)
     assert members(modes) == [(0, 2), (1, 3), (4,)]
     assert [m.indistinguishable_from for m in modes] == [(1,), (0,), ()]
-    without = find_modes(R, t, residual, None, PLAIN, TOL)
+    without = find_modes(R, t, residual, None, PLAIN, fit_only)
     assert [m.indistinguishable_from for m in without] == [(1, 2), (0, 2), (0, 1)]
+    # By default a flag also needs a near-symmetry between the two: none for a plain shape; the
+    # half turn about z for one that has it, which relates modes 0 and 1 only.
+    assert [m.indistinguishable_from for m in find_modes(R, t, residual, None, PLAIN, TOL)] == [(), (), ()]
+    twin = replace(PLAIN, twins=np.diag([-1.0, -1.0, 1.0, 1.0])[None])
+    assert [m.indistinguishable_from for m in find_modes(R, t, residual, None, twin, TOL)] == [(1,), (0,), ()]
+
+
+def test_twin_pairs_meet_a_near_symmetry_about_the_shapes_centre_within_the_mode_tolerances():
+    centre = np.array([0.02, 0.0, 0.0])
+    T = np.eye(4)
+    T[:3, :3] = turn("x", 180)
+    T[:3, 3] = centre - turn("x", 180) @ centre  # the half turn about x through the centre
+    shape = ModeShape(centre, 0.1, np.eye(3)[None], twins=T[None])
+    R0, t0 = some_rotation(3), np.array([0.0, 0.1, 0.8])
+    R = np.stack([R0, R0 @ T[:3, :3] @ turn("z", 10), R0 @ T[:3, :3] @ turn("z", 20), R0 @ turn("y", 90)])
+    t = np.stack([t0, t0 + R0 @ T[:3, 3], t0 + R0 @ T[:3, 3], t0])
+    pairs = twin_pairs(R, t, shape)
+    # 10° off the twin is within 15°, 20° is not; a quarter turn about y is no twin.
+    assert pairs.tolist() == [[False, True, False, False], [True, False, False, False],
+                              [False, False, False, False], [False, False, False, False]]
+    # The twin's pose placed elsewhere (its centre 0.02 m off, beyond 0.1 diameters) is no twin.
+    moved = t.copy()
+    moved[1] += [0.02, 0.0, 0.0]
+    assert not twin_pairs(R, moved, shape)[0, 1]
 
 
 # ------------------------------------------------------------------------------------- config
@@ -280,7 +308,7 @@ def test_mode_config_takes_positive_tolerances():
 def three_alike() -> list[Mode]:
     """Three modes, each indistinguishable from the other two."""
     R = np.stack([np.eye(3), turn("z", 90), turn("z", 2), turn("z", 180)])
-    modes = find_modes(R, np.tile([0.0, 0.0, 0.7], (4, 1)), np.full(4, 2e-3), None, PLAIN)
+    modes = find_modes(R, np.tile([0.0, 0.0, 0.7], (4, 1)), np.full(4, 2e-3), None, PLAIN, FIT)
     assert members(modes) == [(0, 2), (1,), (3,)]
     assert [m.indistinguishable_from for m in modes] == [(1, 2), (0, 2), (0, 1)]
     return modes
@@ -295,8 +323,9 @@ def test_first_keeps_all_modes_for_zero_or_more_than_there_are():
 
 def test_first_drops_the_indistinguishable_indices_past_the_modes_kept():
     modes = three_alike()
-    assert first_modes(modes, 1) == [Mode((0, 2), ())]
-    assert first_modes(modes, 2) == [Mode((0, 2), (1,)), Mode((1,), (0,))]
+    # left_out counts the indistinguishable modes cut, so that a caller knows the set is larger.
+    assert first_modes(modes, 1) == [Mode((0, 2), (), left_out=2)]
+    assert first_modes(modes, 2) == [Mode((0, 2), (1,), left_out=1), Mode((1,), (0,), left_out=1)]
     assert [m.indistinguishable_from for m in modes] == [(1, 2), (0, 2), (0, 1)]  # the input is left alone
 
 

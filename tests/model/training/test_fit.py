@@ -169,9 +169,17 @@ def test_models_shows_one_block_per_bundle_with_its_figures_and_report(capsys, m
             assert f"    {label}: {value}\n" in block + "\n"
         assert len(block.splitlines()) < 15  # today's figures, not their history
     assert "objects: 10 (1 duck, 2 teddy," in blocks[0]
+    # The shapes' near-symmetries, read from the JSON shipped beside each bundle's tables: the
+    # YCB-V cracker box's three half turns, the tomato soup can's axis and its flip end over end.
+    ycbv = blocks[[b.name for b in bundles].index("ycbv")]
+    assert "near-symmetries within 2 mm: 18 objects (turns: 1:1 2:3 3:3 4:1" in ycbv
+    assert "free axes: 1 4 6 13 18)" in ycbv
     assert cli(["models", "--json"]) == 0
     listed = json.loads(capsys.readouterr().out)
     assert [b["name"] for b in listed] == [b.name for b in bundles] and all(b["report"] for b in listed)
+    near = {b["name"]: b["near_symmetries"] for b in listed}
+    assert len(near["ycbv"]["2"]["turns"]) == 3 and near["ycbv"]["4"]["free_axis"] is not None
+    assert near["default"]["1"]["turns"] == [] and near["default"]["1"]["free_axis"] is None  # the duck
 
 
 def test_models_takes_a_bundle_with_no_figures_or_report(capsys, monkeypatch, tiny_bundle, tmp_path):
@@ -181,6 +189,8 @@ def test_models_takes_a_bundle_with_no_figures_or_report(capsys, monkeypatch, ti
     lines = capsys.readouterr().out.splitlines()
     assert lines[0] == "tiny" and lines[1].startswith("  objects: 2 (1 box, 2 cyl) in")
     assert lines[-3:] == ["  training data: not recorded", "  figures: none recorded", "  report: none"]
+    # Its box's half turns, and the cylinder's axis with its flip, found from the meshes (none shipped).
+    assert "  near-symmetries within 2 mm: 2 objects (turns: 1:3 2:1; free axes: 2)" in lines
 
 
 def test_the_report_leads_with_the_rule_the_bundle_is_served_with():
