@@ -295,8 +295,9 @@ class Target:
     """One annotated object instance in one image.
 
     R: (3, 3), t: (3,) m (model -> camera); depth: (H, W) float32 m of the whole image;
-    mask: (H, W) bool (mask_visib by default); visib_fract from scene_gt_info, or None when
-    the scene has no scene_gt_info.json.
+    mask: (H, W) bool (mask_visib by default); visib_fract, bbox_obj and bbox_visib (BOP's
+    ``[x, y, w, h]`` in px, ``[-1] * 4`` for an invisible one) from scene_gt_info, or None when the
+    scene has no scene_gt_info.json.
     """
 
     scene_id: int
@@ -309,6 +310,8 @@ class Target:
     mask: np.ndarray
     intrinsics: CameraIntrinsics
     visib_fract: float | None
+    bbox_obj: tuple[int, int, int, int] | None = None
+    bbox_visib: tuple[int, int, int, int] | None = None
 
 
 def scene_ids(split_dir: Path | str) -> list[int]:
@@ -362,4 +365,6 @@ def iter_targets(
                     scene_id=scene_id, im_id=im_id, gt_index=gt_index, obj_id=g.obj_id, R=g.R, t=g.t,
                     depth=depth, mask=read_mask(path), intrinsics=intrinsics,
                     visib_fract=None if infos is None else infos[im_id][gt_index].visib_fract,
+                    bbox_obj=None if infos is None else infos[im_id][gt_index].bbox_obj,
+                    bbox_visib=None if infos is None else infos[im_id][gt_index].bbox_visib,
                 )

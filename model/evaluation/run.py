@@ -29,7 +29,7 @@ import numpy as np
 
 from model.data import ASSETS
 from model.data.bop import iter_targets
-from model.data.masks import MaskNoise, perturb_mask
+from model.data.masks import BoxNoise, MaskNoise, box_mask, noisy_box, perturb_mask
 from model.data.objects import load_models
 from model.evaluation.classical import ClassicalConfig, ClassicalEstimator
 from model.evaluation.pose_errors import ACC_THRESHOLD, metric_points, pose_error, recall
@@ -67,10 +67,23 @@ def near_errors(R: np.ndarray, t: np.ndarray, truth, points: np.ndarray, shape: 
     return family, near
 
 
+def target_box(g, boxes: str, noise: BoxNoise | None, rng: np.random.Generator) -> np.ndarray:
+    """(H, W) bool: target ``g``'s ``bbox_visib`` (``boxes`` "visib") or ``bbox_obj`` ("obj") from
+    scene_gt_info.json as a filled mask, with a detector's error drawn where ``noise`` is given:
+    what a 2D detector would send in place of a mask. Raises ValueError without scene_gt_info."""
+    box = g.bbox_visib if boxes == "visib" else g.bbox_obj
+    if box is None:
+        raise ValueError(f"--boxes {boxes}: scene {g.scene_id} has no scene_gt_info.json to take the boxes from")
+    if noise is not None:
+        box = noisy_box(box, noise, rng)
+    return box_mask(box, g.depth.shape)
+
+
 def run_evaluation(
     estimator: PoseEstimator, data: Path, split: str, params: InferenceParams, limit: int | None = None,
     progress: bool = True, min_visib_fract: float = 0.1, per_target: bool = False,
     mask_noise: MaskNoise | None = None, clean: CleanConfig | None = CleanConfig(), records: Path | None = None,
+    boxes: str | None = None, box_noise: BoxNoise | None = None,
 ) -> list[TargetResult]:
     """Estimate every target and measure every particle. The targets of an image share one batch
     and its wall time, unless ``per_target``: then each is its own request, timed alone.
@@ -99,6 +112,7 @@ def run_evaluation(
 
         bar = tqdm(desc="evaluate", unit="target", total=limit)
     for (scene_id, im_id), group in groupby(targets, key=lambda g: (g.scene_id, g.im_id)):
+        group = list(group)
         image = record_name(scene_id, im_id)
         if image in done:
             saved = load_records(done[image])
@@ -114,8 +128,11 @@ def run_evaluation(
             mask = g.mask
             if not (g.mask & (g.depth > 0)).any():
                 continue  # nothing visible to begin with: not a target
+            rng = np.random.default_rng([params.seed, scene_id, im_id, g.gt_index])
             if mask_noise is not None:
-                mask = perturb_mask(mask, mask_noise, np.random.default_rng([params.seed, scene_id, im_id, g.gt_index]))
+                mask = perturb_mask(mask, mask_noise, rng, [o.mask for o in group if o.gt_index != g.gt_index])
+            if boxes is not None:
+                mask = target_box(g, boxes, box_noise, rng)
             cloud = observed_cloud(g.depth, mask, g.intrinsics, models[g.obj_id].diameter, clean)
             if len(cloud) == 0:
                 results.append(failed_target(g, models[g.obj_id].symmetric, params.particles))
@@ -203,8 +220,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     add_pipeline_arguments(p)
     p.add_argument("--mask-noise", type=mask_noise, default=None, metavar="KIND=PX",
-                   help="corrupt every target's mask first: dilate=PX, erode=PX or jitter=PX (a ragged boundary "
-                        "of up to PX), drawn per target from --seed")
+                   help="corrupt every target's mask first: dilate=PX, erode=PX, jitter=PX (a ragged boundary "
+                        "of up to PX), bleed=PX (grown onto the nearest other object or the support only), "
+                        "cut=SHARE (a piece on the side facing the nearest other object missing) or instance "
+                        "(the nearest other object's mask merged in), drawn per target from --seed")
+    p.add_argument("--boxes", choices=("visib", "obj"), default=None,
+                   help="give each target its box from scene_gt_info.json (bbox_visib or bbox_obj) as a filled "
+                        "mask in place of its mask: what a 2D detector sends")
+    p.add_argument("--box-noise", type=box_noise, default=None, metavar="scale=F,shift=F",
+                   help="with --boxes: a detector's error, each box scaled by up to F of its size and shifted by "
+                        "up to F of it, drawn per target from --seed")
     p.add_argument("--clean", action=argparse.BooleanOptionalAction, default=True,
                    help="clean each mask against the depth before estimating (the default; model.inference.clean)")
     p.add_argument("--clean-settings", type=settings_of(CleanConfig), default="", metavar="FIELD=VALUE,...",
@@ -221,6 +246,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     p.add_argument("--device", default="cpu")
     add_cache_arguments(p)
+
+
+def box_noise(text: str) -> BoxNoise:
+    """``scale=F,shift=F`` as a BoxNoise; a bad one is an argparse error naming the rule."""
+    try:
+        return BoxNoise.parse(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def mask_noise(text: str) -> MaskNoise:
@@ -310,6 +343,12 @@ def start_records(out: Path, settings: dict, resume: bool) -> Path:
 def run(args: argparse.Namespace) -> int:
     from model.network.bundle import checkpoint_of
 
+    if args.box_noise is not None and args.boxes is None:
+        print("evaluate: --box-noise needs --boxes visib|obj", file=sys.stderr)
+        return 2
+    if args.boxes is not None and args.mask_noise is not None:
+        print("evaluate: --boxes replaces the masks, so --mask-noise has none to corrupt: give one of them", file=sys.stderr)
+        return 2
     if args.method == "classical":
         return run_classical(args)
     args.checkpoint = checkpoint_of(args.model, args.checkpoint)
@@ -328,8 +367,7 @@ def run(args: argparse.Namespace) -> int:
                 "preset": args.preset, "sampler": asdict(pipe.sampler), "refine": asdict(refine) if refine else None,
                 "verify": asdict(verify) if verify else None,
                 "second_look": asdict(pipe.second_look) if pipe.second_look else None,
-                "mask_noise": asdict(args.mask_noise) if args.mask_noise else None,
-                "clean": asdict(clean) if clean else None}
+                **input_settings(args), "clean": asdict(clean) if clean else None}
     return evaluate_into(args, lambda: PoseEstimator.from_checkpoint(
         args.checkpoint, device=args.device, bf16=args.bf16, compile=args.compile,
         latent_cache=cache_config(args) if args.latent_cache else None).with_pipeline(pipe), params, clean, settings)
@@ -349,9 +387,14 @@ def run_classical(args: argparse.Namespace) -> int:
     clean = from_settings(CleanConfig, args.clean_settings) if args.clean else None
     settings = {"method": "classical", "classical": asdict(estimator.settings), "seed": args.seed,
                 "selection": params.selection, "data": str(args.data), "split": args.split,
-                "mask_noise": asdict(args.mask_noise) if args.mask_noise else None,
-                "clean": asdict(clean) if clean else None}
+                **input_settings(args), "clean": asdict(clean) if clean else None}
     return evaluate_into(args, lambda: estimator, params, clean, settings)
+
+
+def input_settings(args: argparse.Namespace) -> dict:
+    """settings.json's record of what each target was given in place of its true mask."""
+    return {"mask_noise": asdict(args.mask_noise) if args.mask_noise else None, "boxes": args.boxes,
+            "box_noise": asdict(args.box_noise) if args.box_noise else None}
 
 
 def evaluate_into(args: argparse.Namespace, make_estimator, params: InferenceParams, clean: CleanConfig | None,
@@ -368,7 +411,7 @@ def evaluate_into(args: argparse.Namespace, make_estimator, params: InferencePar
         return 2
     estimator = make_estimator()
     results = run_evaluation(estimator, args.data, args.split, params, limit=args.limit, mask_noise=args.mask_noise,
-                             clean=clean, records=records)
+                             clean=clean, records=records, boxes=args.boxes, box_noise=args.box_noise)
     summary = summarise(results)
     summary["settings"] = settings
     write_csv(args.out / "results.csv", results, params.selection)

@@ -2,7 +2,8 @@
 import numpy as np
 import pytest
 
-from model.data.masks import MASK_NOISE_KINDS, MaskNoise, corrupt_mask, grow, perturb_mask, shrink
+from model.data.masks import (MASK_NOISE_KINDS, BoxNoise, MaskNoise, box_mask, corrupt_mask, grow, noisy_box, perturb_mask,
+                              shrink)
 
 
 def rectangle(shape=(80, 100), top=20, left=30, height=40, width=40):
@@ -64,3 +65,70 @@ def test_corruption_of_tiny_masks_never_fails_or_empties():
         mask[20:20 + size, 20:20 + size] = True
         for seed in range(200):
             assert corrupt_mask(mask, np.random.default_rng(seed), neighbours=rectangle((40, 40), 0, 0, 10, 10)).any()
+
+
+# ------------------------------------------------------------------- a segmenter's errors, boxes
+
+
+def test_bleed_grows_onto_the_touching_neighbour_only():
+    mask = rectangle(top=20, left=20, height=20, width=20)
+    neighbour = rectangle(top=20, left=42, height=20, width=20)  # 2 px to the right
+    far = rectangle(top=60, left=20, height=10, width=10)
+    out = perturb_mask(mask, MaskNoise("bleed", 5), np.random.default_rng(0), [far, neighbour])
+    gained = out & ~mask
+    assert gained.any() and not (gained & ~neighbour).any()  # onto the neighbour, nowhere else
+    assert (out & mask).sum() == mask.sum()
+
+
+def test_bleed_without_a_neighbour_in_reach_grows_onto_the_support_below():
+    mask = rectangle(top=20, left=20, height=20, width=20)
+    out = perturb_mask(mask, MaskNoise("bleed", 4), np.random.default_rng(0), [rectangle(top=0, left=90, height=5, width=5)])
+    gained = np.nonzero(out & ~mask)
+    assert len(gained[0]) and gained[0].min() >= 30  # the ring's lower part only (the centre row is 29.5)
+
+
+def test_cut_takes_the_share_on_the_side_facing_the_neighbour():
+    mask = rectangle(top=20, left=20, height=20, width=20)
+    neighbour = rectangle(top=20, left=50, height=20, width=10)  # to the right
+    out = perturb_mask(mask, MaskNoise("cut", share=0.2), np.random.default_rng(0), [neighbour])
+    lost = mask & ~out
+    assert lost.sum() == 80 and not (out & ~mask).any()
+    assert np.nonzero(lost)[1].min() >= 36  # the 4 right-most columns: one piece, facing it
+
+
+def test_instance_merges_the_nearest_neighbour():
+    mask, near, far = rectangle(top=20, left=20, height=10, width=10), rectangle(top=20, left=33, height=10, width=10), \
+        rectangle(top=60, left=80, height=10, width=10)
+    out = perturb_mask(mask, MaskNoise("instance"), np.random.default_rng(0), [far, near])
+    assert (out == (mask | near)).all()
+    assert (perturb_mask(mask, MaskNoise("instance"), np.random.default_rng(0)) == mask).all()  # alone in its frame
+
+
+@pytest.mark.parametrize("text, expected", [("bleed=8", MaskNoise("bleed", 8)), ("cut=0.2", MaskNoise("cut", share=0.2)),
+                                            ("instance", MaskNoise("instance"))])
+def test_the_new_kinds_parse(text, expected):
+    assert MaskNoise.parse(text) == expected
+
+
+@pytest.mark.parametrize("text, message", [("cut=1.5", "share"), ("cut=x", "share"), ("instance=3", "no size")])
+def test_bad_new_kinds_are_refused_naming_the_rule(text, message):
+    with pytest.raises(ValueError, match=message):
+        MaskNoise.parse(text)
+
+
+def test_a_box_is_filled_and_clipped_to_the_image():
+    m = box_mask((90, 70, 20, 20), (80, 100))
+    assert m.sum() == 10 * 10 and m[70:, 90:].all()
+    assert not box_mask((10, 10, 0, 5), (80, 100)).any()
+
+
+def test_box_noise_scales_and_shifts_within_its_bounds():
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        x, y, w, h = noisy_box((40, 30, 20, 10), BoxNoise(scale=0.1, shift=0.05), rng)
+        assert 18 <= w <= 22 and 9 <= h <= 11
+        assert abs(x + w / 2 - 50) <= 1.0 + 1e-9 and abs(y + h / 2 - 35) <= 0.5 + 1e-9
+    assert noisy_box((40, 30, 20, 10), BoxNoise(), rng) == (40, 30, 20, 10)
+    assert BoxNoise.parse("scale=0.1,shift=0.05") == BoxNoise(0.1, 0.05)
+    with pytest.raises(ValueError, match="scale=F,shift=F"):
+        BoxNoise.parse("grow=0.1")

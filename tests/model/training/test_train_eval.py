@@ -272,7 +272,9 @@ def test_evaluate_refuses_bad_mask_noise_naming_the_flag(dataset, tmp_path, caps
     assert "--mask-noise" in err and named in err
 
 
-def test_evaluate_with_mask_noise_corrupts_each_target_alike_on_every_run(dataset, tmp_path, monkeypatch):
+@pytest.fixture
+def seen_masks(monkeypatch) -> list[np.ndarray]:
+    """The masks evaluate gives the mask cleaning, in order, as it runs."""
     import model.evaluation.run as evaluate
 
     seen = []
@@ -283,6 +285,11 @@ def test_evaluate_with_mask_noise_corrupts_each_target_alike_on_every_run(datase
         return real(depth, mask, intrinsics, diameter, clean)
 
     monkeypatch.setattr(evaluate, "observed_cloud", spy)
+    return seen
+
+
+def test_evaluate_with_mask_noise_corrupts_each_target_alike_on_every_run(dataset, tmp_path, seen_masks):
+    seen = seen_masks
     save_checkpoint(ScoreModel(tiny()), tmp_path / "m")
     args = ["evaluate", "--data", str(dataset), "--checkpoint", str(tmp_path / "m"), "--particles", "2", "--steps",
             "2", "--cache-directions", "64", "--limit", "3", "--no-verify", "--no-refine"]
@@ -292,7 +299,34 @@ def test_evaluate_with_mask_noise_corrupts_each_target_alike_on_every_run(datase
     assert all((x == y).all() for x, y in zip(a, b))
     assert all(x.sum() > y.sum() and (y & ~x).sum() == 0 for x, y in zip(a, truth))
     settings = json.loads((tmp_path / "a" / "summary.json").read_text())["settings"]
-    assert settings["mask_noise"] == {"kind": "dilate", "px": 3} and settings["clean"] is not None
+    assert settings["mask_noise"] == {"kind": "dilate", "px": 3, "share": 0.0} and settings["clean"] is not None
+
+
+def test_evaluate_with_boxes_gives_each_target_its_box_from_scene_gt_info(dataset, tmp_path, seen_masks):
+    from model.data.bop import iter_targets
+    from model.data.masks import box_mask
+
+    seen = seen_masks
+    save_checkpoint(ScoreModel(tiny()), tmp_path / "m")
+    args = ["evaluate", "--data", str(dataset), "--checkpoint", str(tmp_path / "m"), "--particles", "2", "--steps",
+            "2", "--cache-directions", "64", "--limit", "2", "--no-verify", "--no-refine", "--no-bop19"]
+    assert cli([*args, "--out", str(tmp_path / "box"), "--boxes", "visib"]) == 0
+    targets = [t for t in iter_targets(dataset / "test") if (t.mask & (t.depth > 0)).any()][:2]
+    for mask, target in zip(seen, targets):
+        np.testing.assert_array_equal(mask, box_mask(target.bbox_visib, target.depth.shape))
+        assert mask.sum() > target.mask.sum()  # the box takes in background
+    assert cli([*args, "--out", str(tmp_path / "noisy"), "--boxes", "visib", "--box-noise", "scale=0.2,shift=0.1"]) == 0
+    noisy = seen[2:4]
+    assert any((a != b).any() for a, b in zip(noisy, seen[:2]))
+    settings = json.loads((tmp_path / "noisy" / "summary.json").read_text())["settings"]
+    assert settings["boxes"] == "visib" and settings["box_noise"] == {"scale": 0.2, "shift": 0.1}
+
+
+@pytest.mark.parametrize("flags, named", [(["--box-noise", "scale=0.1"], "needs --boxes"),
+                                          (["--boxes", "visib", "--mask-noise", "dilate=2"], "one of them")])
+def test_evaluate_refuses_box_noise_without_boxes_and_boxes_with_mask_noise(dataset, tmp_path, capsys, flags, named):
+    assert cli(["evaluate", "--data", str(dataset), "--out", str(tmp_path / "eval"), *flags]) == 2
+    assert named in capsys.readouterr().err
 
 
 def test_a_target_whose_mask_the_cleaning_empties_counts_as_failed(dataset, tmp_path, monkeypatch):
