@@ -85,6 +85,15 @@ def pose_from_proto(pose: pb.Pose) -> tuple[np.ndarray, np.ndarray]:
     return np.array(pose.rotation, dtype=np.float64).reshape(3, 3), np.array(pose.translation, dtype=np.float64)
 
 
+def axis_to_proto(axis) -> pb.Axis | None:
+    """An axis (anything with ``direction`` and ``point``, (3,) each: the client's :class:`Axis`
+    or the server's free axis) as a message; None for None."""
+    if axis is None:
+        return None
+    return pb.Axis(direction=np.asarray(axis.direction, dtype=np.float64).tolist(),
+                   point=np.asarray(axis.point, dtype=np.float64).tolist())
+
+
 def axis_from_proto(axis: pb.Axis) -> Axis:
     """Raises ValueError unless direction and point hold 3 numbers each."""
     if len(axis.direction) != 3 or len(axis.point) != 3:

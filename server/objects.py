@@ -10,10 +10,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from client.convert import pose_to_proto
+from client.convert import axis_to_proto, pose_to_proto
 from client.stubs import pose_estimator_pb2 as pb
 from model.data.objects import MODELS_INFO, ObjectModel, load_models, model_filename, read_models_info
-from model.data.shape_symmetry import FreeAxis, NearSymmetries, cached_near_symmetries
+from model.data.shape_symmetry import NearSymmetries, cached_near_symmetries
 from model.inference.types import ObjectCloud
 
 from server.settings import ConfigError
@@ -36,10 +36,6 @@ class ServedObject:
                 free_axis_displacement=(near.free_axis_displacement_mm or 0.0) / 1000,
                 tolerance=near.tolerance_mm / 1000),
         )
-
-
-def axis_to_proto(axis: FreeAxis | None) -> pb.Axis | None:
-    return None if axis is None else pb.Axis(direction=axis.direction.tolist(), point=axis.point.tolist())
 
 
 def load_objects(folder: str | Path, cloud_points: int,

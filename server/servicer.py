@@ -16,8 +16,7 @@ from dataclasses import replace
 import grpc
 from grpc_status import rpc_status
 
-from client.convert import RANK_KEY_KINDS, pose_to_proto
-from server.objects import axis_to_proto
+from client.convert import RANK_KEY_KINDS, axis_to_proto, pose_to_proto
 from client.stubs import pose_estimator_pb2 as pb
 from client.stubs import pose_estimator_pb2_grpc as pb_grpc
 from model.data.pointcloud import CameraIntrinsics

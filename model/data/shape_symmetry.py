@@ -37,6 +37,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -72,21 +73,31 @@ def shape_symmetries(obj: ObjectModel, config: SymmetryConfig = SymmetryConfig()
     """``(S, 4, 4)`` the turns that map the shape onto itself, identity not listed, translation in
     metres, in the convention of ``ObjectModel.symmetries_discrete`` (pose ``H`` and ``H @ T`` cast
     the same depth). Near-continuous symmetries (a can's axis) come out as their 8-fold subgroup."""
-    rng = np.random.default_rng(config.seed)
-    points = surface_samples(obj, config.samples, rng)
-    reference = cKDTree(surface_samples(obj, config.samples, rng))
-    floor = discrepancy(reference, points, np.eye(4))
+    reference, points, floor = sampled_surface(obj, config.samples, config.samples, config.seed)
     limit = floor + config.tolerance * obj.diameter
-    centre, moments, axes = principal_axes(obj)
-    accepted = [np.eye(4)]
-    for axis in candidate_axes(moments, axes):
-        for n in ORDERS:
-            T = turn(axis, 2 * np.pi / n, centre)
-            if discrepancy(reference, points, T) <= limit:
-                accepted.append(T)
-    group = closure(accepted)
-    kept = [T for T in group[1:] if discrepancy(reference, points, T) <= limit]
+    kept = turns_within(obj, lambda T: discrepancy(reference, points, T) <= limit)
     return np.stack(kept) if kept else np.zeros((0, 4, 4))
+
+
+def sampled_surface(obj: ObjectModel, samples: int, reference_samples: int, seed: int) -> tuple[cKDTree, np.ndarray, float]:
+    """What a turn is measured with: the tree of ``reference_samples`` surface samples, ``samples``
+    more ``(samples, 3)`` drawn apart from them, and the mean distance from those to the tree (the
+    sampling's floor, which an exact symmetry reaches), metres."""
+    rng = np.random.default_rng(seed)
+    points = surface_samples(obj, samples, rng)
+    reference = cKDTree(surface_samples(obj, reference_samples, rng))
+    return reference, points, discrepancy(reference, points, np.eye(4))
+
+
+def turns_within(obj: ObjectModel, within: Callable[[np.ndarray], bool],
+                 axis_ok: Callable[[np.ndarray], bool] = lambda axis: True) -> list[np.ndarray]:
+    """The candidate turns ``within`` accepts (the turns by 360°/n about the principal axes that
+    ``axis_ok`` takes, module docstring), with their products it accepts too: ``[(4, 4)]``, the
+    identity not listed."""
+    centre, moments, axes = principal_axes(obj)
+    accepted = [T for axis in candidate_axes(moments, axes) if axis_ok(axis)
+                for T in (turn(axis, 2 * np.pi / n, centre) for n in ORDERS) if within(T)]
+    return [T for T in closure(accepted)[1:] if within(T)]
 
 
 def principal_axes(obj: ObjectModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -230,15 +241,12 @@ def near_symmetries(obj: ObjectModel, config: NearSymmetryConfig = NearSymmetryC
     area = float(obj.face_areas.sum())
     if not np.isfinite(area) or area <= 0:
         raise ValueError(f"object {obj.obj_id} ({obj.name}): its mesh has no surface area")
-    rng = np.random.default_rng(config.seed)
-    points = surface_samples(obj, config.samples, rng)
-    reference = cKDTree(surface_samples(obj, config.reference_samples, rng))
-    floor = discrepancy(reference, points, np.eye(4))
+    reference, points, floor = sampled_surface(obj, config.samples, config.reference_samples, config.seed)
 
     def excess_mm(T: np.ndarray) -> float:
         return 1000.0 * (discrepancy(reference, points, T) - floor)
 
-    centre, moments, axes = principal_axes(obj)
+    centre, _, axes = principal_axes(obj)
     limit = config.tolerance_mm
     free, free_mm = None, None
     for axis in axes.T:
@@ -249,17 +257,13 @@ def near_symmetries(obj: ObjectModel, config: NearSymmetryConfig = NearSymmetryC
                                                                                       config.family_step_deg))
         if worst <= limit and (free_mm is None or worst < free_mm):
             free, free_mm = FreeAxis(axis / np.linalg.norm(axis), centre.copy()), worst
-    accepted = [T for axis in candidate_axes(moments, axes)
-                if free is None or abs(float(axis @ free.direction)) < 0.999
-                for T in (turn(axis, 2 * np.pi / n, centre) for n in ORDERS) if excess_mm(T) <= limit]
     kept, shifts = [], []
-    for T in closure(accepted)[1:]:
+    for T in turns_within(obj, lambda T: excess_mm(T) <= limit,
+                          lambda axis: free is None or abs(float(axis @ free.direction)) < 0.999):
         if about_axis(T, free) or any(about_axis(np.linalg.inv(K) @ T, free) for K in kept):
             continue  # a turn of the family, or a listed turn times one
-        shift = excess_mm(T)
-        if shift <= limit:
-            kept.append(T)
-            shifts.append(round(shift, 3))
+        kept.append(T)
+        shifts.append(round(excess_mm(T), 3))
     return NearSymmetries(np.stack(kept) if kept else np.zeros((0, 4, 4)), tuple(shifts), free,
                           None if free_mm is None else round(free_mm, 3), config.tolerance_mm)
 

@@ -34,6 +34,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from model.inference.render import partial_render
+from model.network.checkpoint import tables_beside
 from model.se3 import transform_points
 
 log = logging.getLogger(__name__)
@@ -318,14 +319,6 @@ def load_or_build(key: str, build: Callable[[], LatentTable], config: LatentCach
         save_file({"latents": table.latents.cpu().contiguous(), "key": key_bytes}, str(tmp))
         tmp.replace(path)  # atomic: a concurrent reader never sees half a file
     return table
-
-
-def tables_beside(checkpoint: str | Path) -> Path:
-    """Where tables shipped with a checkpoint live: ``NAME.latents/`` beside ``NAME.safetensors``."""
-    from model.network.checkpoint import checkpoint_paths
-
-    weights, _ = checkpoint_paths(checkpoint)
-    return weights.with_suffix(".latents")
 
 
 def with_shipped_tables(config: LatentCacheConfig | None, checkpoint: str | Path) -> LatentCacheConfig | None:

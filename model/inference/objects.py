@@ -93,9 +93,8 @@ class ObjectStore:
         normals = torch.as_tensor(obj.normals, dtype=torch.float32)
         order = torch.randperm(len(points), generator=torch.Generator().manual_seed(0))
         order = order[: self.cloud.object_points]
-        twins = torch.as_tensor(obj.shape.twins if obj.shape is not None else np.zeros((0, 4, 4)), dtype=torch.float32)
-        twins = twins.clone()
-        twins[:, :3, 3] /= self.cloud.unit_m
+        twins = torch.tensor(obj.shape.twins if obj.shape is not None else np.zeros((0, 4, 4)), dtype=torch.float32)
+        twins[:, :3, 3] /= self.cloud.unit_m  # a copy: the shape's own array stays in metres
         return ObjectSamples(points[order].to(self.device), normals[order].to(self.device), cloud_memo(obj), obj.source,
                              twins.to(self.device))
 

@@ -23,17 +23,13 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-
-def rotation_angles(R: torch.Tensor, others: torch.Tensor) -> torch.Tensor:
-    """Angle between ``R (3, 3)`` and each of ``others (P, 3, 3)``: ``(P,)`` radians."""
-    trace = torch.einsum("ij,pij->p", R, others)
-    return torch.arccos(((trace - 1.0) / 2.0).clamp(-1.0, 1.0))
+from model.se3 import compose, rotation_angle
 
 
 def posed(R: torch.Tensor, t: torch.Tensor, T: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The pose ``R (3, 3), t (3,)`` with the object turned by ``T (S, 4, 4)`` first, ``H @ T``:
     ``-> R (S, 3, 3), t (S, 3)``."""
-    return R @ T[:, :3, :3], (R @ T[:, :3, 3, None]).squeeze(-1) + t
+    return compose(R, t, T[:, :3, :3], T[:, :3, 3])
 
 
 def near(R: torch.Tensor, t: torch.Tensor, others_R: torch.Tensor, others_t: torch.Tensor, centre: torch.Tensor,
@@ -41,7 +37,7 @@ def near(R: torch.Tensor, t: torch.Tensor, others_R: torch.Tensor, others_t: tor
     """Which of the poses ``others_R (P, 3, 3), others_t (P, 3)`` lie within ``rotation`` radians
     of ``R (3, 3), t (3,)`` and place the object's ``centre (3,)`` within ``reach``: ``(P,)`` bool."""
     placed = others_R @ centre + others_t
-    return (rotation_angles(R, others_R) <= rotation) & ((placed - (R @ centre + t)).norm(dim=-1) <= reach)
+    return (rotation_angle(R, others_R) <= rotation) & ((placed - (R @ centre + t)).norm(dim=-1) <= reach)
 
 
 @dataclass(frozen=True)

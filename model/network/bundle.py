@@ -138,10 +138,9 @@ def near_symmetries_of(bundle: Bundle) -> dict:
     beside the bundle's tables, else found now (about 0.1-1.6 s an object)."""
     from model.data.objects import load_models
     from model.data.shape_symmetry import cached_near_symmetries
-    from model.network.checkpoint import checkpoint_paths
+    from model.network.checkpoint import tables_beside
 
-    shipped = checkpoint_paths(bundle.checkpoint)[0].with_suffix(".latents")
-    return {i: cached_near_symmetries(m, (shipped,)) for i, m in load_models(bundle.objects).items()}
+    return {i: cached_near_symmetries(m, (tables_beside(bundle.checkpoint),)) for i, m in load_models(bundle.objects).items()}
 
 
 def near_listing(near: dict) -> str:

@@ -41,6 +41,12 @@ def checkpoint_paths(path: str | Path) -> tuple[Path, Path]:
     return stem.with_name(stem.name + ".safetensors"), stem.with_name(stem.name + ".json")
 
 
+def tables_beside(checkpoint: str | Path) -> Path:
+    """Where tables shipped with a checkpoint live: ``NAME.latents/`` beside ``NAME.safetensors``."""
+    weights, _ = checkpoint_paths(checkpoint)
+    return weights.with_suffix(".latents")
+
+
 def save_checkpoint(model: ScoreModel, path: str | Path, metadata: dict[str, Any] | None = None) -> Path:
     """Write ``path.safetensors`` and ``path.json``; returns the weights path."""
     weights, meta = checkpoint_paths(path)

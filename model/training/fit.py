@@ -393,7 +393,8 @@ def run(args: argparse.Namespace) -> int:
     from model.inference.estimator import bf16_is_fast
     from model.inference.types import InferenceParams
     from model.training.head_train import ship_tables
-    from model.inference.latent_cache import LatentCacheConfig, tables_beside
+    from model.inference.latent_cache import LatentCacheConfig
+    from model.network.checkpoint import tables_beside
 
     served = args.bundle_objects or args.objects
     try:

@@ -24,12 +24,12 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from model.network.checkpoint import load_checkpoint
+from model.network.checkpoint import load_checkpoint, tables_beside
 from model.network.diffusion import dsm_loss, perturb, sample_times
 from model.inference.estimator import PoseEstimator
 from model.inference.types import ObjectCloud
 from model.inference.latent_cache import (
-    LatentCacheConfig, LatentTable, encoder_digest, posed_latents, table_file, table_label, tables_beside,
+    LatentCacheConfig, LatentTable, encoder_digest, posed_latents, table_file, table_label,
 )
 from model.network.score_model import ScoreModel
 from model.training.train import band_summary, checkpointed_loop, cosine_lr, has_checkpoint, load_training_state, make_batch

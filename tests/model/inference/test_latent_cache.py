@@ -12,9 +12,9 @@ from particlepose.commands import main as cli
 from model.data.objects import load_models, make_object, save_models
 from model.inference.estimator import PoseEstimator
 from model.inference.types import EstimationRequest, InferenceParams, ObjectCloud
-from model.network.checkpoint import save_checkpoint
+from model.network.checkpoint import save_checkpoint, tables_beside
 from model.inference.latent_cache import (
-    BuildProgress, DirectionGrid, LatentCacheConfig, fibonacci_sphere, posed_latents, tables_beside,
+    BuildProgress, DirectionGrid, LatentCacheConfig, fibonacci_sphere, posed_latents,
 )
 from model.inference.render import partial_render
 from model.se3 import random_rotation
