@@ -10,6 +10,7 @@ Example:
 from client.api import PoseClient, PoseServiceError, TlsConfig
 from client.types import (
     Axis,
+    Box,
     FieldViolation,
     Frame,
     FrameResult,
@@ -28,7 +29,7 @@ from client.types import (
 )
 
 __all__ = [
-    "Axis", "FieldViolation", "Frame", "FrameResult", "Hypothesis", "InferenceParams", "Intrinsics", "Mode",
+    "Axis", "Box", "FieldViolation", "Frame", "FrameResult", "Hypothesis", "InferenceParams", "Intrinsics", "Mode",
     "NearSymmetries", "ObjectInfo", "ObjectQuery", "ObjectResult", "PoseClient", "PoseServiceError", "ServerInfo",
     "ServerLimits", "Timing", "TlsConfig", "TrackingOptions",
 ]

@@ -1,7 +1,8 @@
 """``particlepose-client``: estimate poses from files through a running server.
 
     particlepose-client estimate --depth D.png --mask M.png --object 1 --intrinsics fx,fy,cx,cy [--show-modes]
-    particlepose-client stream --bop-scene DATASET/test/000001 --output results.csv --track
+    particlepose-client estimate --depth D.png --box X,Y,W,H --object 1 --intrinsics fx,fy,cx,cy [--return-mask M.png]
+    particlepose-client stream --bop-scene DATASET/test/000001 --output results.csv --track [--boxes visib]
     particlepose-client objects | info
 """
 from __future__ import annotations
@@ -16,12 +17,13 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
+from PIL import Image
 
 from client.api import PoseClient, PoseServiceError, TlsConfig
-from client.bop import SceneFrame, csv_rows, read_png, read_scene, write_csv
+from client.bop import BOX_FIELDS, SceneFrame, csv_rows, read_png, read_scene, write_csv
 from client.convert import SELECTIONS, object_info_to_dict, result_to_dict
 from client.overlay import draw_overlay
-from client.types import Frame, InferenceParams, Intrinsics, ObjectQuery, ObjectResult, TrackingOptions
+from client.types import Box, Frame, InferenceParams, Intrinsics, ObjectQuery, ObjectResult, TrackingOptions
 
 TOKEN_ENV = "PARTICLEPOSE_AUTH_TOKEN"  # the variable the server reads too
 
@@ -44,6 +46,14 @@ def _params(args: argparse.Namespace) -> InferenceParams:
                            max_modes=args.modes)
 
 
+def _box(text: str) -> Box:
+    """``--box``'s value; argparse reports the reason of a bad one."""
+    try:
+        return Box.parse(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="particlepose-client", description=__doc__.splitlines()[0])
     parser.add_argument("--target", default="127.0.0.1:50051", help="server host:port (default: %(default)s)")
@@ -60,8 +70,16 @@ def build_parser() -> argparse.ArgumentParser:
     est.add_argument("--depth", type=Path, required=True, help="depth image: 16-bit PNG, or .npy (uint16 or float)")
     est.add_argument("--depth-unit", choices=("mm", "m"), default="mm", help="unit of depth × scale (default: mm)")
     est.add_argument("--depth-scale", type=float, default=1.0, help="BOP depth_scale (default: 1)")
-    est.add_argument("--mask", type=Path, action="append", required=True, help="visible mask PNG, one per --object")
-    est.add_argument("--object", type=int, action="append", required=True, help="object id, one per --mask")
+    region = est.add_mutually_exclusive_group(required=True)
+    region.add_argument("--mask", type=Path, action="append", help="visible mask PNG, one per --object")
+    region.add_argument("--box", type=_box, action="append", metavar="X,Y,W,H",
+                        help="a detector's box in pixels (top-left corner and size, BOP's bbox_visib), one per "
+                             "--object, in place of --mask: the server segments it by depth (a corner left of or "
+                             "above the image: --box=-5,0,40,30)")
+    est.add_argument("--object", type=int, action="append", required=True, help="object id, one per --mask or --box")
+    est.add_argument("--return-mask", type=Path, action="append", metavar="PATH",
+                     help="PNG of the mask the server estimated from (after the box segmentation and the mask "
+                          "cleaning), one per --object")
     est.add_argument("--intrinsics", required=True, help="fx,fy,cx,cy in pixels")
     est.add_argument("--request-id", default="")
     est.add_argument("--output", type=Path, help="JSON file (default: stdout, without --show-modes)")
@@ -76,6 +94,9 @@ def build_parser() -> argparse.ArgumentParser:
     stream.add_argument("--output", type=Path, required=True, help="BOP results CSV")
     stream.add_argument("--max-frames", type=int, help="stop after this many images")
     stream.add_argument("--track", action="store_true", help="warm-start each frame from the previous poses")
+    stream.add_argument("--boxes", choices=tuple(BOX_FIELDS),
+                        help="send each object's box from scene_gt_info.json (bbox_visib or bbox_obj) instead of "
+                             "its mask")
     stream.add_argument("--start-time", type=float, default=0.0, help="warm start's diffusion time (0: server's)")
     stream.add_argument("--tracking-steps", type=int, default=0, help="warm start's steps (0: server's)")
     stream.add_argument("--lost-score-ratio", type=float, default=0.0, help="0: server's")
@@ -124,16 +145,21 @@ def modes_text(obj: ObjectResult) -> list[str]:
 
 
 def _estimate(client: PoseClient, args: argparse.Namespace) -> int:
-    if len(args.mask) != len(args.object):
-        raise SystemExit("particlepose-client: give one --mask per --object")
+    regions = args.box or args.mask
+    if len(regions) != len(args.object):
+        raise SystemExit(f"particlepose-client: give one {'--box' if args.box else '--mask'} per --object")
+    if args.return_mask and len(args.return_mask) != len(args.object):
+        raise SystemExit("particlepose-client: give one --return-mask per --object")
     depth = _read_depth(args.depth)
     if depth.ndim != 2:
         raise SystemExit(f"particlepose-client: {args.depth} is not a single-channel depth image")
     intrinsics = Intrinsics.parse(args.intrinsics, width=depth.shape[1], height=depth.shape[0])
     counts: dict[int, int] = {}
     queries = []
-    for obj_id, mask_path in zip(args.object, args.mask):
-        queries.append(ObjectQuery(object_id=obj_id, mask=read_png(mask_path), instance=counts.get(obj_id, 0)))
+    for obj_id, region in zip(args.object, regions):
+        where = {"box": region} if args.box else {"mask": read_png(region)}
+        queries.append(ObjectQuery(object_id=obj_id, instance=counts.get(obj_id, 0),
+                                   return_mask=bool(args.return_mask), **where))
         counts[obj_id] = counts.get(obj_id, 0) + 1
     frame = Frame(depth=depth, depth_unit=args.depth_unit, depth_scale=args.depth_scale, intrinsics=intrinsics,
                   objects=queries, params=_params(args), request_id=args.request_id)
@@ -145,6 +171,12 @@ def _estimate(client: PoseClient, args: argparse.Namespace) -> int:
         print("\n".join(line for o in result.objects for line in modes_text(o)))
     elif not args.output:
         print(text)
+    for obj, path in zip(result.objects, args.return_mask or []):
+        if obj.mask is None:
+            print(f"particlepose-client: object {obj.object_id} instance {obj.instance}: no mask came back "
+                  f"({obj.code.name}); {path} not written", file=sys.stderr)
+        else:
+            Image.fromarray(obj.mask.astype(np.uint8) * 255).save(path)
     if args.overlay:
         infos = {o.object_id: o for o in client.list_objects()}
         poses = [(infos[o.object_id], o.best) for o in result.objects if o.best is not None]
@@ -160,7 +192,7 @@ def _stream(client: PoseClient, args: argparse.Namespace) -> int:
     pending: deque[SceneFrame] = deque()  # sent, not yet answered: answers come in order
 
     def frames() -> Iterator[Frame]:
-        for scene in read_scene(args.bop_scene, _params(args), args.max_frames):
+        for scene in read_scene(args.bop_scene, _params(args), args.max_frames, args.boxes):
             pending.append(scene)
             yield scene.frame
 

@@ -16,6 +16,7 @@ from PIL import Image
 from client.stubs import pose_estimator_pb2 as pb
 from client.types import (
     Axis,
+    Box,
     FieldViolation,
     Frame,
     FrameResult,
@@ -25,6 +26,7 @@ from client.types import (
     ModeTolerances,
     NearSymmetries,
     ObjectInfo,
+    ObjectQuery,
     ObjectResult,
     ServerInfo,
     ServerLimits,
@@ -35,7 +37,7 @@ from client.types import (
 MaskEncoding = Literal["png", "raw"]
 
 # The protocol revision this package speaks (ServerInfo.protocol_revision; the .proto's notes).
-PROTOCOL_REVISION = 7
+PROTOCOL_REVISION = 8
 SELECTIONS: dict[str, int] = {"score": pb.SELECTION_RULE_SCORE, "latent": pb.SELECTION_RULE_LATENT,
                               "joint": pb.SELECTION_RULE_JOINT}
 RANK_KEY_KINDS: dict[str, int] = {
@@ -160,6 +162,31 @@ def encode_mask(mask: np.ndarray, encoding: MaskEncoding = "png") -> pb.Mask:
     return pb.Mask(png=buffer.getvalue())
 
 
+def decode_mask_png(data: bytes) -> np.ndarray:
+    """``(H, W)`` bool, non-zero = object, from a single-channel PNG."""
+    with Image.open(io.BytesIO(data), formats=["PNG"]) as image:
+        return np.asarray(image) != 0
+
+
+def box_to_proto(box) -> pb.Box:
+    """A box (anything with ``x``, ``y``, ``width`` and ``height`` in pixels: the client's
+    :class:`Box` or the server's) as a message."""
+    return pb.Box(x=int(box.x), y=int(box.y), width=int(box.width), height=int(box.height))
+
+
+def box_from_proto(msg: pb.Box) -> Box:
+    return Box(msg.x, msg.y, msg.width, msg.height)
+
+
+def query_to_proto(query: ObjectQuery, mask_encoding: MaskEncoding = "png") -> pb.ObjectQuery:
+    msg = pb.ObjectQuery(object_id=query.object_id, instance=query.instance, return_mask=query.return_mask)
+    if query.box is not None:
+        msg.box.CopyFrom(box_to_proto(query.box))
+    else:
+        msg.mask.CopyFrom(encode_mask(query.mask, mask_encoding))
+    return msg
+
+
 def depth_to_proto(depth: np.ndarray, unit: str, scale: float = 1.0) -> pb.DepthImage:
     depth = np.asarray(depth)
     if unit not in DEPTH_UNITS:
@@ -179,10 +206,7 @@ def frame_to_proto(frame: Frame, mask_encoding: MaskEncoding = "png") -> pb.Esti
         request_id=frame.request_id,
         depth=depth_to_proto(frame.depth, frame.depth_unit, frame.depth_scale),
         intrinsics=pb.CameraIntrinsics(fx=k.fx, fy=k.fy, cx=k.cx, cy=k.cy, width=k.width, height=k.height),
-        objects=[
-            pb.ObjectQuery(object_id=q.object_id, instance=q.instance, mask=encode_mask(q.mask, mask_encoding))
-            for q in frame.objects
-        ],
+        objects=[query_to_proto(q, mask_encoding) for q in frame.objects],
         params=params_to_proto(frame.params),
     )
 
@@ -220,6 +244,9 @@ def object_result_from_proto(msg: pb.ObjectResult) -> ObjectResult:
         object_renders=msg.object_renders,
         second_look_dropped=msg.second_look_dropped,
         modes=[_mode(m) for m in msg.modes],
+        box=box_from_proto(msg.box) if msg.HasField("box") else None,
+        box_clipped=msg.box_clipped,
+        mask=decode_mask_png(msg.mask_png) if msg.mask_png else None,
     )
 
 
@@ -274,6 +301,7 @@ def server_info_from_proto(msg: pb.ServerInfo) -> ServerInfo:
             max_queue_delay_ms=lim.max_queue_delay_ms, max_queue_size=lim.max_queue_size,
             max_receive_message_bytes=lim.max_receive_message_bytes,
             max_send_message_bytes=lim.max_send_message_bytes, min_scene_points=lim.min_scene_points,
+            frame_budget_ms=lim.frame_budget_ms,
         ),
         defaults=params_from_proto(msg.defaults),
         tracking_defaults=tracking_from_proto(msg.tracking_defaults),
@@ -330,6 +358,10 @@ def result_to_dict(result: FrameResult) -> dict:
             "selected": hyp(o.best) if o.best else None,
             "hypotheses": [hyp(h) for h in o.hypotheses],
             "modes": [mode(m) for m in o.modes],
+            # [x, y, width, height] in pixels, as clipped to the image; null for a mask query
+            "box": None if o.box is None else [o.box.x, o.box.y, o.box.width, o.box.height],
+            "box_clipped": o.box_clipped,
+            "mask_returned": o.mask is not None,
         }
 
     return {

@@ -50,12 +50,57 @@ class Intrinsics:
 
 
 @dataclass(frozen=True)
+class Box:
+    """A 2D detector's box in pixels: top-left corner (``x`` column, ``y`` row) and size, as BOP's
+    ``bbox_visib`` ``[x, y, width, height]``. It may reach outside the image (the server clips
+    it); its width and height must be > 0."""
+
+    x: int
+    y: int
+    width: int
+    height: int
+
+    def __post_init__(self) -> None:
+        for name in ("x", "y", "width", "height"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+                raise ValueError(f"box {name}: expected a whole number of pixels, got {value!r}")
+        if self.width <= 0 or self.height <= 0:
+            raise ValueError(f"box: width and height must be > 0, got {self.width} × {self.height}")
+
+    @classmethod
+    def parse(cls, text: str) -> "Box":
+        """From ``"x,y,width,height"``."""
+        parts = text.split(",")
+        if len(parts) != 4:
+            raise ValueError(f"box: expected 'x,y,width,height', got {text!r}")
+        try:
+            x, y, width, height = (int(p) for p in parts)
+        except ValueError:
+            raise ValueError(f"box: expected four whole numbers of pixels, got {text!r}") from None
+        return cls(x, y, width, height)
+
+
+@dataclass(frozen=True)
 class ObjectQuery:
-    """One object to estimate: its id and visible mask ``(H, W)``, non-zero = object."""
+    """One object to estimate: its id and where it is, exactly one of its visible ``mask (H, W)``
+    (non-zero = object) or a detector's ``box``, which the server segments by depth.
+    ``return_mask``: the result carries the mask the server estimated from
+    (:attr:`ObjectResult.mask`)."""
 
     object_id: int
-    mask: np.ndarray
+    mask: np.ndarray | None = None
     instance: int = 0
+    box: Box | None = None
+    return_mask: bool = False
+
+    def __post_init__(self) -> None:
+        if self.mask is not None and self.box is not None:
+            raise ValueError(f"object {self.object_id}: give mask or box, not both")
+        if self.mask is None and self.box is None:
+            raise ValueError(f"object {self.object_id}: give a mask or a box")
+        if self.box is not None and not isinstance(self.box, Box):
+            raise ValueError(f"object {self.object_id}: box: expected a client.Box, got {type(self.box).__name__}")
 
 
 @dataclass(frozen=True)
@@ -217,6 +262,11 @@ class ObjectResult:
     # Share of the scene cloud the server's second look left out before estimating again (0: none)
     second_look_dropped: float = 0.0
     modes: list[Mode] = field(default_factory=list)  # best first; empty from a server before revision 5
+    box: Box | None = None  # a box query's box as clipped to the image; None for a mask query
+    box_clipped: bool = False  # the box reached outside the image
+    # (H, W) bool, the mask the server estimated from (after the box segmentation and the mask
+    # cleaning); None unless the query asked for it (return_mask) and the object was answered.
+    mask: np.ndarray | None = None
 
     @property
     def ok(self) -> bool:
@@ -304,6 +354,7 @@ class ServerLimits:
     max_receive_message_bytes: int
     max_send_message_bytes: int
     min_scene_points: int
+    frame_budget_ms: float = 0.0  # 0: no time budget, or a server before revision 8
 
 
 @dataclass(frozen=True)

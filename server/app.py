@@ -16,6 +16,7 @@ import logging
 import signal
 import sys
 import threading
+import time
 from collections.abc import Iterator
 from concurrent import futures
 from contextlib import contextmanager
@@ -44,7 +45,7 @@ from server.logs import event
 from server.metrics import Metrics
 from server.objects import load_objects
 from server.servicer import PoseEstimatorServicer
-from server.validation import Defaults, Limits, TrackingDefaults, echoed_render_interval
+from server.validation import Defaults, FrameBudget, Limits, TrackingDefaults, echoed_render_interval
 
 log = logging.getLogger(__name__)
 SERVICE = pb.DESCRIPTOR.services_by_name["PoseEstimator"].full_name
@@ -123,9 +124,11 @@ class PoseServer:
         self._defaults = Defaults(config.default_particles, config.full_search_steps, config.default_render_interval,
                                   config.selection, config.default_num_hypotheses, config.default_max_modes,
                                   latent_cache=self.estimator.latent_cache is not None)
+        self.budget = FrameBudget(config.frame_budget_ms, config.default_particles * config.full_search_steps) \
+            if config.frame_budget_ms > 0 else None
         limits = Limits(config.max_particles, config.max_steps, config.max_objects_per_request,
                         config.max_batch_particles, config.min_scene_points,
-                        CleanConfig() if config.clean_masks else None)
+                        CleanConfig() if config.clean_masks else None, self.budget)
         self.auth_token = auth.resolve_token(config)  # None: calls need no token
         # No maximum_concurrent_rpcs: gRPC would count health checks against it too. The limit
         # interceptor refuses PoseEstimator calls beyond `workers` instead, and the spare threads
@@ -165,6 +168,7 @@ class PoseServer:
                 max_batch_particles=limits.max_batch_particles, max_queue_delay_ms=c.max_queue_delay_ms,
                 max_queue_size=c.max_queue_size, max_receive_message_bytes=c.max_receive_message_bytes,
                 max_send_message_bytes=c.max_send_message_bytes, min_scene_points=limits.min_scene_points,
+                frame_budget_ms=c.frame_budget_ms,
             ),
             defaults=pb.InferenceParams(
                 particles=d.particles, steps=d.steps, render_interval=echoed_render_interval(d.render_interval, d.latent_cache),
@@ -226,6 +230,15 @@ class PoseServer:
                 with table_label(f"obj {obj_id}"):
                     self.estimator.prepare(served.cloud)
         run_jobs(self.estimator, [job])
+        if self.budget is not None:
+            # Timed after the first run, which paid for what a first call costs: the rate of a
+            # full search as requests will run it, every particle through every step and what follows.
+            d = self._defaults
+            full = dataclasses.replace(job, request=dataclasses.replace(
+                job.request, params=dataclasses.replace(job.request.params, steps=d.steps)))
+            start = time.perf_counter()
+            run_jobs(self.estimator, [full])
+            self.budget.ms_per_particle_step = (time.perf_counter() - start) * 1e3 / (d.particles * d.steps)
 
     def _on_ready(self, error: BaseException | None) -> None:
         if error is not None:

@@ -16,7 +16,7 @@ from dataclasses import replace
 import grpc
 from grpc_status import rpc_status
 
-from client.convert import RANK_KEY_KINDS, axis_to_proto, pose_to_proto
+from client.convert import RANK_KEY_KINDS, axis_to_proto, box_to_proto, encode_mask, pose_to_proto
 from client.stubs import pose_estimator_pb2 as pb
 from client.stubs import pose_estimator_pb2_grpc as pb_grpc
 from model.data.pointcloud import CameraIntrinsics
@@ -206,7 +206,8 @@ class PoseEstimatorServicer(pb_grpc.PoseEstimatorServicer):
             start = WarmStart(track.R, track.t, tracking.start_time, tracking.steps, track.others) if track else None
             params = replace(frame.params, particles=min(frame.params.particles, self._tracking.particles)) if track \
                 else frame.params
-            jobs.append(Job(EstimationRequest(o.scene_points, o.served.cloud, params, view=frame.view), start))
+            jobs.append(Job(EstimationRequest(o.scene_points, o.served.cloud, params, view=frame.view, region=o.region),
+                            start))
         results, stats = self._run(jobs, context, watch) if jobs else ([], [])
         renders = sum(r.object_encodes for r in results)
         lost: list[int] = []
@@ -289,8 +290,10 @@ class PoseEstimatorServicer(pb_grpc.PoseEstimatorServicer):
 
     def _object_result(self, o: PreparedObject, result: EstimationResult | None, state: int,
                        max_modes: int) -> pb.ObjectResult:
-        """The object's result message: its hypotheses, and its first ``max_modes`` modes (0: all)."""
-        msg = pb.ObjectResult(object_id=o.object_id, instance=o.instance, tracking=state, scene_points=o.valid_pixels)
+        """The object's result message: its hypotheses, its first ``max_modes`` modes (0: all), its
+        clipped box and, where the query asked for it, the mask it was estimated from."""
+        msg = pb.ObjectResult(object_id=o.object_id, instance=o.instance, tracking=state, scene_points=o.valid_pixels,
+                              box=box_to_proto(o.box) if o.box is not None else None, box_clipped=o.box_clipped)
         if o.error is not None:
             msg.status.CopyFrom(o.error.to_status())
             self._metrics.object_errors.labels(o.error.code.name).inc()
@@ -300,6 +303,8 @@ class PoseEstimatorServicer(pb_grpc.PoseEstimatorServicer):
         denoising = result.score_key_kind == "denoising_error"
         msg.object_renders = result.object_encodes
         msg.second_look_dropped = result.second_look_dropped
+        if o.return_mask:
+            msg.mask_png = encode_mask(o.mask).png
         for h in result.hypotheses:
             msg.hypotheses.append(pb.Hypothesis(pose=pose_to_proto(h.R, h.t), score_norm=h.score_norm,
                                                 latent_distance=h.latent_distance, rank=h.rank,

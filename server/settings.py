@@ -87,6 +87,8 @@ class ServerConfig:
     max_queue_size: int = _opt(64, "frames waiting for a batch before RESOURCE_EXHAUSTED")
     max_particles: int = _opt(256, "most particles a request may ask for per object")
     max_steps: int = _opt(1000, "most Langevin steps a request may ask for")
+    frame_budget_ms: float = _opt(5000.0, "most inference time one frame may ask for, from the cost of a particle-step "
+                                          "measured at start-up; beyond it RESOURCE_EXHAUSTED (0: no budget)")
     max_objects_per_request: int = _opt(16, "most object queries in one frame")
     min_scene_points: int = _opt(16, "fewer valid depth pixels under a mask fail that object")
     default_particles: int = _opt(20, "particles when a request leaves it unset")
@@ -144,7 +146,7 @@ class ServerConfig:
             low = -1 if name == "metrics_port" else 0
             if not low <= getattr(self, name) <= 65535:
                 problems.append(f"{name} must be in [{low}, 65535], got {getattr(self, name)}")
-        for name in ("max_queue_delay_ms", "grace_s", "max_connection_age_s"):
+        for name in ("max_queue_delay_ms", "grace_s", "max_connection_age_s", "frame_budget_ms"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 problems.append(f"{name} must be ≥ 0, got {getattr(self, name)}")
         if self.latent_cache_directions < 4:

@@ -4,10 +4,16 @@ message that names the field.
 Frame-level problems raise :class:`RequestError` (the call, or the stream frame, fails).
 Problems of one object are kept on that object (:attr:`PreparedObject.error`), so the frame's
 other objects are still estimated.
+
+An object comes as a mask or as a 2D box. The frame's masks are decoded first; its boxes are then
+segmented together by depth (:mod:`model.inference.boxes`), around the pixels the masks give to
+other objects, and each mask, sent or segmented, goes on to the same cleaning and back-projection.
 """
 from __future__ import annotations
 
 import io
+import itertools
+import logging
 import math
 import secrets
 from collections.abc import Mapping
@@ -21,13 +27,16 @@ from PIL import Image, UnidentifiedImageError
 
 from client.convert import SELECTIONS
 from client.stubs import pose_estimator_pb2 as pb
+from model.inference.boxes import Box, BoxSegment, segment_boxes_in_detail
 from model.inference.clean import CleanConfig, EmptyAfterCleaning, clean_mask
 from model.data.pointcloud import CameraIntrinsics, backproject
-from model.inference.types import InferenceParams
+from model.inference.types import BoxRegion, InferenceParams
 from model.inference.verify import DepthView
 
+from server.logs import event
 from server.objects import ServedObject
 
+log = logging.getLogger(__name__)
 _SELECTION_NAMES = {value: name for name, value in SELECTIONS.items()}
 _METRES_PER_UNIT = {pb.DEPTH_UNIT_METRE: 1.0, pb.DEPTH_UNIT_MILLIMETRE: 1e-3}
 _DEPTH_DTYPES = {pb.DEPTH_ENCODING_UINT16: np.dtype("<u2"), pb.DEPTH_ENCODING_FLOAT32: np.dtype("<f4")}
@@ -37,6 +46,10 @@ _MASK_MODES = ("1", "L", "I", "I;16", "I;16B", "I;16L")
 MAX_IMAGE_SIDE = 16384
 FOCAL_RANGE_PX = (1.0, 1e6)
 MAX_DEPTH_M = 1000.0
+# Two boxes of a frame this alike hold one object: segmented together, they would split its
+# pixels between two estimates, so the later one is refused.
+SAME_BOX_IOU = 0.95
+_FRAME_KEYS = itertools.count()  # tells one frame's box queries from another's in a shared batch
 
 
 class RequestError(Exception):
@@ -75,6 +88,36 @@ def _pack(message) -> any_pb2.Any:
     return packed
 
 
+@dataclass
+class FrameBudget:
+    """The most inference time a frame may ask for, ``budget_ms``, against this server's measured
+    cost of one particle through one Langevin step with everything after it (ICP, the ranking),
+    ``ms_per_particle_step``: None until the warm-up has measured it, and nothing is refused."""
+
+    budget_ms: float
+    default_particle_steps: int  # the server's default particles × steps
+    ms_per_particle_step: float | None = None
+
+    def check(self, params: InferenceParams, objects: int) -> None:
+        """Raises RequestError (RESOURCE_EXHAUSTED) naming the setting and the budget for a frame
+        of ``objects`` whose ``params`` would take longer. A frame within the server's defaults
+        is never refused, however slow the machine: it is what the server is there to answer."""
+        if self.ms_per_particle_step is None or params.particles * params.steps <= self.default_particle_steps:
+            return
+        expected_ms = objects * params.particles * params.steps * self.ms_per_particle_step
+        if expected_ms <= self.budget_ms:
+            return
+        field = "params.steps" if params.steps >= params.particles else "params.particles"
+        raise RequestError(
+            grpc.StatusCode.RESOURCE_EXHAUSTED,
+            f"{field}: {objects} object(s) × {params.particles} particles × {params.steps} steps would take about "
+            f"{expected_ms / 1e3:.1f} s here ({self.ms_per_particle_step:.3f} ms a particle-step, measured at start-up), "
+            f"beyond this server's budget of {self.budget_ms / 1e3:g} s for one frame (frame_budget_ms): ask for "
+            f"fewer particles or steps, or fewer objects a frame",
+            [(field, f"the frame would take about {expected_ms:.0f} ms; the budget is {self.budget_ms:.0f} ms")],
+        )
+
+
 @dataclass(frozen=True)
 class Limits:
     max_particles: int
@@ -83,6 +126,7 @@ class Limits:
     max_batch_particles: int
     min_scene_points: int
     clean: CleanConfig | None = None  # the mask cleaning (model.inference.clean); None passes masks through
+    budget: FrameBudget | None = None  # None: no time budget
 
 
 @dataclass(frozen=True)
@@ -124,6 +168,12 @@ class PreparedObject:
     scene_points: np.ndarray | None = None  # (P, 3) metres, camera frame
     error: RequestError | None = None
     valid_pixels: int = 0
+    # (H, W) bool: the pixels back-projected, after the box segmentation and the mask cleaning.
+    mask: np.ndarray | None = None
+    box: Box | None = None  # a box query's box, clipped to the image
+    box_clipped: bool = False  # the box reached outside the image
+    return_mask: bool = False  # the response carries ``mask``
+    region: BoxRegion | None = None  # a box query's candidate points, for the second look
 
     @property
     def key(self) -> tuple[int, int]:
@@ -290,6 +340,21 @@ def decode_mask(msg: pb.Mask, intrinsics: CameraIntrinsics, where: str) -> np.nd
     raise RequestError.invalid([(where, "no mask: set raw or png")])
 
 
+def decode_box(msg: pb.Box, intrinsics: CameraIntrinsics, where: str) -> tuple[Box, bool]:
+    """The box clipped to the image, and whether it reached outside. Raises RequestError
+    (INVALID_ARGUMENT) naming ``where`` for a width or height ≤ 0 or a box wholly outside."""
+    problems = [(f"{where}.{name}", f"must be > 0, got {getattr(msg, name)}")
+                for name in ("width", "height") if getattr(msg, name) <= 0]
+    if problems:
+        raise RequestError.invalid(problems)
+    box = Box(msg.x, msg.y, msg.width, msg.height)
+    clipped = box.clipped(intrinsics.width, intrinsics.height)
+    if clipped is None:
+        raise RequestError.invalid([(where, f"x {box.x}, y {box.y}, width {box.width}, height {box.height} lies "
+                                            f"wholly outside the {intrinsics.width} × {intrinsics.height} image")])
+    return clipped, clipped != box
+
+
 def prepare_frame(request: pb.EstimatePoseRequest, objects: Mapping[int, ServedObject],
                   defaults: Defaults, limits: Limits) -> PreparedFrame:
     """Check and decode a frame. Raises RequestError for the frame; object problems stay on
@@ -315,54 +380,146 @@ def prepare_frame(request: pb.EstimatePoseRequest, objects: Mapping[int, ServedO
     if total > limits.max_batch_particles:
         raise RequestError.invalid([("params.particles", f"{len(queries)} objects × {params.particles} particles = "
                                                          f"{total} exceed one batch ({limits.max_batch_particles})")])
+    if limits.budget is not None:
+        limits.budget.check(params, len(queries))  # before the depth is decoded: a refusal costs nothing
     intrinsics = decode_intrinsics(request.intrinsics)
     depth = decode_depth(request.depth, intrinsics)
-    frame = PreparedFrame(request.request_id, params, max_modes, DepthView(depth, intrinsics))
-    for i, q in enumerate(queries):
-        frame.objects.append(_prepare_object(i, q, objects, depth, intrinsics, limits))
-    return frame
+    return PreparedFrame(request.request_id, params, max_modes, DepthView(depth, intrinsics),
+                         _prepare_objects(request, objects, depth, intrinsics, limits))
 
 
-def _prepare_object(i: int, q: pb.ObjectQuery, objects: Mapping[int, ServedObject], depth: np.ndarray,
-                    intrinsics: CameraIntrinsics, limits: Limits) -> PreparedObject:
-    obj = PreparedObject(q.object_id, q.instance, served=objects.get(q.object_id))
-    where = f"objects[{i}]"
-    if obj.served is None:
-        known = ", ".join(str(k) for k in sorted(objects))
-        obj.error = RequestError(grpc.StatusCode.NOT_FOUND,
-                                 f"{where}.object_id: no object {q.object_id} on this server (known: {known})",
-                                 [(f"{where}.object_id", f"unknown object {q.object_id}")])
-        return obj
-    try:
-        mask = decode_mask(q.mask, intrinsics, f"{where}.mask")
-    except RequestError as e:
-        obj.error = e
-        return obj
+def _prepare_objects(request: pb.EstimatePoseRequest, objects: Mapping[int, ServedObject], depth: np.ndarray,
+                     intrinsics: CameraIntrinsics, limits: Limits) -> list[PreparedObject]:
+    """One :class:`PreparedObject` per query, in query order: the masks decoded, the boxes
+    segmented in one pass around the pixels the masks claim, then every mask cleaned and
+    back-projected."""
+    prepared, masks, boxes = [], {}, {}
+    for i, q in enumerate(request.objects):
+        obj = PreparedObject(q.object_id, q.instance, served=objects.get(q.object_id), return_mask=q.return_mask)
+        prepared.append(obj)
+        where = f"objects[{i}]"
+        try:
+            if obj.served is None:
+                known = ", ".join(str(k) for k in sorted(objects))
+                raise RequestError(grpc.StatusCode.NOT_FOUND,
+                                   f"{where}.object_id: no object {q.object_id} on this server (known: {known})",
+                                   [(f"{where}.object_id", f"unknown object {q.object_id}")])
+            region = q.WhichOneof("region")
+            if region == "mask":
+                mask = decode_mask(q.mask, intrinsics, f"{where}.mask")
+                if not mask.any():
+                    raise RequestError.invalid([(f"{where}.mask", "no pixel is set")])
+                masks[i] = mask
+            elif region == "box":
+                obj.box, obj.box_clipped = decode_box(q.box, intrinsics, f"{where}.box")
+                if obj.box_clipped:
+                    event(log, logging.INFO, "box clipped", request_id=request.request_id, field=f"{where}.box",
+                          box=[q.box.x, q.box.y, q.box.width, q.box.height],
+                          clipped=[obj.box.x, obj.box.y, obj.box.width, obj.box.height])
+                boxes[i] = obj.box
+            else:
+                raise RequestError.invalid([(where, "set mask or box")])
+        except RequestError as e:
+            obj.error = e
+    for j, i, iou in _repeated_boxes(boxes):
+        prepared[j].error = RequestError(
+            grpc.StatusCode.FAILED_PRECONDITION,
+            f"objects[{j}].box: covers the same pixels as objects[{i}].box (IoU {iou:.2f}); one box holds one "
+            f"object: send each object's own box, or a mask",
+            [(f"objects[{j}].box", f"covers the same pixels as objects[{i}].box (IoU {iou:.2f})")],
+        )
+        del boxes[j]
+    sources = {i: f"objects[{i}].mask" for i in masks}
+    segments = _segment_boxes(boxes, prepared, list(masks.values()), depth, intrinsics)
+    for i, segment in segments.items():
+        masks[i], sources[i] = segment.mask, f"objects[{i}].box"
+    frame = next(_FRAME_KEYS)
+    for i in sorted(masks):
+        _back_project(prepared[i], sources[i], masks[i], depth, intrinsics, limits)
+        if i in segments and prepared[i].error is None:
+            # Every point the box may hold, for the second look to share out among the frame's
+            # boxes once their first estimates say whose each surface is.
+            prepared[i].region = BoxRegion.of(depth, segments[i].candidates, prepared[i].mask, intrinsics, frame)
+    return prepared
+
+
+def _segment_boxes(boxes: Mapping[int, Box], prepared: list[PreparedObject], claimed: list[np.ndarray],
+                   depth: np.ndarray, intrinsics: CameraIntrinsics) -> dict[int, BoxSegment]:
+    """The segment of each box query ``i`` (``boxes[i]``, clipped) whose segmentation kept a
+    pixel, all segmented in one call, so that overlapping boxes share their pixels out, and around
+    the pixels of the frame's masks, ``claimed`` (each ``(H, W)`` bool); a box that kept none fails
+    its object."""
+    if not boxes:
+        return {}
+    order = sorted(boxes)
+    segments = segment_boxes_in_detail(depth, intrinsics, [boxes[i] for i in order],
+                                       [prepared[i].served.model.diameter for i in order],
+                                       np.logical_or.reduce(claimed) if claimed else None)
+    kept = {}
+    for i, segment in zip(order, segments):
+        if segment.mask.any():
+            kept[i] = segment
+            continue
+        where = f"objects[{i}].box"
+        dropped = ", ".join(f"{step} {int(n)}" for step, n in segment.dropped.items())
+        found = (f"kept none of its {segment.valid} pixels with valid depth (dropped per step: {dropped})"
+                 if segment.valid else "found no pixel with valid depth in it")
+        prepared[i].error = RequestError(
+            grpc.StatusCode.FAILED_PRECONDITION,
+            f"{where}: the box segmentation {found}; send a box around the object, or a mask",
+            [(where, f"no pixel kept ({segment.valid} with valid depth in the box)")],
+        )
+    return kept
+
+
+def _repeated_boxes(boxes: Mapping[int, Box]) -> list[tuple[int, int, float]]:
+    """``(j, i, IoU)`` for each box ``j`` (query order) that covers the same pixels as an earlier
+    box ``i`` that is not itself a repeat: IoU ≥ SAME_BOX_IOU."""
+    kept: list[int] = []
+    repeats = []
+    for j in sorted(boxes):
+        ious = [(i, boxes[i].iou(boxes[j])) for i in kept]
+        same = [(i, iou) for i, iou in ious if iou >= SAME_BOX_IOU]
+        if same:
+            repeats.append((j, *same[0]))
+        else:
+            kept.append(j)
+    return repeats
+
+
+def _back_project(obj: PreparedObject, where: str, mask: np.ndarray, depth: np.ndarray,
+                  intrinsics: CameraIntrinsics, limits: Limits) -> None:
+    """Clean ``mask (H, W)`` (a query's own, or what the box segmentation kept of ``obj.box``) and
+    back-project it: ``obj``'s scene points and mask, or its error naming ``where``."""
     masked = int(np.count_nonzero(mask))
-    if masked == 0:
-        obj.error = RequestError.invalid([(f"{where}.mask", "no pixel is set")])
-        return obj
     if limits.clean is not None:
         cleaned = clean_mask(depth, mask, intrinsics, obj.served.model.diameter, limits.clean)
         if cleaned.emptied_by is not None:
+            advice = "a box around the object, or a mask" if obj.box is not None else \
+                "a mask on the object's own surface"
             obj.error = RequestError(
                 grpc.StatusCode.FAILED_PRECONDITION,
-                f"{where}.mask: {EmptyAfterCleaning(cleaned)}; send a mask on the object's own surface, or serve "
-                f"with --no-clean-masks",
-                [(f"{where}.mask", f"emptied by the cleaning rule '{cleaned.emptied_by}'")],
+                f"{where}: {EmptyAfterCleaning(cleaned)}; send {advice}, or serve with --no-clean-masks",
+                [(where, f"emptied by the cleaning rule '{cleaned.emptied_by}'")],
             )
-            return obj
+            return
         mask = cleaned.mask
     points = backproject(depth, mask, intrinsics)
     obj.valid_pixels = len(points)
     if len(points) < limits.min_scene_points:
+        if obj.box is not None:
+            in_box = int(np.count_nonzero(depth[obj.box.slices] > 0))
+            counts = f"{len(points)} of the {in_box} pixels with valid depth in the box are kept as the object's"
+            short = f"{len(points)} valid depth pixels kept of the box"
+        else:
+            counts = f"{len(points)} of the {masked} masked pixels have valid depth"
+            short = f"{len(points)} valid depth pixels under the mask"
         obj.error = RequestError(
             grpc.StatusCode.FAILED_PRECONDITION,
-            f"{where}.mask: {len(points)} of the {masked} masked pixels have valid depth; at least "
-            f"{limits.min_scene_points} are needed",
-            [(f"{where}.mask", f"{len(points)} valid depth pixels under the mask")],
+            f"{where}: {counts}; at least {limits.min_scene_points} are needed",
+            [(where, short)],
         )
-        return obj
+        return
     obj.scene_points = points
-    return obj
+    obj.mask = mask
 

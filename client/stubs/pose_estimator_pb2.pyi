@@ -101,15 +101,31 @@ class Mask(_message.Message):
     png: bytes
     def __init__(self, raw: _Optional[bytes] = ..., png: _Optional[bytes] = ...) -> None: ...
 
+class Box(_message.Message):
+    __slots__ = ("x", "y", "width", "height")
+    X_FIELD_NUMBER: _ClassVar[int]
+    Y_FIELD_NUMBER: _ClassVar[int]
+    WIDTH_FIELD_NUMBER: _ClassVar[int]
+    HEIGHT_FIELD_NUMBER: _ClassVar[int]
+    x: int
+    y: int
+    width: int
+    height: int
+    def __init__(self, x: _Optional[int] = ..., y: _Optional[int] = ..., width: _Optional[int] = ..., height: _Optional[int] = ...) -> None: ...
+
 class ObjectQuery(_message.Message):
-    __slots__ = ("object_id", "instance", "mask")
+    __slots__ = ("object_id", "instance", "mask", "box", "return_mask")
     OBJECT_ID_FIELD_NUMBER: _ClassVar[int]
     INSTANCE_FIELD_NUMBER: _ClassVar[int]
     MASK_FIELD_NUMBER: _ClassVar[int]
+    BOX_FIELD_NUMBER: _ClassVar[int]
+    RETURN_MASK_FIELD_NUMBER: _ClassVar[int]
     object_id: int
     instance: int
     mask: Mask
-    def __init__(self, object_id: _Optional[int] = ..., instance: _Optional[int] = ..., mask: _Optional[_Union[Mask, _Mapping]] = ...) -> None: ...
+    box: Box
+    return_mask: bool
+    def __init__(self, object_id: _Optional[int] = ..., instance: _Optional[int] = ..., mask: _Optional[_Union[Mask, _Mapping]] = ..., box: _Optional[_Union[Box, _Mapping]] = ..., return_mask: _Optional[bool] = ...) -> None: ...
 
 class InferenceParams(_message.Message):
     __slots__ = ("particles", "steps", "render_interval", "selection", "num_hypotheses", "seed", "max_modes")
@@ -242,7 +258,7 @@ class NearSymmetries(_message.Message):
     def __init__(self, turns: _Optional[_Iterable[_Union[Pose, _Mapping]]] = ..., displacement: _Optional[_Iterable[float]] = ..., free_axis: _Optional[_Union[Axis, _Mapping]] = ..., free_axis_displacement: _Optional[float] = ..., tolerance: _Optional[float] = ...) -> None: ...
 
 class ObjectResult(_message.Message):
-    __slots__ = ("object_id", "instance", "status", "hypotheses", "selected_pose", "tracking", "scene_points", "object_renders", "second_look_dropped", "modes")
+    __slots__ = ("object_id", "instance", "status", "hypotheses", "selected_pose", "tracking", "scene_points", "object_renders", "second_look_dropped", "modes", "box", "box_clipped", "mask_png")
     OBJECT_ID_FIELD_NUMBER: _ClassVar[int]
     INSTANCE_FIELD_NUMBER: _ClassVar[int]
     STATUS_FIELD_NUMBER: _ClassVar[int]
@@ -253,6 +269,9 @@ class ObjectResult(_message.Message):
     OBJECT_RENDERS_FIELD_NUMBER: _ClassVar[int]
     SECOND_LOOK_DROPPED_FIELD_NUMBER: _ClassVar[int]
     MODES_FIELD_NUMBER: _ClassVar[int]
+    BOX_FIELD_NUMBER: _ClassVar[int]
+    BOX_CLIPPED_FIELD_NUMBER: _ClassVar[int]
+    MASK_PNG_FIELD_NUMBER: _ClassVar[int]
     object_id: int
     instance: int
     status: _status_pb2.Status
@@ -263,7 +282,10 @@ class ObjectResult(_message.Message):
     object_renders: int
     second_look_dropped: float
     modes: _containers.RepeatedCompositeFieldContainer[Mode]
-    def __init__(self, object_id: _Optional[int] = ..., instance: _Optional[int] = ..., status: _Optional[_Union[_status_pb2.Status, _Mapping]] = ..., hypotheses: _Optional[_Iterable[_Union[Hypothesis, _Mapping]]] = ..., selected_pose: _Optional[_Union[Pose, _Mapping]] = ..., tracking: _Optional[_Union[TrackingState, str]] = ..., scene_points: _Optional[int] = ..., object_renders: _Optional[int] = ..., second_look_dropped: _Optional[float] = ..., modes: _Optional[_Iterable[_Union[Mode, _Mapping]]] = ...) -> None: ...
+    box: Box
+    box_clipped: bool
+    mask_png: bytes
+    def __init__(self, object_id: _Optional[int] = ..., instance: _Optional[int] = ..., status: _Optional[_Union[_status_pb2.Status, _Mapping]] = ..., hypotheses: _Optional[_Iterable[_Union[Hypothesis, _Mapping]]] = ..., selected_pose: _Optional[_Union[Pose, _Mapping]] = ..., tracking: _Optional[_Union[TrackingState, str]] = ..., scene_points: _Optional[int] = ..., object_renders: _Optional[int] = ..., second_look_dropped: _Optional[float] = ..., modes: _Optional[_Iterable[_Union[Mode, _Mapping]]] = ..., box: _Optional[_Union[Box, _Mapping]] = ..., box_clipped: _Optional[bool] = ..., mask_png: _Optional[bytes] = ...) -> None: ...
 
 class Timing(_message.Message):
     __slots__ = ("queue_ms", "preprocess_ms", "inference_ms", "total_ms", "batch_requests", "batch_particles", "object_renders")
@@ -353,7 +375,7 @@ class ModelInfo(_message.Message):
     def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., config_json: _Optional[str] = ..., metadata: _Optional[_Mapping[str, str]] = ..., device: _Optional[str] = ...) -> None: ...
 
 class ServerLimits(_message.Message):
-    __slots__ = ("max_particles", "max_steps", "max_objects_per_request", "max_batch_particles", "max_queue_delay_ms", "max_queue_size", "max_receive_message_bytes", "max_send_message_bytes", "min_scene_points")
+    __slots__ = ("max_particles", "max_steps", "max_objects_per_request", "max_batch_particles", "max_queue_delay_ms", "max_queue_size", "max_receive_message_bytes", "max_send_message_bytes", "min_scene_points", "frame_budget_ms")
     MAX_PARTICLES_FIELD_NUMBER: _ClassVar[int]
     MAX_STEPS_FIELD_NUMBER: _ClassVar[int]
     MAX_OBJECTS_PER_REQUEST_FIELD_NUMBER: _ClassVar[int]
@@ -363,6 +385,7 @@ class ServerLimits(_message.Message):
     MAX_RECEIVE_MESSAGE_BYTES_FIELD_NUMBER: _ClassVar[int]
     MAX_SEND_MESSAGE_BYTES_FIELD_NUMBER: _ClassVar[int]
     MIN_SCENE_POINTS_FIELD_NUMBER: _ClassVar[int]
+    FRAME_BUDGET_MS_FIELD_NUMBER: _ClassVar[int]
     max_particles: int
     max_steps: int
     max_objects_per_request: int
@@ -372,7 +395,8 @@ class ServerLimits(_message.Message):
     max_receive_message_bytes: int
     max_send_message_bytes: int
     min_scene_points: int
-    def __init__(self, max_particles: _Optional[int] = ..., max_steps: _Optional[int] = ..., max_objects_per_request: _Optional[int] = ..., max_batch_particles: _Optional[int] = ..., max_queue_delay_ms: _Optional[float] = ..., max_queue_size: _Optional[int] = ..., max_receive_message_bytes: _Optional[int] = ..., max_send_message_bytes: _Optional[int] = ..., min_scene_points: _Optional[int] = ...) -> None: ...
+    frame_budget_ms: float
+    def __init__(self, max_particles: _Optional[int] = ..., max_steps: _Optional[int] = ..., max_objects_per_request: _Optional[int] = ..., max_batch_particles: _Optional[int] = ..., max_queue_delay_ms: _Optional[float] = ..., max_queue_size: _Optional[int] = ..., max_receive_message_bytes: _Optional[int] = ..., max_send_message_bytes: _Optional[int] = ..., min_scene_points: _Optional[int] = ..., frame_budget_ms: _Optional[float] = ...) -> None: ...
 
 class ServerInfo(_message.Message):
     __slots__ = ("server_version", "model", "objects", "limits", "defaults", "tracking_defaults", "protocol_revision", "preset", "mode_tolerances")

@@ -26,14 +26,14 @@ if _version_not_supported:
 
 
 class PoseEstimatorStub:
-    """Estimates the poses of known objects from a depth image, segmentation masks and intrinsics,
-    with an SE(3) score-based diffusion model over many pose particles.
+    """Estimates the poses of known objects from a depth image, a segmentation mask or a 2D box per
+    object, and intrinsics, with an SE(3) score-based diffusion model over many pose particles.
 
     Frame-level problems (malformed depth or intrinsics, parameters outside the server's limits)
     fail the call with INVALID_ARGUMENT and a google.rpc.BadRequest detail naming the field. A
-    problem with one object (unknown id, empty mask, no valid depth under the mask) fails only
-    that object's ObjectResult.status. A full queue answers RESOURCE_EXHAUSTED with a
-    google.rpc.RetryInfo detail; a server that is still warming up answers UNAVAILABLE.
+    problem with one object (unknown id, empty mask, a box outside the image, no valid depth under
+    the mask) fails only that object's ObjectResult.status. A full queue answers RESOURCE_EXHAUSTED
+    with a google.rpc.RetryInfo detail; a server that is still warming up answers UNAVAILABLE.
     """
 
     def __init__(self, channel):
@@ -65,14 +65,14 @@ class PoseEstimatorStub:
 
 
 class PoseEstimatorServicer:
-    """Estimates the poses of known objects from a depth image, segmentation masks and intrinsics,
-    with an SE(3) score-based diffusion model over many pose particles.
+    """Estimates the poses of known objects from a depth image, a segmentation mask or a 2D box per
+    object, and intrinsics, with an SE(3) score-based diffusion model over many pose particles.
 
     Frame-level problems (malformed depth or intrinsics, parameters outside the server's limits)
     fail the call with INVALID_ARGUMENT and a google.rpc.BadRequest detail naming the field. A
-    problem with one object (unknown id, empty mask, no valid depth under the mask) fails only
-    that object's ObjectResult.status. A full queue answers RESOURCE_EXHAUSTED with a
-    google.rpc.RetryInfo detail; a server that is still warming up answers UNAVAILABLE.
+    problem with one object (unknown id, empty mask, a box outside the image, no valid depth under
+    the mask) fails only that object's ObjectResult.status. A full queue answers RESOURCE_EXHAUSTED
+    with a google.rpc.RetryInfo detail; a server that is still warming up answers UNAVAILABLE.
     """
 
     def EstimatePose(self, request, context):
@@ -138,14 +138,14 @@ def add_PoseEstimatorServicer_to_server(servicer, server):
 
  # This class is part of an EXPERIMENTAL API.
 class PoseEstimator:
-    """Estimates the poses of known objects from a depth image, segmentation masks and intrinsics,
-    with an SE(3) score-based diffusion model over many pose particles.
+    """Estimates the poses of known objects from a depth image, a segmentation mask or a 2D box per
+    object, and intrinsics, with an SE(3) score-based diffusion model over many pose particles.
 
     Frame-level problems (malformed depth or intrinsics, parameters outside the server's limits)
     fail the call with INVALID_ARGUMENT and a google.rpc.BadRequest detail naming the field. A
-    problem with one object (unknown id, empty mask, no valid depth under the mask) fails only
-    that object's ObjectResult.status. A full queue answers RESOURCE_EXHAUSTED with a
-    google.rpc.RetryInfo detail; a server that is still warming up answers UNAVAILABLE.
+    problem with one object (unknown id, empty mask, a box outside the image, no valid depth under
+    the mask) fails only that object's ObjectResult.status. A full queue answers RESOURCE_EXHAUSTED
+    with a google.rpc.RetryInfo detail; a server that is still warming up answers UNAVAILABLE.
     """
 
     @staticmethod

@@ -29,15 +29,17 @@ import numpy as np
 
 from model.data import ASSETS
 from model.data.bop import iter_targets
-from model.data.masks import BoxNoise, MaskNoise, box_mask, noisy_box, perturb_mask
+from model.data.masks import BoxNoise, MaskNoise, noisy_box, perturb_mask
 from model.data.objects import load_models
+from model.data.pointcloud import backproject
 from model.evaluation.classical import ClassicalConfig, ClassicalEstimator
 from model.evaluation.pose_errors import ACC_THRESHOLD, metric_points, pose_error, recall
 from model.evaluation.records import TargetResult, failed_target, load_records, record_name, save_records, write_csv
 from model.evaluation.report import bop19_summary, format_table, modes_into, plot_recall, summarise
 from model.data.shape_symmetry import errors_up_to, shape_symmetries
 from model.evaluation.mode_recall import FAMILY_STEP_DEG
-from model.inference.clean import CleanConfig, observed_cloud
+from model.inference.boxes import Box, BoxSegment, segment_boxes_in_detail
+from model.inference.clean import CleanConfig, clean_mask
 from model.inference.estimator import PoseEstimator
 from model.inference.latent_cache import LatentCacheConfig, default_cache_dir
 from model.inference.modes import ModeConfig, ModeShape
@@ -45,7 +47,7 @@ from model.inference.pipeline import PRESETS, Pipeline, pipeline
 from model.inference.refine import RefineConfig
 from model.inference.sampler import SamplerConfig
 from model.inference.selection import RULES as SELECTION_RULES
-from model.inference.types import EstimationRequest, InferenceParams, ObjectCloud
+from model.inference.types import BoxRegion, EstimationRequest, InferenceParams, ObjectCloud
 from model.inference.verify import DepthView
 from model.network.config import from_settings
 
@@ -67,16 +69,34 @@ def near_errors(R: np.ndarray, t: np.ndarray, truth, points: np.ndarray, shape: 
     return family, near
 
 
-def target_box(g, boxes: str, noise: BoxNoise | None, rng: np.random.Generator) -> np.ndarray:
-    """(H, W) bool: target ``g``'s ``bbox_visib`` (``boxes`` "visib") or ``bbox_obj`` ("obj") from
-    scene_gt_info.json as a filled mask, with a detector's error drawn where ``noise`` is given:
-    what a 2D detector would send in place of a mask. Raises ValueError without scene_gt_info."""
-    box = g.bbox_visib if boxes == "visib" else g.bbox_obj
-    if box is None:
-        raise ValueError(f"--boxes {boxes}: scene {g.scene_id} has no scene_gt_info.json to take the boxes from")
-    if noise is not None:
-        box = noisy_box(box, noise, rng)
-    return box_mask(box, g.depth.shape)
+def target_boxes(group: list, boxes: str, noise: BoxNoise | None, seed: int) -> list[Box | None]:
+    """Each target's ``bbox_visib`` (``boxes`` "visib") or ``bbox_obj`` ("obj") from
+    scene_gt_info.json, clipped to the image (None where nothing of it is inside), with a
+    detector's error drawn where ``noise`` is given: what a 2D detector would send in place of the
+    masks. Raises ValueError without scene_gt_info."""
+    out = []
+    for g in group:
+        box = g.bbox_visib if boxes == "visib" else g.bbox_obj
+        if box is None:
+            raise ValueError(f"--boxes {boxes}: scene {g.scene_id} has no scene_gt_info.json to take the boxes from")
+        if noise is not None:
+            box = noisy_box(box, noise, np.random.default_rng([seed, g.scene_id, g.im_id, g.gt_index]))
+        x, y, w, h = (int(round(v)) for v in box)
+        out.append(Box(x, y, w, h).clipped(g.depth.shape[1], g.depth.shape[0]) if w > 0 and h > 0 else None)
+    return out
+
+
+def box_masks(group: list, boxes: list[Box | None], diameters: list[float]) -> list[BoxSegment | None]:
+    """Each target's box of an image segmented (:mod:`model.inference.boxes`), all the image's
+    boxes together; None for a target without a box."""
+    given = [i for i, b in enumerate(boxes) if b is not None]
+    out: list[BoxSegment | None] = [None] * len(group)
+    if given:
+        found = segment_boxes_in_detail(group[0].depth, group[0].intrinsics, [boxes[i] for i in given],
+                                        [diameters[i] for i in given])
+        for i, segment in zip(given, found):
+            out[i] = segment
+    return out
 
 
 def run_evaluation(
@@ -124,20 +144,34 @@ def run_evaluation(
             continue
         first = len(results)
         observed = []
-        for g in group:
+        group = [g for g in group if (g.mask & (g.depth > 0)).any()]  # nothing visible: not a target
+        # What the server does before inference, the mask cleaning and the box segmentation, is
+        # part of the image's time: the noise drawn for a run is not.
+        preparing = 0.0
+        start = time.perf_counter()
+        if boxes is not None and group:
+            given = box_masks(group, target_boxes(group, boxes, box_noise, params.seed),
+                              [models[g.obj_id].diameter for g in group])
+        for k, g in enumerate(group):
             mask = g.mask
-            if not (g.mask & (g.depth > 0)).any():
-                continue  # nothing visible to begin with: not a target
             rng = np.random.default_rng([params.seed, scene_id, im_id, g.gt_index])
             if mask_noise is not None:
+                preparing += time.perf_counter() - start
                 mask = perturb_mask(mask, mask_noise, rng, [o.mask for o in group if o.gt_index != g.gt_index])
+                start = time.perf_counter()
+            region = None
             if boxes is not None:
-                mask = target_box(g, boxes, box_noise, rng)
-            cloud = observed_cloud(g.depth, mask, g.intrinsics, models[g.obj_id].diameter, clean)
+                mask = given[k].mask if given[k] is not None else np.zeros(g.depth.shape, dtype=bool)
+            if clean is not None and mask.any():
+                mask = clean_mask(g.depth, mask, g.intrinsics, models[g.obj_id].diameter, clean).mask
+            if boxes is not None and mask.any():
+                region = BoxRegion.of(g.depth, given[k].candidates, mask, g.intrinsics, frame=0)
+            cloud = backproject(g.depth, mask, g.intrinsics)
             if len(cloud) == 0:
                 results.append(failed_target(g, models[g.obj_id].symmetric, params.particles))
                 continue
-            observed.append((g, cloud))
+            observed.append((g, cloud, region))
+        preparing += time.perf_counter() - start
         truncated = limit is not None and len(observed) > limit - len(results)
         if limit is not None:
             observed = observed[: max(0, limit - len(results))]
@@ -145,14 +179,16 @@ def run_evaluation(
             if limit is not None and len(results) >= limit:
                 break
             continue
-        group = [g for g, _ in observed]
-        requests = [EstimationRequest(cloud, clouds[g.obj_id], params, view=DepthView(g.depth, g.intrinsics))
-                    for g, cloud in observed]
+        group = [g for g, _, _ in observed]
+        requests = [EstimationRequest(cloud, clouds[g.obj_id], params, view=DepthView(g.depth, g.intrinsics),
+                                      region=region)
+                    for g, cloud, region in observed]
         if estimator.latent_cache is not None:
             for r in requests:
                 estimator.prepare(r.obj)  # a one-off per object, not part of any image's time
-        outputs, seconds = [], 0.0  # the image's time: its one batch, or its targets' own times summed
-        stages: dict[str, float] = {}
+        # The image's time: its preparation and its one batch, or its targets' own times summed.
+        outputs, seconds = [], preparing
+        stages: dict[str, float] = {"prepare": preparing}
         for batch in ([[r] for r in requests] if per_target else [requests]):
             start = time.perf_counter()
             ran = estimator.estimate_batch(batch)

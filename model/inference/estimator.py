@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 import time
 from pathlib import Path
 
@@ -44,9 +45,9 @@ from model.inference.sampler import (LatentFn, SamplerConfig, SamplerResult, Sco
                                      rank_moved, step_noise, warm_particles)
 from model.inference.scene_cloud import scene_sample
 from model.inference.schedule import by_schedule
-from model.inference.second_look import SecondLookConfig, second_cloud_in_metres
+from model.inference.second_look import SecondLookConfig, second_cloud_in_metres, shared_clouds
 from model.inference.selection import latent_distance
-from model.inference.types import SCORE_KEY_KINDS, EstimationRequest, EstimationResult, Hypothesis, ObjectCloud
+from model.inference.types import SCORE_KEY_KINDS, EstimationRequest, EstimationResult, Hypothesis, ObjectCloud, WarmStart
 from model.inference.verify import VerifyConfig, violations_by_image
 from model.network.checkpoint import load_checkpoint
 from model.network.config import DiffusionConfig, ModelConfig
@@ -203,9 +204,9 @@ class PoseEstimator:
             res.whole_cloud_fit = res.best.fit_residual
         if self.second_look is None:
             return results
-        again, where = [], []
+        again, where = self._shared_second_looks(requests, results)
         for i, (req, res) in enumerate(zip(requests, results)):
-            if req.warm_start is not None and self.light_warm_starts:
+            if (req.warm_start is not None and self.light_warm_starts) or req.region is not None:
                 continue
             best = res.hypotheses[: self.second_look.top]
             keep = second_cloud_in_metres(self.second_look, self.objects.field(self.objects.samples(req.obj)),
@@ -218,6 +219,45 @@ class PoseEstimator:
             res.after_first_look(results[i], dropped, self.whole_cloud_fit(requests[i], res.best))
             results[i] = res
         return results
+
+    def _shared_second_looks(self, requests: list[EstimationRequest], results: list[EstimationResult]
+                             ) -> tuple[list[EstimationRequest], list[tuple[int, float]]]:
+        """The second look of the box queries (:func:`second_look.shared_clouds`), each frame's
+        together: the requests to run again, and for each its index and the share of its box's
+        candidates left out."""
+        frames: dict[int, list[int]] = {}
+        for i, req in enumerate(requests):
+            if req.region is not None and not (req.warm_start is not None and self.light_warm_starts):
+                frames.setdefault(req.region.frame, []).append(i)
+        again, where = [], []
+        unit = self.config.cloud.unit_m
+        for members in frames.values():
+            fields = [self.objects.field(self.objects.samples(requests[i].obj)) for i in members]
+            candidates = [torch.as_tensor(requests[i].region.candidates, dtype=torch.float32, device=self.device) / unit
+                          for i in members]
+            poses = []
+            for i in members:
+                best = results[i].hypotheses[: self.second_look.top]
+                poses.append((torch.as_tensor(np.stack([h.R for h in best]), dtype=torch.float32, device=self.device),
+                              torch.as_tensor(np.stack([h.t for h in best]), dtype=torch.float32, device=self.device)
+                              / unit))
+            firsts = [requests[i].region.first for i in members]
+            for i, keep in zip(members, shared_clouds(self.second_look, fields, candidates, poses, firsts)):
+                if keep is not None:
+                    again.append(dataclasses.replace(requests[i], scene_points=requests[i].region.candidates[keep],
+                                                     warm_start=self._from_first(requests[i], results[i])))
+                    where.append((i, 1.0 - float(keep.mean())))
+        return again, where
+
+    def _from_first(self, request: EstimationRequest, first: EstimationResult) -> WarmStart | None:
+        """Where the shared second look starts: around the first estimate's best pose and the
+        first poses of its other modes (``second_look.shared_start_time``), or None: a full search."""
+        start = self.second_look.shared_start_time
+        if start is None:
+            return None
+        best = first.best
+        others = tuple((m.hypothesis.R, m.hypothesis.t) for m in first.modes[1:3])
+        return WarmStart(best.R, best.t, start, max(1, math.ceil(start * request.params.steps)), others)
 
     def whole_cloud_fit(self, request: EstimationRequest, h: Hypothesis) -> float:
         """The fit residual (metres) of ``h`` on the request's whole cloud, sampled as its estimate

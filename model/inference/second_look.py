@@ -15,6 +15,12 @@ explains less than ``min_kept`` of the cloud, it is the estimate that is in doub
 and it stands. Not part of the paper's method; on in the ``default`` pipeline
 (:mod:`model.inference.pipeline`).
 
+An object sent as a 2D box carries its box's candidates (:class:`~model.inference.types.BoxRegion`):
+its second look chooses among those, with the frame's other boxes (:func:`shared_clouds`), and
+where that changes its cloud, estimates again from the first estimate's best pose and modes
+(``shared_start_time``), as a tracked frame starts from the last one's: the first estimate, made
+from the larger part of its object, says where the object is; the second looks closer.
+
 Example:
     >>> from model.inference.residual import distance_field
     >>> cube = torch.rand(500, 3)
@@ -45,6 +51,10 @@ class SecondLookConfig:
     min_dropped: float = 0.02
     min_kept: float = 0.5  # share explained below which the first estimate, not the cloud, is in doubt
     min_points: int = 32  # fewer explained points than this: the first estimate stands
+    # A frame's boxes (shared_clouds) estimate again from their first estimates' best poses, at this
+    # diffusion time, for this share of the full search's steps (as a tracked frame does); None:
+    # a full search again.
+    shared_start_time: float | None = 0.15
 
     def __post_init__(self):
         if self.top < 1:
@@ -56,6 +66,8 @@ class SecondLookConfig:
                 raise ValueError(f"second look {name} must be in [0, 1], got {getattr(self, name)}")
         if self.min_points < 1:
             raise ValueError(f"second look min_points must be ≥ 1, got {self.min_points}")
+        if self.shared_start_time is not None and not 0.0 < self.shared_start_time <= 1.0:
+            raise ValueError(f"second look shared_start_time must be in (0, 1] or None, got {self.shared_start_time}")
 
 
 def explained(field: DistanceField, scene: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
@@ -77,6 +89,33 @@ def second_cloud(config: SecondLookConfig, field: DistanceField, scene: torch.Te
     if 1.0 - kept < config.min_dropped or kept < config.min_kept or keep.sum() < config.min_points:
         return None
     return keep
+
+
+def shared_clouds(config: SecondLookConfig, fields: list[DistanceField], candidates: list[torch.Tensor],
+                  poses: list[tuple[torch.Tensor, torch.Tensor]], firsts: list[np.ndarray]) -> list[np.ndarray | None]:
+    """The second look of one frame's box queries: of each box's ``candidates[i] (C_i, 3)``, the
+    points that its object's best poses ``poses[i] = (R (K, 3, 3), t (K, 3))`` explain (within
+    ``config.within`` diameters of one's surface, as :func:`explained`) and that no other box's
+    object explains nearer, ``(C_i,)`` bool. ``None`` where the first estimate stands: where fewer
+    than ``config.min_points`` are left, or where they differ from the first cloud, ``firsts[i]
+    (C_i,)`` bool, in under ``config.min_dropped`` of its points. Fields, points and poses in one unit.
+
+    Boxes that overlap hold each other's points, and the box segmentation shares them out by the
+    image alone; where two objects touch without a depth edge, one takes the other's face. A first
+    estimate from what each box was given already says which surface is whose."""
+    out = []
+    for i, points in enumerate(candidates):
+        R, t = poses[i]
+        own = surface_distances(fields[i], points, R[: config.top], t[: config.top]).min(dim=0).values
+        keep = own < fields[i].cap * config.within / TRUNCATE
+        for j, (R_j, t_j) in enumerate(poses):
+            if j != i:
+                other = surface_distances(fields[j], points, R_j[: config.top], t_j[: config.top]).min(dim=0).values
+                keep &= ~((other < own) & (other < fields[j].cap))
+        keep = keep.cpu().numpy()
+        changed = np.count_nonzero(keep != firsts[i]) / max(np.count_nonzero(firsts[i]), 1)
+        out.append(keep if keep.sum() >= config.min_points and changed >= config.min_dropped else None)
+    return out
 
 
 def second_cloud_in_metres(config: SecondLookConfig, field: DistanceField, scene: np.ndarray, R: np.ndarray,

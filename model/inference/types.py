@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from model.data.objects import ObjectModel, is_coarse, object_cloud
+from model.data.pointcloud import CameraIntrinsics, backproject
 from model.data.shape_symmetry import FreeAxis, NearSymmetries
 from model.inference.modes import ModeShape
 from model.inference.pipeline import PRESETS
@@ -99,17 +100,39 @@ class WarmStart:
         return [(self.R, self.t), *self.others]
 
 
+@dataclass(frozen=True)
+class BoxRegion:
+    """What a box query's box may hold: ``candidates (C, 3)`` camera-frame metres, every point of
+    the box that the box segmentation did not rule out (:mod:`model.inference.boxes`), before the
+    frame's boxes shared them out; ``first (C,)`` bool, those the request's own cloud holds;
+    ``frame``, a key the frame's other box queries share."""
+
+    candidates: np.ndarray
+    first: np.ndarray
+    frame: int
+
+    @classmethod
+    def of(cls, depth_m: np.ndarray, candidates: np.ndarray, first: np.ndarray, intrinsics: CameraIntrinsics,
+           frame: int) -> BoxRegion:
+        """From the box's candidate pixels and those of the request's cloud (each (H, W) bool, the
+        second within the first, all with depth) of ``depth_m (H, W)`` m."""
+        return cls(backproject(depth_m, candidates, intrinsics), first[candidates], frame)
+
+
 @dataclass
 class EstimationRequest:
     """``scene_points (P, 3)``: the object's observed surface in the camera frame, metres.
     ``view``: the depth image it was cut from, which lets the ranking check each pose against
-    what the camera saw around the object (:mod:`model.inference.verify`); ``None`` ranks by the model alone."""
+    what the camera saw around the object (:mod:`model.inference.verify`); ``None`` ranks by the model alone.
+    ``region``: for an object sent as a box, what the box may hold: the second look then chooses
+    among those points, with the frame's other boxes (:mod:`model.inference.second_look`)."""
 
     scene_points: np.ndarray
     obj: ObjectCloud
     params: InferenceParams = field(default_factory=InferenceParams)
     warm_start: WarmStart | None = None
     view: DepthView | None = None
+    region: BoxRegion | None = None
 
     def __post_init__(self):
         p = np.asarray(self.scene_points)

@@ -11,6 +11,7 @@ import pytest
 from PIL import Image
 
 from client import Hypothesis, ObjectInfo
+from client.bop import read_scene
 from client.cli import main, modes_text
 from client.convert import object_result_from_proto
 from client.stubs import pose_estimator_pb2 as pb
@@ -57,6 +58,40 @@ def test_estimate_show_modes_prints_the_first_set_and_still_writes_the_json(serv
     assert f"support {first['support']}, fit residual {first['fit_residual'] * 1000:.2f} mm" in lines[1]
     assert main(args) == 0  # without --output, the text alone
     assert capsys.readouterr().out.splitlines() == lines
+
+
+def test_estimate_from_a_box_writes_the_mask_the_server_used(server, tmp_path, capsys):
+    view = render(server)
+    depth = view.depth_mm.copy()
+    depth[depth == 0] = 500  # a wall behind the object, which the box takes in
+    Image.fromarray(depth).save(tmp_path / "depth.png")
+    rows, cols = np.nonzero(view.mask)
+    x, y, w, h = int(cols.min()) - 3, int(rows.min()) - 3, int(np.ptp(cols)) + 7, int(np.ptp(rows)) + 7
+    code = main(["--target", f"127.0.0.1:{server.port}", "estimate", "--depth", str(tmp_path / "depth.png"),
+                 f"--box={x},{y},{w},{h}", "--object", str(BOX), "--intrinsics", "150,150,80,60",
+                 "--return-mask", str(tmp_path / "used.png"), "--seed", "2"])
+    assert code == 0
+    (obj,) = json.loads(capsys.readouterr().out)["objects"]
+    assert obj["status"]["code"] == "OK" and obj["box"] == [x, y, w, h]
+    assert obj["box_clipped"] is False and obj["mask_returned"] is True
+    used = np.asarray(Image.open(tmp_path / "used.png")) != 0
+    assert used.shape == (120, 160) and used.sum() == obj["scene_points"] > 0
+    assert not used[:y].any() and not used[y + h:].any() and not used[:, :x].any() and not used[:, x + w:].any()
+    assert (used & view.mask).sum() >= 0.95 * used.sum()  # the object's pixels, not the wall's
+
+
+def test_estimate_says_which_returned_mask_it_could_not_write(server, tmp_path, capsys):
+    Image.fromarray(np.full((120, 160), 500, np.uint16)).save(tmp_path / "depth.png")
+    code = main(["--target", f"127.0.0.1:{server.port}", "estimate", "--depth", str(tmp_path / "depth.png"),
+                 "--box", "170,0,5,5", "--object", str(BOX), "--intrinsics", "150,150,80,60",
+                 "--return-mask", str(tmp_path / "used.png")])
+    assert code == 3 and not (tmp_path / "used.png").exists()
+    err = capsys.readouterr().err
+    assert f"object {BOX} instance 0: no mask came back (INVALID_ARGUMENT)" in err
+    with pytest.raises(SystemExit, match="one --return-mask per --object"):
+        main(["--target", f"127.0.0.1:{server.port}", "estimate", "--depth", str(tmp_path / "depth.png"),
+              "--box", "0,0,5,5", "--object", str(BOX), "--object", str(BOX), "--box", "5,5,5,5",
+              "--intrinsics", "150,150,80,60", "--return-mask", str(tmp_path / "used.png")])
 
 
 def _pose(t: list[float]) -> pb.Pose:
@@ -152,6 +187,34 @@ def test_stream_a_bop_scene_to_a_bop_csv(server, bop_scene, tmp_path):
     assert any(int(r["obj_id"]) == BOX for r in rows)
 
 
+def test_a_bop_scene_read_with_boxes_sends_each_objects_box(bop_scene):
+    infos = json.loads((bop_scene / "scene_gt_info.json").read_text())
+    gts = json.loads((bop_scene / "scene_gt.json").read_text())
+    for field, boxes in (("bbox_visib", "visib"), ("bbox_obj", "obj")):
+        scenes = list(read_scene(bop_scene, boxes=boxes))
+        assert [s.im_id for s in scenes] == [0, 1]
+        for scene in scenes:
+            info = infos[str(scene.im_id)]
+            # An instance out of sight (BOP's box [-1, -1, -1, -1]) is left out.
+            seen = [(g["obj_id"], i) for i, g in enumerate(gts[str(scene.im_id)]) if info[i][field][2] > 0]
+            queries = scene.frame.objects
+            assert [q.object_id for q in queries] == [obj_id for obj_id, _ in seen] and queries
+            assert all(q.mask is None for q in queries)
+            assert [[q.box.x, q.box.y, q.box.width, q.box.height] for q in queries] == [info[i][field] for _, i in seen]
+    with pytest.raises(ValueError, match="boxes: expected one of"):
+        next(read_scene(bop_scene, boxes="amodal"))
+
+
+def test_stream_a_bop_scene_from_its_boxes(server, bop_scene, tmp_path):
+    out = tmp_path / "results.csv"
+    code = main(["--target", f"127.0.0.1:{server.port}", "stream", "--bop-scene", str(bop_scene), "--output", str(out),
+                 "--boxes", "visib", "--particles", "4", "--steps", "3", "--seed", "1"])
+    assert code == 0
+    with open(out) as fh:
+        rows = list(csv.DictReader(fh))
+    assert {int(r["im_id"]) for r in rows} == {0, 1} and any(int(r["obj_id"]) == BOX for r in rows)
+
+
 def test_objects_and_info_commands(server, capsys):
     assert main(["--target", f"127.0.0.1:{server.port}", "objects"]) == 0
     objects = json.loads(capsys.readouterr().out)
@@ -160,7 +223,7 @@ def test_objects_and_info_commands(server, capsys):
     assert main(["--target", f"127.0.0.1:{server.port}", "info"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["model"] == "tiny" and info["limits"]["max_particles"] == 256
-    assert info["protocol_revision"] == 7 and info["mode_tolerances"]["residual"] == server.config.mode_residual
+    assert info["protocol_revision"] == 8 and info["mode_tolerances"]["residual"] == server.config.mode_residual
     assert isinstance(info["mode_tolerances"]["near_symmetric_only"], bool)
     # Strict JSON: the default score ratio, infinite (never lost by the score), is null.
     assert info["tracking_defaults"]["lost_score_ratio"] is None

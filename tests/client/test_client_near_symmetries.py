@@ -114,7 +114,7 @@ def test_objects_and_tolerances_from_a_server_before_revision_7():
     tolerances = pb.ModeTolerances(residual=0.1, near_symmetric_only=True)
     new = server_info_from_proto(pb.ServerInfo(protocol_revision=7, mode_tolerances=tolerances))
     assert new.mode_tolerances.near_symmetric_only is True
-    assert PROTOCOL_REVISION == 7
+    assert PROTOCOL_REVISION >= 7
 
 
 def test_a_turn_about_an_axis_off_the_origin_keeps_the_axis_in_place():

@@ -19,7 +19,7 @@ from PIL import Image
 
 from client import PoseClient
 from client.api import SERVICE
-from client.convert import encode_mask, frame_to_proto
+from client.convert import decode_mask_png, encode_mask, frame_to_proto
 from client.stubs import pose_estimator_pb2 as pb
 from client.stubs import pose_estimator_pb2_grpc as pb_grpc
 from server.app import PoseServer
@@ -134,7 +134,9 @@ CASES = [
      "object", INVALID, "objects[0].mask.png"),
     ("colour PNG mask", lambda r, v: r.objects[0].mask.CopyFrom(pb.Mask(png=png(np.zeros((120, 160, 3), np.uint8)))),
      "object", INVALID, "objects[0].mask.png"),
-    ("no mask", lambda r, v: r.objects[0].ClearField("mask"), "object", INVALID, "objects[0].mask"),
+    ("neither mask nor box", lambda r, v: r.objects[0].ClearField("mask"), "object", INVALID, "objects[0]"),
+    ("a mask without an encoding", lambda r, v: (r.objects[0].ClearField("mask"), r.objects[0].mask.SetInParent()),
+     "object", INVALID, "objects[0].mask"),
     ("empty mask", lambda r, v: r.objects[0].mask.CopyFrom(encode_mask(np.zeros((120, 160), bool))),
      "object", INVALID, "objects[0].mask"),
     ("no valid depth under the mask", lambda r, v: _no_depth_under_mask(r, v), "object", PRECONDITION,
@@ -213,6 +215,15 @@ def random_masks(draw, width: int = W, height: int = H) -> pb.Mask:
     return pb.Mask()
 
 
+@st.composite
+def random_boxes(draw, width: int = W, height: int = H) -> pb.Box:
+    """Boxes inside the image, reaching out of it, wholly outside it, empty, negative, and at
+    int32's ends."""
+    corner = st.one_of(st.integers(-8, max(width, height) + 4), st.sampled_from([-2**31, 2**31 - 1]))
+    size = st.one_of(st.integers(-3, max(width, height) + 8), st.sampled_from([-2**31, 2**31 - 1]))
+    return pb.Box(x=draw(corner), y=draw(corner), width=draw(size), height=draw(size))
+
+
 def _float_depth(draw, r):
     values = draw(arrays("<f4", W * H, elements=st.one_of(st.floats(0, 2, width=32), st.floats(width=32))))
     r.depth.encoding, r.depth.data = pb.DEPTH_ENCODING_FLOAT32, values.tobytes()
@@ -227,7 +238,13 @@ def _query(draw, r):
         q = r.objects[draw(st.integers(0, len(r.objects) - 1))]
         q.object_id = draw(st.sampled_from([3, 77, 2**32 - 1, q.object_id]))
         q.instance = draw(st.sampled_from([0, q.instance]))
-        q.mask.CopyFrom(draw(random_masks()))
+        region = draw(st.sampled_from(["mask", "box", "none"]))
+        if region == "mask":
+            q.mask.CopyFrom(draw(random_masks()))
+        elif region == "box":
+            q.box.CopyFrom(draw(random_boxes()))
+        else:
+            q.ClearField("region")
     else:
         r.objects.append(pb.ObjectQuery(object_id=draw(st.sampled_from([1, 2, 3])), mask=draw(random_masks())))
 
@@ -256,9 +273,15 @@ def frames(draw, oversize: bool = True) -> pb.EstimatePoseRequest:
     depth = draw(arrays("<u2", W * H, elements=st.one_of(st.just(0), st.integers(200, 1500), st.integers(0, 65535))))
     objects = []
     for instance in range(draw(st.integers(1, 3))):
-        mask = draw(arrays(np.bool_, (H, W), elements=st.booleans())) | draw(st.sampled_from([False, True]))
-        objects.append(pb.ObjectQuery(object_id=draw(st.sampled_from([1, 2])), instance=instance,
-                                      mask=encode_mask(mask, draw(st.sampled_from(["png", "raw"])))))
+        query = pb.ObjectQuery(object_id=draw(st.sampled_from([1, 2])), instance=instance,
+                               return_mask=draw(st.booleans()))
+        if draw(st.booleans()):
+            mask = draw(arrays(np.bool_, (H, W), elements=st.booleans())) | draw(st.sampled_from([False, True]))
+            query.mask.CopyFrom(encode_mask(mask, draw(st.sampled_from(["png", "raw"]))))
+        else:
+            query.box.CopyFrom(pb.Box(x=draw(st.integers(0, W - 1)), y=draw(st.integers(0, H - 1)),
+                                      width=draw(st.integers(1, W)), height=draw(st.integers(1, H))))
+        objects.append(query)
     steps = draw(st.integers(1, 4))
     particles = draw(st.integers(1, 4))
     request = pb.EstimatePoseRequest(
@@ -291,6 +314,10 @@ def check_response(request: pb.EstimatePoseRequest, response: pb.EstimatePoseRes
                 assert np.isfinite(R).all() and np.isfinite(h.pose.translation).all()
                 np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-3)
                 assert math.isfinite(h.score_norm) and math.isfinite(h.latent_distance)
+            assert result.HasField("box") == (query.WhichOneof("region") == "box")
+            if query.return_mask:
+                size = (request.intrinsics.height, request.intrinsics.width)
+                assert decode_mask_png(result.mask_png).shape == size
         else:
             assert result.status.code in (INVALID.value[0], NOT_FOUND.value[0], PRECONDITION.value[0])
             fields = bad_request_fields(result.status)

@@ -22,7 +22,8 @@ def test_latent_cache_server_builds_tables_at_start_and_reuses_them(make_server,
     again.estimator.model.encoder.register_forward_hook(lambda m, args, out: clouds.append(args[0].shape[0]))
     again.start()
     assert again.ready.wait(30)
-    assert sum(clouds) == 1  # the warm-up's scene only: both tables came from disk
+    # The warm-up's two searches only (the second timed for the frame budget): both tables came from disk.
+    assert sum(clouds) == 2
     with PoseClient(f"127.0.0.1:{again.port}", timeout=30) as client:
         repeat = client.estimate(frame_of(render(again), params=InferenceParams(particles=5, steps=6, seed=2)))
     # Tables loaded from disk give the same answer as freshly built ones.

@@ -165,7 +165,7 @@ def test_list_objects_and_server_info(server, client):
     assert info.tracking_defaults.start_time == pytest.approx(0.15)
     assert (info.tracking_defaults.lost_fit_ratio, info.tracking_defaults.lost_score_ratio) == (1.5, math.inf)
     assert [o.object_id for o in info.objects] == [BOX, CYLINDER]
-    assert info.protocol_revision == 7 and info.preset == "default"
+    assert info.protocol_revision == 8 and info.preset == "default"
     assert info.defaults.render_interval == 1  # this server renders (no latent cache)
 
 

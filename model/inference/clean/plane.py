@@ -28,7 +28,7 @@ class Plane:
 
     def holds(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         """(K,) bool: whether the window pixels (``rows``, ``cols`` (K,)) have depth, lie within
-        tolerance of the plane and face as it does (:func:`_normals`). Each pixel's answer is the
+        tolerance of the plane and face as it does (:func:`surface_normals`). Each pixel's answer is the
         one it has over the whole window, asked wherever the rules need it."""
         at = (rows - self.origin[0]) * self.points.shape[1] + (cols - self.origin[1])
         points = np.take(self.points.reshape(-1, 3), at, axis=0)
@@ -36,7 +36,7 @@ class Plane:
         tolerance = self.config.plane_tolerance_m * (1.0 + z ** 2)
         near = (z > 0) & (np.abs(rows_dot(minus(points, self.centroid), self.normal)) < tolerance)
         on = np.flatnonzero(near)
-        normals = _normals(self.points, np.take(at, on), self.span)
+        normals = surface_normals(self.points, np.take(at, on), self.span)
         near[on] = np.abs(rows_dot(normals, self.normal)) >= self.config.plane_normal_cos
         return near
 
@@ -120,7 +120,7 @@ def _count_within(points: np.ndarray, tolerance: np.ndarray, normals: np.ndarray
     return inliers
 
 
-def _normals(points: np.ndarray, at: np.ndarray, span: int) -> np.ndarray:
+def surface_normals(points: np.ndarray, at: np.ndarray, span: int) -> np.ndarray:
     """(K, 3) unit surface normals at the flat pixel indices ``at`` (K,), with depth, of the point
     map (H, W, 3) C-contiguous: along each image axis, the difference to the pixel ``span`` away
     on whichever side changes less in depth, so that a pixel beside a depth edge takes its own

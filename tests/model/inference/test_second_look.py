@@ -21,6 +21,24 @@ def elongated():
     return sphere(3000, 0.05) * torch.tensor([1.0, 0.4, 0.2])
 
 
+def first_estimate_at(estimator: PoseEstimator, pose: tuple[np.ndarray, np.ndarray], monkeypatch) -> list:
+    """Every run's requests, as the estimator runs them, with the first run's poses all put at
+    ``pose``: the untrained model's poses are anywhere."""
+    runs = []
+    run = estimator.estimate_once
+
+    def first_run_at_the_pose(batch):
+        results = run(batch)
+        runs.append(list(batch))
+        if len(runs) == 1:
+            for res in results:
+                res.hypotheses = [dataclasses.replace(h, R=pose[0], t=pose[1]) for h in res.hypotheses]
+        return results
+
+    monkeypatch.setattr(estimator, "estimate_once", first_run_at_the_pose)
+    return runs
+
+
 def test_a_point_is_explained_by_any_of_the_poses_near_it():
     model = elongated()
     field = distance_field(model)
@@ -60,7 +78,7 @@ def test_the_first_estimate_stands_unless_a_minority_worth_a_second_run_is_unexp
 
 
 @pytest.mark.parametrize("setting", [{"top": 0}, {"within": 0.0}, {"within": 0.2}, {"min_dropped": 1.5},
-                                     {"min_kept": -0.1}, {"min_points": 0}])
+                                     {"min_kept": -0.1}, {"min_points": 0}, {"shared_start_time": 0.0}])
 def test_bad_settings_are_refused_by_name(setting):
     with pytest.raises(ValueError, match=f"second look {next(iter(setting))}"):
         SecondLookConfig(**setting)
@@ -73,22 +91,11 @@ def test_the_estimator_looks_again_at_the_points_its_best_poses_explain(tiny_mod
     requests = [EstimationRequest(np.concatenate([box_scene, background]), box_object, params),
                 EstimationRequest(box_scene, box_object, params)]
     estimator = PoseEstimator(tiny_model, second_look=SecondLookConfig())
-    runs = []
-    run = estimator.estimate_once
-
-    def first_estimate_at_the_truth(batch):
-        # The untrained model's poses are anywhere: put the first run's at the true pose.
-        results = run(batch)
-        runs.append([np.asarray(r.scene_points) for r in batch])
-        if len(runs) == 1:
-            for res in results:
-                res.hypotheses = [dataclasses.replace(h, R=truth[0], t=truth[1]) for h in res.hypotheses]
-        return results
-
-    monkeypatch.setattr(estimator, "estimate_once", first_estimate_at_the_truth)
+    runs = first_estimate_at(estimator, truth, monkeypatch)
     first, second = estimator.estimate_batch(requests)
     assert len(runs) == 2 and len(runs[1]) == 1  # only the cloud with background ran again
-    np.testing.assert_array_equal(runs[1][0], box_scene)  # every box point kept, the background gone
+    np.testing.assert_array_equal(runs[1][0].scene_points, box_scene)  # every box point kept, the background gone
+    assert runs[1][0].warm_start is None  # a full search again
     assert first.second_look_dropped == pytest.approx(len(background) / (len(box_scene) + len(background)))
     assert second.second_look_dropped == 0.0
     assert first.seconds > 0 and set(first.stage_seconds) >= {"steps", "encode"}
@@ -148,3 +155,59 @@ def test_a_light_warm_start_leaves_out_the_second_look_and_the_polish(tiny_model
     result = estimator.estimate(request)
     assert (runs, result.second_look_dropped == 0.0) == (([1], True) if light else ([1, 1], False))
     assert any(polishes) is not light  # the polish's own settings reached ICP only for the full warm start
+
+
+def test_shared_clouds_give_each_box_the_points_its_object_explains_nearer():
+    from model.inference.second_look import shared_clouds
+
+    ball, rod = sphere(3000, 0.05), elongated()
+    fields = [distance_field(ball), distance_field(rod)]
+    pose_a = torch.eye(3)[None], torch.tensor([[0.0, 0.0, 0.6]])
+    pose_b = torch.eye(3)[None], torch.tensor([[0.09, 0.0, 0.62]])  # touching the ball's side
+    on_a, on_b = ball[:400] + pose_a[1], rod[:400] + pose_b[1]
+    far = torch.full((60, 3), 1.0)
+    # Each box holds all of both objects' points and some of the scene behind.
+    candidates = [torch.cat([on_a, on_b, far]), torch.cat([on_b, on_a, far])]
+    firsts = [np.zeros(len(c), dtype=bool) for c in candidates]
+    keep_a, keep_b = shared_clouds(SecondLookConfig(), fields, candidates, [pose_a, pose_b], firsts)
+    assert keep_a[:400].mean() > 0.95 and keep_a[400:800].mean() < 0.1 and not keep_a[800:].any()
+    assert keep_b[:400].mean() > 0.95 and keep_b[400:800].mean() < 0.1 and not keep_b[800:].any()
+    # Alone, the ball's box keeps whatever lies on the ball, the rod's points near it too.
+    alone, = shared_clouds(SecondLookConfig(), fields[:1], candidates[:1], [pose_a], firsts[:1])
+    assert alone[:400].all() and keep_a.sum() < alone.sum()
+    # Where the first cloud was already what the second look would keep, the first estimate stands.
+    assert shared_clouds(SecondLookConfig(), fields, candidates, [pose_a, pose_b], [keep_a, keep_b]) == [None, None]
+
+
+def test_shared_clouds_leave_the_first_estimate_where_too_few_points_are_explained():
+    from model.inference.second_look import shared_clouds
+
+    ball = sphere(3000, 0.05)
+    pose = torch.eye(3)[None], torch.tensor([[0.0, 0.0, 0.6]])
+    candidates = [torch.cat([ball[:10] + pose[1], torch.full((500, 3), 1.0)])]
+    first = [np.ones(510, dtype=bool)]
+    assert shared_clouds(SecondLookConfig(min_points=32), [distance_field(ball)], candidates, [pose], first) == [None]
+
+
+def test_the_estimator_shares_a_frame_s_box_candidates_out_by_its_first_estimates(tiny_model, box_object, box_scene,
+                                                                                  monkeypatch):
+    from model.inference.types import BoxRegion
+
+    truth = np.eye(3), np.array([0.01, -0.02, 0.7])  # box_scene's pose
+    background = box_scene[:150] + np.array([0.0, 0.0, 0.3], dtype=np.float32)
+    params = InferenceParams(particles=4, steps=3, seed=1)
+    # The box segmentation gave the object only half its points: the region holds them all, and background.
+    first = np.zeros(len(box_scene) + len(background), dtype=bool)
+    first[: len(box_scene) // 2] = True
+    region = BoxRegion(np.concatenate([box_scene, background]), first, frame=7)
+    request = EstimationRequest(box_scene[: len(box_scene) // 2], box_object, params, region=region)
+    estimator = PoseEstimator(tiny_model, second_look=SecondLookConfig())
+    runs = first_estimate_at(estimator, truth, monkeypatch)
+    result, = estimator.estimate_batch([request])
+    assert len(runs) == 2
+    # The points the box segmentation had left out are back, and the estimate starts again from the first's pose.
+    np.testing.assert_array_equal(runs[1][0].scene_points, box_scene)
+    start = runs[1][0].warm_start
+    np.testing.assert_array_equal(start.t, truth[1])
+    assert start.start_time == SecondLookConfig().shared_start_time and start.steps == 1  # ceil(0.15 × 3)
+    assert result.second_look_dropped == pytest.approx(len(background) / (len(box_scene) + len(background)))

@@ -278,13 +278,13 @@ def seen_masks(monkeypatch) -> list[np.ndarray]:
     import model.evaluation.run as evaluate
 
     seen = []
-    real = evaluate.observed_cloud
+    real = evaluate.clean_mask
 
     def spy(depth, mask, intrinsics, diameter, clean):
         seen.append(mask.copy())
         return real(depth, mask, intrinsics, diameter, clean)
 
-    monkeypatch.setattr(evaluate, "observed_cloud", spy)
+    monkeypatch.setattr(evaluate, "clean_mask", spy)
     return seen
 
 
@@ -302,7 +302,7 @@ def test_evaluate_with_mask_noise_corrupts_each_target_alike_on_every_run(datase
     assert settings["mask_noise"] == {"kind": "dilate", "px": 3, "share": 0.0} and settings["clean"] is not None
 
 
-def test_evaluate_with_boxes_gives_each_target_its_box_from_scene_gt_info(dataset, tmp_path, seen_masks):
+def test_evaluate_with_boxes_segments_each_target_s_box_from_scene_gt_info(dataset, tmp_path, seen_masks):
     from model.data.bop import iter_targets
     from model.data.masks import box_mask
 
@@ -313,8 +313,11 @@ def test_evaluate_with_boxes_gives_each_target_its_box_from_scene_gt_info(datase
     assert cli([*args, "--out", str(tmp_path / "box"), "--boxes", "visib"]) == 0
     targets = [t for t in iter_targets(dataset / "test") if (t.mask & (t.depth > 0)).any()][:2]
     for mask, target in zip(seen, targets):
-        np.testing.assert_array_equal(mask, box_mask(target.bbox_visib, target.depth.shape))
-        assert mask.sum() > target.mask.sum()  # the box takes in background
+        box = box_mask(target.bbox_visib, target.depth.shape)
+        truth = target.mask & (target.depth > 0)
+        # The box segmented, not sent as it is: within it, most of the object, little of the rest.
+        assert not (mask & ~box).any() and mask.sum() < (box & (target.depth > 0)).sum()
+        assert (mask & truth).sum() > 0.8 * truth.sum() and (mask & ~truth).sum() < 0.2 * mask.sum()
     assert cli([*args, "--out", str(tmp_path / "noisy"), "--boxes", "visib", "--box-noise", "scale=0.2,shift=0.1"]) == 0
     noisy = seen[2:4]
     assert any((a != b).any() for a, b in zip(noisy, seen[:2]))
@@ -335,13 +338,16 @@ def test_a_target_whose_mask_the_cleaning_empties_counts_as_failed(dataset, tmp_
     from model.inference.types import InferenceParams
 
     calls = []
-    real = evaluate.observed_cloud
+    real = evaluate.clean_mask
 
     def empty_first(depth, mask, intrinsics, diameter, clean):
         calls.append(1)
-        return np.zeros((0, 3)) if len(calls) == 1 else real(depth, mask, intrinsics, diameter, clean)
+        cleaned = real(depth, mask, intrinsics, diameter, clean)
+        if len(calls) == 1:
+            cleaned.mask = np.zeros_like(cleaned.mask)
+        return cleaned
 
-    monkeypatch.setattr(evaluate, "observed_cloud", empty_first)
+    monkeypatch.setattr(evaluate, "clean_mask", empty_first)
     estimator = PoseEstimator(ScoreModel(tiny()), refine=None, verify=None)
     results = evaluate.run_evaluation(estimator, dataset, "test", InferenceParams(particles=2, steps=2), limit=3,
                                       progress=False)

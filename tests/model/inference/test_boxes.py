@@ -1,0 +1,122 @@
+"""The box segmentation (model.inference.boxes) on depth images ray-cast from spheres on a table."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from model.data.pointcloud import CameraIntrinsics
+from model.inference.boxes import Box, BoxConfig, segment_boxes, segment_boxes_in_detail
+
+K = CameraIntrinsics(500.0, 500.0, 160.0, 120.0, 320, 240)
+# The table: the plane through TABLE_POINT with unit normal TABLE_UP (towards the camera and up).
+TABLE_UP = np.array([0.0, -1.0, -0.6]) / np.linalg.norm([0.0, -1.0, -0.6])
+TABLE_POINT = np.array([0.0, 0.08, 0.7])
+
+
+def rays() -> np.ndarray:
+    """(H, W, 3) each pixel's ray, z = 1."""
+    v, u = np.mgrid[0:K.height, 0:K.width].astype(np.float64)
+    return np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u)], axis=-1)
+
+
+def on_table(x: float, z: float, radius: float) -> np.ndarray:
+    """The centre of a sphere of ``radius`` resting on the table near (x, ·, z)."""
+    # The table's point straight below (x, z) along its normal, lifted by the radius.
+    y = TABLE_POINT[1] - ((x - TABLE_POINT[0]) * TABLE_UP[0] + (z - TABLE_POINT[2]) * TABLE_UP[2]) / TABLE_UP[1]
+    return np.array([x, y, z]) + radius * TABLE_UP
+
+
+def cast(spheres: list[tuple[np.ndarray, float]], table: bool = True, wall_m: float | None = None
+         ) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Depth (H, W) m of the scene and each sphere's visible pixels (H, W) bool."""
+    d = rays()
+    depth = np.full(d.shape[:2], np.inf)
+    if table:
+        t = (TABLE_POINT @ TABLE_UP) / (d @ TABLE_UP)
+        depth = np.where(t > 0, t, depth)
+    if wall_m is not None:
+        depth = np.minimum(depth, wall_m)
+    hits = []
+    for centre, radius in spheres:
+        b = d @ centre
+        a = (d * d).sum(-1)
+        disc = b * b - a * (centre @ centre - radius ** 2)
+        t = np.where(disc >= 0, (b - np.sqrt(np.maximum(disc, 0))) / a, np.inf)
+        hits.append(t)
+    for i, t in enumerate(hits):
+        depth = np.minimum(depth, t)
+    visible = [np.isfinite(t) & (t <= depth + 1e-12) for t in hits]
+    depth = np.where(np.isfinite(depth) & (depth < 5.0), depth, 0.0)
+    return depth, visible
+
+
+def tight_box(mask: np.ndarray) -> Box:
+    rows, cols = np.nonzero(mask)
+    return Box(int(cols.min()), int(rows.min()), int(cols.max() - cols.min() + 1), int(rows.max() - rows.min() + 1))
+
+
+def precision_recall(mask: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    hit = np.count_nonzero(mask & truth)
+    return hit / max(np.count_nonzero(mask), 1), hit / np.count_nonzero(truth)
+
+
+def test_a_box_on_a_table_keeps_the_object_and_drops_the_table():
+    depth, (ball,) = cast([(on_table(0.0, 0.7, 0.05), 0.05)])
+    box = tight_box(ball)
+    segment, = segment_boxes_in_detail(depth, K, [box], [0.1])
+    precision, recall = precision_recall(segment.mask, ball)
+    assert precision > 0.97 and recall > 0.9
+    assert segment.dropped["plane"] > 0.5 * np.count_nonzero(box.mask(depth.shape) & ~ball)
+    # The box as it is holds far more than the object: the segmentation is what made the difference.
+    assert precision_recall(box.mask(depth.shape) & (depth > 0), ball)[0] < 0.85
+
+
+def test_background_deeper_than_the_object_can_be_is_dropped():
+    # No table: a sphere 0.6 m away before a wall at 2.5 m, which fills the rest of its box.
+    depth, (ball,) = cast([(np.array([0.0, 0.0, 0.6]), 0.05)], table=False, wall_m=2.5)
+    segment, = segment_boxes_in_detail(depth, K, [tight_box(ball)], [0.1])
+    assert not (segment.mask & ~ball).any()
+    assert precision_recall(segment.mask, ball)[1] > 0.9
+
+
+def test_overlapping_boxes_share_their_pixels_out():
+    front = (on_table(0.0, 0.6, 0.04), 0.04)
+    back = (on_table(0.04, 0.66, 0.05), 0.05)
+    depth, (near, far) = cast([front, back])
+    boxes = [tight_box(near), tight_box(far)]
+    assert boxes[0].iou(boxes[1]) > 0.1  # the boxes overlap
+    masks = segment_boxes(depth, K, boxes, [0.08, 0.1])
+    assert not (masks[0] & masks[1]).any()
+    for mask, truth in zip(masks, (near, far)):
+        precision, recall = precision_recall(mask, truth)
+        assert precision > 0.9 and recall > 0.8
+
+
+def test_pixels_another_query_s_mask_claims_stay_with_it():
+    front = (on_table(-0.02, 0.62, 0.04), 0.04)
+    back = (on_table(0.04, 0.72, 0.05), 0.05)
+    depth, (near, far) = cast([front, back])
+    segment, = segment_boxes_in_detail(depth, K, [tight_box(far)], [0.1], claimed=near)
+    assert not (segment.mask & near).any()
+    assert segment.dropped["claimed"] == np.count_nonzero(near & tight_box(far).mask(depth.shape))
+
+
+def test_a_box_without_depth_keeps_nothing():
+    depth = np.zeros((K.height, K.width))
+    segment, = segment_boxes_in_detail(depth, K, [Box(10, 10, 30, 20)], [0.1])
+    assert segment.valid == 0 and not segment.mask.any()
+
+
+def test_box_clipping_and_overlap():
+    assert Box(-5, 10, 20, 20).clipped(100, 50) == Box(0, 10, 15, 20)
+    assert Box(90, 40, 20, 20).clipped(100, 50) == Box(90, 40, 10, 10)
+    assert Box(100, 0, 5, 5).clipped(100, 50) is None
+    assert Box(0, 0, 10, 10).iou(Box(0, 0, 10, 10)) == 1.0
+    assert Box(0, 0, 10, 10).iou(Box(5, 0, 10, 10)) == pytest.approx(50 / 150)
+    assert Box(0, 0, 10, 10).iou(Box(20, 20, 5, 5)) == 0.0
+
+
+@pytest.mark.parametrize("field", ["depth_margin", "diameter_margin", "centre_sigma", "plane_reach"])
+def test_box_config_refuses_non_positive_margins(field):
+    with pytest.raises(ValueError, match=field):
+        BoxConfig(**{field: 0.0})
