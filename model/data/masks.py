@@ -254,18 +254,6 @@ class BoxNoise:
         return cls(**values)
 
 
-def box_mask(box: tuple[float, float, float, float], shape: tuple[int, int]) -> np.ndarray:
-    """(H, W) bool: the pixels of ``box`` (``x, y, width, height`` in px, BOP's ``[x, y, w, h]``)
-    clipped to the image of ``shape``; empty for a box of no size."""
-    x, y, w, h = box
-    out = np.zeros(shape, dtype=bool)
-    if w <= 0 or h <= 0:
-        return out
-    top, left = max(int(round(y)), 0), max(int(round(x)), 0)
-    out[top:max(int(round(y + h)), 0), left:max(int(round(x + w)), 0)] = True
-    return out
-
-
 def noisy_box(box: tuple[float, float, float, float], noise: BoxNoise,
               rng: np.random.Generator) -> tuple[float, float, float, float]:
     """``box`` (``x, y, w, h``) with a detector's error drawn from ``noise``: the same centre moved

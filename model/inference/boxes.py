@@ -45,7 +45,7 @@ from typing import Sequence
 import numpy as np
 from scipy.ndimage import distance_transform_edt, label
 
-from model.data.pointcloud import CameraIntrinsics
+from model.data.pointcloud import CameraIntrinsics, backproject
 from model.inference.clean.config import CleanConfig
 from model.inference.clean.geometry import axis_rays, point_map
 from model.inference.clean.plane import surface_normals
@@ -174,14 +174,14 @@ def segment_boxes_in_detail(depth_m: np.ndarray, intrinsics: CameraIntrinsics, b
 
 @dataclass(frozen=True)
 class FramePlane:
-    """The frame's dominant plane: unit ``normal`` (3,), towards the camera, through ``centroid`` (3,) m."""
+    """The frame's dominant plane: unit ``normal`` (3,) through ``centroid`` (3,) m."""
 
     normal: np.ndarray
     centroid: np.ndarray
 
-    def sides(self, points: np.ndarray) -> np.ndarray:
-        """(...,) signed distances of ``points (..., 3)`` m, positive on the camera's side."""
-        return (points - self.centroid) @ self.normal
+    def distances(self, points: np.ndarray) -> np.ndarray:
+        """(...,) distances of ``points (..., 3)`` m from the plane."""
+        return np.abs((points - self.centroid) @ self.normal)
 
 
 def frame_plane(depth_m: np.ndarray, intrinsics: CameraIntrinsics, boxes: Sequence[Box], config: CleanConfig,
@@ -189,25 +189,21 @@ def frame_plane(depth_m: np.ndarray, intrinsics: CameraIntrinsics, boxes: Sequen
     """The dominant plane of the frame's pixels outside every box (on a grid of ``stride``): the
     table or floor the objects stand on, found by RANSAC; None where it holds under ``min_share``
     of them."""
-    outside = depth_m > 0
+    outside = np.zeros(depth_m.shape, dtype=bool)
+    outside[::stride, ::stride] = True
     for b in boxes:
         outside[b.slices] = False
-    grid = np.zeros_like(outside)
-    grid[::stride, ::stride] = True
-    rows, cols = np.nonzero(outside & grid)
-    if len(rows) < 30:
+    points = backproject(depth_m, outside, intrinsics)
+    if len(points) < 30:
         return None
-    rng = np.random.default_rng(config.seed)
-    z = depth_m[rows, cols]
-    points = np.stack([(cols - intrinsics.cx) / intrinsics.fx * z, (rows - intrinsics.cy) / intrinsics.fy * z, z], 1)
-    tolerance = config.plane_tolerance_m * (1.0 + z ** 2)
-    best = fit_plane(points, tolerance, rng, 2 * config.plane_iterations)
+    tolerance = config.plane_tolerance_m * (1.0 + points[:, 2] ** 2)
+    best = fit_plane(points, tolerance, np.random.default_rng(config.seed), 2 * config.plane_iterations)
     if best is None:
         return None
-    n, centroid = best
-    if np.count_nonzero(np.abs((points - centroid) @ n) < tolerance) < min_share * len(points):
+    plane = FramePlane(*best)
+    if np.count_nonzero(plane.distances(points) < tolerance) < min_share * len(points):
         return None
-    return FramePlane(n if -centroid @ n > 0 else -n, centroid)
+    return plane
 
 
 def _candidates(depth_m: np.ndarray, free: np.ndarray, intrinsics: CameraIntrinsics, box: Box,
@@ -233,7 +229,7 @@ def _candidates(depth_m: np.ndarray, free: np.ndarray, intrinsics: CameraIntrins
     tolerance = config.surfaces.plane_tolerance_m * (1.0 + window[..., 2] ** 2)
     gone = np.zeros_like(keep)
     if support is not None:
-        gone |= np.abs(support.sides(points)) < tolerance[at]
+        gone |= support.distances(points) < tolerance[at]
     beyond = np.ones(window.shape[:2], dtype=bool)
     beyond[max(at[0].start - reach, 0):at[0].stop + reach, max(at[1].start - reach, 0):at[1].stop + reach] = False
     gone |= _planes_going_on(window, keep & ~gone, at, beyond, tolerance, config)

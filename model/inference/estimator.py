@@ -45,7 +45,7 @@ from model.inference.sampler import (LatentFn, SamplerConfig, SamplerResult, Sco
                                      rank_moved, step_noise, warm_particles)
 from model.inference.scene_cloud import scene_sample
 from model.inference.schedule import by_schedule
-from model.inference.second_look import SecondLookConfig, second_cloud_in_metres, shared_clouds
+from model.inference.second_look import SecondLookConfig, second_cloud_in_metres, shared_clouds_in_metres
 from model.inference.selection import latent_distance
 from model.inference.types import SCORE_KEY_KINDS, EstimationRequest, EstimationResult, Hypothesis, ObjectCloud, WarmStart
 from model.inference.verify import VerifyConfig, violations_by_image
@@ -206,12 +206,11 @@ class PoseEstimator:
             return results
         again, where = self._shared_second_looks(requests, results)
         for i, (req, res) in enumerate(zip(requests, results)):
-            if (req.warm_start is not None and self.light_warm_starts) or req.region is not None:
+            if self._light(req) or req.region is not None:
                 continue
-            best = res.hypotheses[: self.second_look.top]
             keep = second_cloud_in_metres(self.second_look, self.objects.field(self.objects.samples(req.obj)),
-                                          np.asarray(req.scene_points), np.stack([h.R for h in best]),
-                                          np.stack([h.t for h in best]), self.config.cloud.unit_m, self.device)
+                                          np.asarray(req.scene_points), *self._best_poses(res),
+                                          self.config.cloud.unit_m, self.device)
             if keep is not None:
                 again.append(dataclasses.replace(req, scene_points=np.asarray(req.scene_points)[keep]))
                 where.append((i, 1.0 - float(keep.mean())))
@@ -220,6 +219,15 @@ class PoseEstimator:
             results[i] = res
         return results
 
+    def _light(self, request: EstimationRequest) -> bool:
+        """A light warm start: no second look."""
+        return request.warm_start is not None and self.light_warm_starts
+
+    def _best_poses(self, result: EstimationResult) -> tuple[np.ndarray, np.ndarray]:
+        """The first estimate's best poses, those the second look reads: ``R (K, 3, 3), t (K, 3)``."""
+        best = result.hypotheses[: self.second_look.top]
+        return np.stack([h.R for h in best]), np.stack([h.t for h in best])
+
     def _shared_second_looks(self, requests: list[EstimationRequest], results: list[EstimationResult]
                              ) -> tuple[list[EstimationRequest], list[tuple[int, float]]]:
         """The second look of the box queries (:func:`second_look.shared_clouds`), each frame's
@@ -227,24 +235,18 @@ class PoseEstimator:
         candidates left out."""
         frames: dict[int, list[int]] = {}
         for i, req in enumerate(requests):
-            if req.region is not None and not (req.warm_start is not None and self.light_warm_starts):
+            if req.region is not None and not self._light(req):
                 frames.setdefault(req.region.frame, []).append(i)
         again, where = [], []
-        unit = self.config.cloud.unit_m
         for members in frames.values():
-            fields = [self.objects.field(self.objects.samples(requests[i].obj)) for i in members]
-            candidates = [torch.as_tensor(requests[i].region.candidates, dtype=torch.float32, device=self.device) / unit
-                          for i in members]
-            poses = []
-            for i in members:
-                best = results[i].hypotheses[: self.second_look.top]
-                poses.append((torch.as_tensor(np.stack([h.R for h in best]), dtype=torch.float32, device=self.device),
-                              torch.as_tensor(np.stack([h.t for h in best]), dtype=torch.float32, device=self.device)
-                              / unit))
-            firsts = [requests[i].region.first for i in members]
-            for i, keep in zip(members, shared_clouds(self.second_look, fields, candidates, poses, firsts)):
+            regions = [requests[i].region for i in members]
+            kept = shared_clouds_in_metres(
+                self.second_look, [self.objects.field(self.objects.samples(requests[i].obj)) for i in members],
+                [r.candidates for r in regions], [self._best_poses(results[i]) for i in members],
+                [r.first for r in regions], self.config.cloud.unit_m, self.device)
+            for i, region, keep in zip(members, regions, kept):
                 if keep is not None:
-                    again.append(dataclasses.replace(requests[i], scene_points=requests[i].region.candidates[keep],
+                    again.append(dataclasses.replace(requests[i], scene_points=region.candidates[keep],
                                                      warm_start=self._from_first(requests[i], results[i])))
                     where.append((i, 1.0 - float(keep.mean())))
         return again, where

@@ -70,13 +70,18 @@ class SecondLookConfig:
             raise ValueError(f"second look shared_start_time must be in (0, 1] or None, got {self.shared_start_time}")
 
 
+def nearest_surface(field: DistanceField, scene: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """Each point of ``scene (N, 3)``'s capped distance to the nearest of the model posed by
+    ``R (K, 3, 3), t (K, 3)`` (the field's units) -> ``(N,)``."""
+    return surface_distances(field, scene, R, t).min(dim=0).values
+
+
 def explained(field: DistanceField, scene: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
               within: float) -> torch.Tensor:
     """Which observed points ``scene (N, 3)`` lie within ``within`` diameters of the model posed by
     any of ``R (K, 3, 3), t (K, 3)`` (the field's units) -> ``(N,)`` bool. The field holds
     distances up to its cap, ``TRUNCATE`` diameters, so a point at the cap is explained by none."""
-    limit = field.cap * within / TRUNCATE
-    return (surface_distances(field, scene, R, t) < limit).any(dim=0)
+    return nearest_surface(field, scene, R, t) < field.cap * within / TRUNCATE
 
 
 def second_cloud(config: SecondLookConfig, field: DistanceField, scene: torch.Tensor, R: torch.Tensor,
@@ -103,14 +108,14 @@ def shared_clouds(config: SecondLookConfig, fields: list[DistanceField], candida
     Boxes that overlap hold each other's points, and the box segmentation shares them out by the
     image alone; where two objects touch without a depth edge, one takes the other's face. A first
     estimate from what each box was given already says which surface is whose."""
+    poses = [(R[: config.top], t[: config.top]) for R, t in poses]
     out = []
     for i, points in enumerate(candidates):
-        R, t = poses[i]
-        own = surface_distances(fields[i], points, R[: config.top], t[: config.top]).min(dim=0).values
+        own = nearest_surface(fields[i], points, *poses[i])
         keep = own < fields[i].cap * config.within / TRUNCATE
-        for j, (R_j, t_j) in enumerate(poses):
+        for j, pose in enumerate(poses):
             if j != i:
-                other = surface_distances(fields[j], points, R_j[: config.top], t_j[: config.top]).min(dim=0).values
+                other = nearest_surface(fields[j], points, *pose)
                 keep &= ~((other < own) & (other < fields[j].cap))
         keep = keep.cpu().numpy()
         changed = np.count_nonzero(keep != firsts[i]) / max(np.count_nonzero(firsts[i]), 1)
@@ -118,12 +123,27 @@ def shared_clouds(config: SecondLookConfig, fields: list[DistanceField], candida
     return out
 
 
+def _in_units(points: np.ndarray, R: np.ndarray, t: np.ndarray, unit_m: float, device: torch.device
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Camera-frame ``points (N, 3)`` and poses ``R (K, 3, 3), t (K, 3)`` in metres as float32
+    tensors on ``device`` in network units of ``unit_m`` metres (the distance fields')."""
+    return (torch.as_tensor(points, dtype=torch.float32, device=device) / unit_m,
+            torch.as_tensor(R, dtype=torch.float32, device=device),
+            torch.as_tensor(t, dtype=torch.float32, device=device) / unit_m)
+
+
 def second_cloud_in_metres(config: SecondLookConfig, field: DistanceField, scene: np.ndarray, R: np.ndarray,
                            t: np.ndarray, unit_m: float, device: torch.device) -> np.ndarray | None:
     """:func:`second_cloud` of a request's scene cloud ``scene (N, 3)`` and its first estimate's
     best poses ``R (K, 3, 3), t (K, 3)``, best first, all in the camera frame, metres; ``field``
     in network units of ``unit_m`` metres, on ``device``."""
-    R = torch.as_tensor(R, dtype=torch.float32, device=device)
-    t = torch.as_tensor(t, dtype=torch.float32, device=device) / unit_m
-    points = torch.as_tensor(scene, dtype=torch.float32, device=device) / unit_m
-    return second_cloud(config, field, points, R, t)
+    return second_cloud(config, field, *_in_units(scene, R, t, unit_m, device))
+
+
+def shared_clouds_in_metres(config: SecondLookConfig, fields: list[DistanceField], candidates: list[np.ndarray],
+                            poses: list[tuple[np.ndarray, np.ndarray]], firsts: list[np.ndarray], unit_m: float,
+                            device: torch.device) -> list[np.ndarray | None]:
+    """:func:`shared_clouds` of one frame's box queries, their candidates and best poses in the
+    camera frame, metres (as :func:`second_cloud_in_metres`)."""
+    converted = [_in_units(c, R, t, unit_m, device) for c, (R, t) in zip(candidates, poses)]
+    return shared_clouds(config, fields, [c for c, _, _ in converted], [(R, t) for _, R, t in converted], firsts)

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from model.data.masks import (MASK_NOISE_KINDS, BoxNoise, MaskNoise, box_mask, corrupt_mask, grow, noisy_box, perturb_mask,
+from model.data.masks import (MASK_NOISE_KINDS, BoxNoise, MaskNoise, corrupt_mask, grow, noisy_box, perturb_mask,
                               shrink)
 
 
@@ -114,12 +114,6 @@ def test_the_new_kinds_parse(text, expected):
 def test_bad_new_kinds_are_refused_naming_the_rule(text, message):
     with pytest.raises(ValueError, match=message):
         MaskNoise.parse(text)
-
-
-def test_a_box_is_filled_and_clipped_to_the_image():
-    m = box_mask((90, 70, 20, 20), (80, 100))
-    assert m.sum() == 10 * 10 and m[70:, 90:].all()
-    assert not box_mask((10, 10, 0, 5), (80, 100)).any()
 
 
 def test_box_noise_scales_and_shifts_within_its_bounds():

@@ -107,6 +107,12 @@ def test_a_box_without_depth_keeps_nothing():
     assert segment.valid == 0 and not segment.mask.any()
 
 
+def test_a_box_is_filled_and_clipped_to_the_image():
+    m = Box(90, 70, 20, 20).clipped(100, 80).mask((80, 100))
+    assert m.sum() == 10 * 10 and m[70:, 90:].all()
+    assert Box(10, 10, 0, 5).clipped(100, 80) is None
+
+
 def test_box_clipping_and_overlap():
     assert Box(-5, 10, 20, 20).clipped(100, 50) == Box(0, 10, 15, 20)
     assert Box(90, 40, 20, 20).clipped(100, 50) == Box(90, 40, 10, 10)

@@ -304,7 +304,7 @@ def test_evaluate_with_mask_noise_corrupts_each_target_alike_on_every_run(datase
 
 def test_evaluate_with_boxes_segments_each_target_s_box_from_scene_gt_info(dataset, tmp_path, seen_masks):
     from model.data.bop import iter_targets
-    from model.data.masks import box_mask
+    from model.inference.boxes import Box
 
     seen = seen_masks
     save_checkpoint(ScoreModel(tiny()), tmp_path / "m")
@@ -313,7 +313,7 @@ def test_evaluate_with_boxes_segments_each_target_s_box_from_scene_gt_info(datas
     assert cli([*args, "--out", str(tmp_path / "box"), "--boxes", "visib"]) == 0
     targets = [t for t in iter_targets(dataset / "test") if (t.mask & (t.depth > 0)).any()][:2]
     for mask, target in zip(seen, targets):
-        box = box_mask(target.bbox_visib, target.depth.shape)
+        box = Box(*target.bbox_visib).clipped(target.depth.shape[1], target.depth.shape[0]).mask(target.depth.shape)
         truth = target.mask & (target.depth > 0)
         # The box segmented, not sent as it is: within it, most of the object, little of the rest.
         assert not (mask & ~box).any() and mask.sum() < (box & (target.depth > 0)).sum()
