@@ -103,7 +103,7 @@ class PoseServer:
         self.estimator, model_info = load_estimator(
             config.checkpoint, resolve_device(config.device), config.bf16, latent_cache_config(config), config.compile,
             pipeline(config.preset, config.sampler, config.refine, config.verify, config.icp, config.second_look),
-            config.modes, config.tracking_light)
+            config.modes, config.tracking_light, config.runtime)
         self.objects = load_objects(config.objects, self.estimator.config.cloud.object_points,
                                     symmetry_folders(self.estimator.latent_cache))
         self.metrics = Metrics()
@@ -224,7 +224,7 @@ class PoseServer:
         self.batcher.start(warmup=lambda: self._warm_up(job), on_ready=self._on_ready)
 
     def _warm_up(self, job: Job) -> None:
-        self.estimator.warm_up_encoder()
+        self.estimator.warm_up()
         if self.estimator.latent_cache is not None:
             for obj_id, served in self.objects.items():  # tables before SERVING: no request pays for one
                 with table_label(f"obj {obj_id}"):

@@ -63,7 +63,7 @@ def latent_cache_config(config: ServerConfig) -> LatentCacheConfig | None:
 def load_estimator(
     checkpoint: str | Path, device: str, bf16: bool, latent_cache: LatentCacheConfig | None = None,
     compile: bool = False, pipeline: Pipeline = PRESETS["default"], modes: ModeConfig = ModeConfig(),
-    light_warm_starts: bool = True,
+    light_warm_starts: bool = True, runtime: str = "auto",
 ) -> tuple[PoseEstimator, pb.ModelInfo]:
     """The estimator and what GetServerInfo says of its model. Raises ConfigError with the reason
     when the checkpoint cannot be loaded."""
@@ -78,9 +78,12 @@ def load_estimator(
         _require_finite(model, weights)
     except CheckpointError as e:
         raise ConfigError(str(e)) from e
-    estimator = PoseEstimator(model, device=device, bf16=bf16, compile=compile, modes=modes,
-                              light_warm_starts=light_warm_starts,
-                              latent_cache=with_shipped_tables(latent_cache, weights)).with_pipeline(pipeline)
+    try:
+        estimator = PoseEstimator(model, device=device, bf16=bf16, compile=compile, modes=modes,
+                                  light_warm_starts=light_warm_starts, runtime=runtime,
+                                  latent_cache=with_shipped_tables(latent_cache, weights)).with_pipeline(pipeline)
+    except ValueError as e:
+        raise ConfigError(f"runtime: {e}") from None
     info = pb.ModelInfo(
         name=model.config.name,
         version="sha256:" + _file_sha256(weights)[:16],

@@ -58,6 +58,9 @@ class ServerConfig:
                                     "model and mesh: tables persist on disk) instead of rendering and encoding "
                                     "them; k = 1 fidelity at k ≫ 10 speed, and what the bundled head is trained on")
     latent_cache_directions: int = _opt(2562, "viewing directions per object table")
+    runtime: str = _opt("auto", "what takes the latent cache's Langevin steps: onnxruntime (the step as one ONNX "
+                                "Runtime graph, traced at warm-up, CPU only), torch (eager), or auto (onnxruntime "
+                                "on a CPU with the latent cache, else torch)")
     preset: str = _opt("default", "the pipeline: default (ICP, the depth check, the joint ranking) or "
                                   "paper (the paper's sampler and ranking, no ICP, no depth check, no second "
                                   "look); sampler, refine, verify and second_look override it")

@@ -1,12 +1,14 @@
 """Seconds per target of several pipeline settings, timed on the same targets in one process, each
-image's targets in one batch, as ``evaluate`` runs them, with the time of each stage. The settings
-take turns over ``--rounds`` passes, so that load from other jobs falls on all of them alike:
-compare their ratios, not their absolute times across runs.
+image's targets in one batch, as ``evaluate`` runs them (or each target alone, ``--one-at-a-time``),
+with the time of each stage. The settings take turns over ``--rounds`` passes, so that load from
+other jobs falls on all of them alike: compare their ratios, not their absolute times across runs.
 
     python tools/time_configs.py --data DATA --model ycbv --config 40,20,, --config 25,20,match=search,rank_draws=2
+    python tools/time_configs.py --data DATA --config 25,20,, --runtime torch --runtime onnxruntime --one-at-a-time
 
 A config is ``STEPS,PARTICLES,ICP_SETTINGS,SAMPLER_SETTINGS``, each list of settings
 ``FIELD=VALUE;FIELD=VALUE`` (as ``evaluate --icp`` and ``--sampler`` take them, ``;`` for ``,``).
+Each config runs under each ``--runtime`` (``PoseEstimator(runtime=...)``; default ``auto``).
 """
 from __future__ import annotations
 
@@ -17,7 +19,7 @@ from pathlib import Path
 import torch
 
 from model.network.bundle import checkpoint_of
-from model.inference.estimator import PoseEstimator
+from model.inference.estimator import RUNTIMES, PoseEstimator
 from model.inference.types import InferenceParams
 from model.evaluation.run import DEFAULT_CHECKPOINT, run_evaluation
 from model.inference.latent_cache import LatentCacheConfig, default_cache_dir
@@ -32,20 +34,26 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rounds", type=int, default=2)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--config", action="append", required=True, metavar="STEPS,PARTICLES,ICP,SAMPLER")
+    p.add_argument("--runtime", action="append", choices=RUNTIMES, help="repeat to compare (default: auto)")
+    p.add_argument("--one-at-a-time", action="store_true", help="each target a request of its own, timed alone")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     checkpoint = checkpoint_of(args.model, DEFAULT_CHECKPOINT)
-    base = PoseEstimator.from_checkpoint(checkpoint, latent_cache=LatentCacheConfig(cache_dir=default_cache_dir()))
-    run_evaluation(base, args.data, "test", InferenceParams(steps=2), limit=args.targets, progress=False)  # tables, warm-up
     runs = []
-    for text in args.config:
-        steps, particles, icp, sampler = (text.split(",", 3) + [""])[:4]
-        runs.append((text, base.with_pipeline(pipeline(icp=icp.replace(";", ","), sampler=sampler.replace(";", ","))),
-                     InferenceParams(steps=int(steps), particles=int(particles))))
+    for runtime in args.runtime or ["auto"]:
+        base = PoseEstimator.from_checkpoint(checkpoint, latent_cache=LatentCacheConfig(cache_dir=default_cache_dir()),
+                                             runtime=runtime)
+        run_evaluation(base, args.data, "test", InferenceParams(steps=2), limit=args.targets, progress=False)  # warm-up
+        for text in args.config:
+            steps, particles, icp, sampler = (text.split(",", 3) + [""])[:4]
+            label = text if args.runtime is None else f"{text} {runtime}"
+            runs.append((label, base.with_pipeline(pipeline(icp=icp.replace(";", ","), sampler=sampler.replace(";", ","))),
+                         InferenceParams(steps=int(steps), particles=int(particles))))
     totals: dict[str, dict[str, float]] = {text: defaultdict(float) for text, _, _ in runs}
     for _ in range(args.rounds):
         for text, estimator, params in runs:
-            results = run_evaluation(estimator, args.data, "test", params, limit=args.targets, progress=False)
+            results = run_evaluation(estimator, args.data, "test", params, limit=args.targets, progress=False,
+                                     per_target=args.one_at_a_time)
             images = {(r.scene_id, r.im_id): r for r in results}
             for r in images.values():
                 totals[text]["total"] += r.seconds / len(results) / args.rounds

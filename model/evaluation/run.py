@@ -40,7 +40,7 @@ from model.data.shape_symmetry import errors_up_to, shape_symmetries
 from model.evaluation.mode_recall import FAMILY_STEP_DEG
 from model.inference.boxes import Box, BoxSegment, segment_boxes_in_detail
 from model.inference.clean import CleanConfig, clean_mask
-from model.inference.estimator import PoseEstimator
+from model.inference.estimator import RUNTIMES, PoseEstimator
 from model.inference.latent_cache import LatentCacheConfig, default_cache_dir
 from model.inference.modes import ModeConfig, ModeShape
 from model.inference.pipeline import PRESETS, Pipeline, pipeline
@@ -116,6 +116,8 @@ def run_evaluation(
     ``records``: a folder where each image's results are saved once it is done, and where the
     images saved by an earlier run of the same settings are read back instead of estimated again.
     The per-request seeds make a resumed run's results those of an uninterrupted one."""
+    if isinstance(estimator, PoseEstimator):
+        estimator.warm_up()  # a one-off, not part of any image's time
     models = load_models(data / "models")
     clouds = {k: ObjectCloud.of(m, estimator.config.cloud.object_points) for k, m in models.items()}
     points = {k: metric_points(m.vertices) for k, m in models.items()}
@@ -281,6 +283,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--compile", action="store_true", help="torch.compile the encoder")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     p.add_argument("--device", default="cpu")
+    p.add_argument("--runtime", choices=RUNTIMES, default="auto",
+                   help="what takes the latent cache's Langevin steps: onnxruntime (one ONNX Runtime graph a step, "
+                        "CPU only; model.inference.step_graph), torch (eager), auto (onnxruntime on a CPU with the "
+                        "latent cache)")
+    p.add_argument("--one-at-a-time", action="store_true",
+                   help="estimate each target as a request of its own, timed alone (one object a request), "
+                        "instead of an image's targets in one batch")
     add_cache_arguments(p)
 
 
@@ -399,13 +408,14 @@ def run(args: argparse.Namespace) -> int:
     clean = from_settings(CleanConfig, args.clean_settings) if args.clean else None
     settings = {**asdict(params), "checkpoint": str(args.checkpoint), "data": str(args.data),
                 "split": args.split, "bf16": args.bf16, "compile": args.compile, "device": args.device,
+                "runtime": args.runtime, "one_at_a_time": args.one_at_a_time,
                 "latent_cache_directions": args.cache_directions if args.latent_cache else None,
                 "preset": args.preset, "sampler": asdict(pipe.sampler), "refine": asdict(refine) if refine else None,
                 "verify": asdict(verify) if verify else None,
                 "second_look": asdict(pipe.second_look) if pipe.second_look else None,
                 **input_settings(args), "clean": asdict(clean) if clean else None}
     return evaluate_into(args, lambda: PoseEstimator.from_checkpoint(
-        args.checkpoint, device=args.device, bf16=args.bf16, compile=args.compile,
+        args.checkpoint, device=args.device, bf16=args.bf16, compile=args.compile, runtime=args.runtime,
         latent_cache=cache_config(args) if args.latent_cache else None).with_pipeline(pipe), params, clean, settings)
 
 
@@ -447,7 +457,8 @@ def evaluate_into(args: argparse.Namespace, make_estimator, params: InferencePar
         return 2
     estimator = make_estimator()
     results = run_evaluation(estimator, args.data, args.split, params, limit=args.limit, mask_noise=args.mask_noise,
-                             clean=clean, records=records, boxes=args.boxes, box_noise=args.box_noise)
+                             clean=clean, records=records, boxes=args.boxes, box_noise=args.box_noise,
+                             per_target=args.one_at_a_time)
     summary = summarise(results)
     summary["settings"] = settings
     write_csv(args.out / "results.csv", results, params.selection)

@@ -32,7 +32,8 @@ import torch
 
 from model.inference.encoding import Encoder
 from model.inference.hypotheses import first_mode_poses, pose_modes, ranked_hypotheses
-from model.inference.latent_cache import LatentCacheConfig, LatentTable, posed_latents, with_shipped_tables
+from model.inference.latent_cache import (DirectionGrid, LatentCacheConfig, LatentTable, PackedTables, direction_grid,
+                                          posed_latents, with_shipped_tables)
 from model.inference.modes import ModeConfig
 from model.inference.nearest import FieldPack
 from model.inference.objects import ObjectStore, padded_clouds
@@ -47,11 +48,15 @@ from model.inference.scene_cloud import scene_sample
 from model.inference.schedule import by_schedule
 from model.inference.second_look import SecondLookConfig, second_cloud_in_metres, shared_clouds_in_metres
 from model.inference.selection import latent_distance
+from model.inference.step_graph import StepGraph
 from model.inference.types import SCORE_KEY_KINDS, EstimationRequest, EstimationResult, Hypothesis, ObjectCloud, WarmStart
 from model.inference.verify import VerifyConfig, violations_by_image
 from model.network.checkpoint import load_checkpoint
 from model.network.config import DiffusionConfig, ModelConfig
 from model.network.score_model import ScoreModel
+
+
+RUNTIMES = ("auto", "torch", "onnxruntime")
 
 
 def bf16_is_fast(device: str | torch.device) -> bool:
@@ -99,6 +104,10 @@ class PoseEstimator:
             refines its particles and their half turns in one ICP pass
             (``RefineConfig.flips_before_icp``): its particles start around the last frame's
             modes, refined by then, and a lost track falls back to a full search with both.
+        runtime: what takes the latent cache's Langevin steps: ``'onnxruntime'``, the step traced
+            into one graph (:mod:`model.inference.step_graph`, CPU only), or ``'torch'``, eager;
+            ``'auto'`` is ``'onnxruntime'`` on a CPU with a latent cache, else ``'torch'``. Steps of
+            another rule than ``sigma2`` (``--preset paper``) are eager either way.
     """
 
     def __init__(
@@ -115,8 +124,14 @@ class PoseEstimator:
         second_look: SecondLookConfig | None = None,
         modes: ModeConfig = ModeConfig(),
         light_warm_starts: bool = False,
+        runtime: str = "auto",
     ):
+        if runtime not in RUNTIMES:
+            raise ValueError(f"runtime must be one of {', '.join(RUNTIMES)}, got '{runtime}'")
         self.device = torch.device(device)
+        if runtime == "onnxruntime" and (self.device.type != "cpu" or latent_cache is None):
+            raise ValueError("runtime 'onnxruntime' takes the latent cache's steps on a CPU: "
+                             f"device '{self.device}', latent cache {'on' if latent_cache else 'off'}")
         self.model = model.to(self.device).eval()
         self._paired_heads = self.model.score_net.paired_heads()
         self.sampler = sampler
@@ -129,6 +144,9 @@ class PoseEstimator:
         self.light_warm_starts = light_warm_starts
         # What is prepared once per object: its samples' fields and latent table.
         self.objects = ObjectStore(self.model, self.config.cloud, self.device, self.encoder, bf16, latent_cache)
+        self.runtime = ("onnxruntime" if self.device.type == "cpu" and latent_cache is not None else "torch"
+                             ) if runtime == "auto" else runtime
+        self._step_graphs: dict[tuple[int, int], StepGraph] = {}
 
     @property
     def config(self) -> ModelConfig:
@@ -145,6 +163,15 @@ class PoseEstimator:
         kwargs["latent_cache"] = with_shipped_tables(kwargs.get("latent_cache"), path)
         return cls(model, device=device, **kwargs)
 
+    def step_graph(self, grid: DirectionGrid, neighbours: int) -> StepGraph:
+        """The step graph of this model and ``grid`` (:mod:`model.inference.step_graph`), traced
+        on first use (:meth:`warm_up` does), and again whenever the weights have changed since."""
+        key = (len(grid.directions), neighbours)
+        graph = self._step_graphs.get(key)
+        if graph is None or not graph.current(self.model):
+            graph = self._step_graphs[key] = StepGraph(self.model, grid, neighbours)
+        return graph
+
     # -- encoder --------------------------------------------------------------------------------
     @property
     def encoder_batch(self) -> int:
@@ -155,9 +182,14 @@ class PoseEstimator:
         scene clouds where ``scene`` (the model's scene encoder, where it has one)."""
         return self.encoder(clouds, scene)
 
-    def warm_up_encoder(self) -> None:
-        """Compile a compiled encoder for every chunk size it meets (:meth:`Encoder.warm_up`)."""
+    def warm_up(self) -> None:
+        """What a first request would otherwise pay for: a compiled encoder compiled for every chunk
+        size it meets (:meth:`Encoder.warm_up`), and the step graph traced
+        (:mod:`model.inference.step_graph`)."""
         self.encoder.warm_up()
+        cache = self.latent_cache
+        if self.runtime == "onnxruntime" and cache is not None:
+            self.step_graph(direction_grid(cache.directions, self.device), cache.neighbours)
 
     # -- settings and objects -------------------------------------------------------------------
     def with_latent_cache(self, config: LatentCacheConfig | None) -> "PoseEstimator":
@@ -355,11 +387,16 @@ class PoseEstimator:
         icp_batch = (IcpBatch(scene_batch, clouds[0], clouds[1], [s.points for s in objects], fields, pack, groups,
                               particle_cameras, counts) if refine is not None else None)
 
+        step_fn = None
+        if tables is not None and self.runtime == "onnxruntime" and sampler.step_rule == "sigma2":
+            packed = PackedTables.of(tables, counts)
+            step_fn = self.step_graph(packed.grid, packed.neighbours).bind(z_s, particle_cameras, packed)
         # The Langevin steps, ending in the ICP stage, and the ranking keys.
         out = langevin(
             scores_of(None), latents_of(None), torch.cat(R0).to(dev), torch.cat(t0).to(dev),
             torch.cat(noise, dim=1), groups, sampler, diffusion,
             refine_fn=(lambda R, t: refine_batch(icp_batch, R, t, refine)) if refine is not None else None,
+            step_fn=step_fn,
         )
         stages = {"encode": encode_s, "steps": out.seconds["steps"], "icp": out.seconds["refine"],
                   "ranking": out.seconds["ranking"]}

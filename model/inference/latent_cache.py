@@ -150,9 +150,7 @@ class LatentTable:
 
     def blend(self, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Table rows and weights for unit directions ``d (P, 3)``: ``index, weight (P, k)``."""
-        index, cos = self.grid.nearest(d, self.neighbours)
-        weight = 1.0 / (torch.arccos(cos.clamp(-1.0, 1.0)) + 1e-4)
-        return index, weight / weight.sum(1, keepdim=True)
+        return blend(self.grid, self.neighbours, d)
 
     def lookup(self, d: torch.Tensor) -> torch.Tensor:
         """Object-frame latent for unit viewing directions ``d (P, 3) -> (P, D, 3)``."""
@@ -183,8 +181,59 @@ def posed_latents(tables: list[LatentTable], R: torch.Tensor, t: torch.Tensor, c
         raise ValueError("posed_latents: the tables differ in their directions or neighbours")
     index, weight = first.blend(viewing_directions(R, t, camera))
     rows = [tab.latents[i] for tab, i in zip(tables, index.split(counts))]
-    L = torch.einsum("pk,pkdc->pdc", weight, torch.cat(rows))
-    return transform_points(R, t, L)
+    return blended(weight, torch.cat(rows), R, t)
+
+
+def blend(grid: DirectionGrid, neighbours: int, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ``neighbours`` table directions of ``grid`` nearest each unit direction ``d (P, 3)``,
+    weighted by inverse angle: ``index, weight (P, neighbours)``, each row's weights summing to 1."""
+    index, cos = grid.nearest(d, neighbours)
+    weight = 1.0 / (torch.arccos(cos.clamp(-1.0, 1.0)) + 1e-4)
+    return index, weight / weight.sum(1, keepdim=True)
+
+
+def blended(weight: torch.Tensor, rows: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """``z_o = R·Σ_k w_k L_k + t``: the table rows ``rows (P, k, D, 3)`` blended by ``weight (P, k)``
+    and posed at ``R (P, 3, 3), t (P, 3)``. ``-> (P, D, 3)``."""
+    return transform_points(R, t, torch.einsum("pk,pkdc->pdc", weight, rows))
+
+
+@dataclass(frozen=True)
+class PackedTables:
+    """The tables of a batch's particles as one block, for a lookup whose every input is a tensor
+    (:mod:`model.inference.step_graph`): ``latents (T, D, 3)`` the tables one after another, and
+    ``offset (P,)`` long the row where each particle's table begins. The tables share one grid."""
+
+    latents: torch.Tensor
+    offset: torch.Tensor
+    grid: DirectionGrid
+    neighbours: int
+
+    @classmethod
+    def of(cls, tables: list[LatentTable], counts: list[int]) -> "PackedTables":
+        """The tables of consecutive groups of particles, group ``g`` (``counts[g]`` particles)
+        looking up ``tables[g]``; a table met again is packed once."""
+        first = tables[0]
+        if any(tab.grid is not first.grid or tab.neighbours != first.neighbours for tab in tables):
+            raise ValueError("PackedTables: the tables differ in their directions or neighbours")
+        starts: dict[int, int] = {}
+        blocks = []
+        for tab in tables:
+            if id(tab) not in starts:
+                starts[id(tab)] = sum(len(b) for b in blocks)
+                blocks.append(tab.latents)
+        latents = blocks[0] if len(blocks) == 1 else torch.cat(blocks)
+        offset = torch.cat([torch.full((n,), starts[id(tab)], dtype=torch.long) for tab, n in zip(tables, counts)])
+        return cls(latents, offset.to(latents.device), first.grid, first.neighbours)
+
+
+def packed_latents(latents: torch.Tensor, offset: torch.Tensor, grid: DirectionGrid, neighbours: int,
+                   R: torch.Tensor, t: torch.Tensor, camera: torch.Tensor) -> torch.Tensor:
+    """:func:`posed_latents` of a :class:`PackedTables` ``(latents (T, D, 3), offset (P,))``: the
+    particle ``p``'s latent from the table at rows ``offset[p]:``. ``R (P, 3, 3)``, ``t, camera
+    (P, 3) -> (P, D, 3)``."""
+    index, weight = blend(grid, neighbours, viewing_directions(R, t, camera))
+    return blended(weight, latents[index + offset[:, None]], R, t)
 
 
 @contextmanager

@@ -43,6 +43,11 @@ LatentFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 ScoreFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 # (R, t) -> (R, t): final particles moved before ranking.
 RefineFn = Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
+# (R, t, time (P,), alpha (P, 6), coef (P, 6), noise (P, 6)) -> (R, t): one whole Langevin step of
+# the sigma2 rule (latent, score and langevin_update), whose step size needs no score:
+# model.inference.step_graph.
+StepFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor],
+                  tuple[torch.Tensor, torch.Tensor]]
 
 
 @dataclass(frozen=True)
@@ -183,6 +188,7 @@ def langevin(
     config: SamplerConfig,
     diffusion: DiffusionConfig,
     refine_fn: RefineFn | None = None,
+    step_fn: StepFn | None = None,
 ) -> SamplerResult:
     """Run the sampler.
 
@@ -194,7 +200,12 @@ def langevin(
             ``score_norm`` step size is shared within a group only.
         refine_fn: moves the final particles before they are ranked (ICP onto the depth, see
             :mod:`model.inference.refine`), so the ranking judges the poses that are returned.
+        step_fn: takes each step whole, in place of ``latent_fn``, ``score_fn`` and the update
+            (:data:`StepFn`); the ``sigma2`` rule at ``render_interval`` 1 only.
     """
+    if step_fn is not None and (config.step_rule != "sigma2" or config.render_interval != 1):
+        raise ValueError(f"langevin: a whole-step function takes the sigma2 rule at render interval 1, got "
+                         f"'{config.step_rule}' at {config.render_interval}")
     device, dtype = t.device, t.dtype
     P = t.shape[0]
     times = torch.linspace(diffusion.t_max, diffusion.t_min, config.steps, dtype=dtype, device=device)
@@ -203,6 +214,11 @@ def langevin(
     L_ref = None
     start = clock(device)
     for step in range(config.steps + 1):
+        time = times[min(step, config.steps - 1)].expand(P)
+        if step_fn is not None and step < config.steps:
+            alpha = _step_size(None, time, groups, n_groups, config, diffusion, dtype)
+            R, t = step_fn(R, t, time, alpha, _noise_coefficient(alpha, step, config), noise[step].to(device, dtype))
+            continue
         if step % config.render_interval == 0:
             z_o = latent_fn(R, t)
             encodes += 1
@@ -211,14 +227,9 @@ def langevin(
             z_o = transform_points(R, t, L_ref)
         if step == config.steps:
             break
-        time = times[step].expand(P)
         s = score_fn(z_o, R, t, time)
-        alpha = _step_size(s, time, groups, n_groups, config, diffusion)
-        delta = alpha * s
-        if step < config.steps - config.noise_free_steps:
-            delta = delta + torch.sqrt(2.0 * alpha) * config.noise_scale * noise[step].to(device, dtype)
-        t = t + delta[:, :3]
-        R = R @ so3_exp(delta[:, 3:])
+        alpha = _step_size(s, time, groups, n_groups, config, diffusion, dtype)
+        R, t = langevin_update(R, t, s, alpha, _noise_coefficient(alpha, step, config), noise[step].to(device, dtype))
     seconds = {"steps": clock(device) - start, "refine": 0.0}
     if refine_fn is not None:
         start = clock(device)
@@ -305,12 +316,29 @@ def denoising_error(
     return (f + z).pow(2).sum(-1).reshape(len(noise), P).mean(0)
 
 
+def langevin_update(R: torch.Tensor, t: torch.Tensor, s: torch.Tensor, alpha: torch.Tensor, coef: torch.Tensor,
+                    noise: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """One Langevin move of the particles ``R (P, 3, 3), t (P, 3)`` by their score ``s (P, 6)``:
+    ``Δ = α ⊙ s + c ⊙ n`` with the step size ``alpha``, the noise's coefficient ``coef`` and the
+    draw ``noise``, all ``(P, 6)``; ``t + Δ_t``, ``R Exp(Δ_ω)``. ``-> R, t``."""
+    delta = alpha * s + coef * noise
+    return R @ so3_exp(delta[:, 3:]), t + delta[:, :3]
+
+
+def _noise_coefficient(alpha: torch.Tensor, step: int, config: SamplerConfig) -> torch.Tensor:
+    """``sqrt(2 α)·η (P, 6)`` of Langevin's noise at ``step``, zero in the last noise-free steps."""
+    if step < config.steps - config.noise_free_steps:
+        return torch.sqrt(2.0 * alpha) * config.noise_scale
+    return torch.zeros_like(alpha)
+
+
 def _step_size(
-    s: torch.Tensor, time: torch.Tensor, groups: torch.Tensor, n_groups: int, config: SamplerConfig, diffusion: DiffusionConfig
+    s: torch.Tensor | None, time: torch.Tensor, groups: torch.Tensor, n_groups: int, config: SamplerConfig,
+    diffusion: DiffusionConfig, dtype: torch.dtype,
 ) -> torch.Tensor:
-    """``α (P, 6)`` for the step rule."""
+    """``α (P, 6)`` for the step rule; ``s`` may be ``None`` for the sigma2 rule, which needs no score."""
     if config.step_rule == "sigma2":
-        return config.step_scale * noise_scales(time, diffusion).to(s.dtype) ** 2
+        return config.step_scale * noise_scales(time, diffusion).to(dtype) ** 2
     if config.step_rule == "particle_norm":
         return (config.step_scale / s.pow(2).sum(-1).clamp_min(1e-12))[:, None].expand(-1, 6)
     norm_sum = torch.zeros(n_groups, dtype=s.dtype, device=s.device).index_add_(0, groups, s.norm(dim=-1))

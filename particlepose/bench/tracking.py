@@ -28,6 +28,7 @@ from client import FrameResult, InferenceParams, PoseClient, TrackingOptions
 from client.bop import SceneFrame, read_scene
 from model.data.objects import ObjectModel
 from model.data.pointcloud import CameraIntrinsics
+from model.inference.estimator import RUNTIMES
 from model.inference.pipeline import PRESETS
 
 from server import logs
@@ -75,6 +76,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="torch.compile the encoders (the server's compile; minutes of warm-up on a CPU)")
     parser.add_argument("--device", default="auto")
     parser.add_argument("--torch-threads", type=int, default=0, help="0: torch's default")
+    parser.add_argument("--runtime", choices=RUNTIMES, default="auto",
+                        help="the server's runtime: onnxruntime graphs on a CPU, torch, or auto")
 
 
 @dataclass(frozen=True)
@@ -133,7 +136,7 @@ def server_config(args: argparse.Namespace) -> ServerConfig:
         objects = str(DEFAULT_OBJECTS)
     return ServerConfig(port=0, metrics_port=-1, checkpoint=str(checkpoint), objects=objects, device=args.device,
                         torch_threads=args.torch_threads, max_steps=max(args.steps, ServerConfig.max_steps),
-                        compile=args.compile,
+                        compile=args.compile, runtime=args.runtime,
                         tracking_light=args.tracking_light, log_level="WARNING")
 
 

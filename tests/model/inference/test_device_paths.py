@@ -48,7 +48,9 @@ def test_the_engine_on_an_accelerator_device_computes_what_it_computes_on_the_cp
         tiny_model, box_object, box_scene, tmp_path, cache):
     latent_cache = LatentCacheConfig(directions=64, cache_dir=tmp_path) if cache else None
     requests = requests_of(box_scene, box_object)
-    on_cpu = PoseEstimator(copy.deepcopy(tiny_model), latent_cache=latent_cache).estimate_batch(requests)
+    # A device steps in torch: the CPU run it is held to does too (the step graph rounds otherwise).
+    on_cpu = PoseEstimator(copy.deepcopy(tiny_model), latent_cache=latent_cache,
+                           runtime="torch").estimate_batch(requests)
     with FakeDevice():
         estimator = PoseEstimator(copy.deepcopy(tiny_model), device=DEVICE, latent_cache=latent_cache)
         assert all(isinstance(p, OnDevice) for p in estimator.model.parameters())
@@ -61,7 +63,7 @@ def test_the_engine_on_an_accelerator_device_computes_what_it_computes_on_the_cp
 def test_the_shipped_model_loads_and_serves_on_an_accelerator_device(tmp_path):
     """The server's loader: checkpoint, shipped latent tables, default pipeline (ICP, check)."""
     cache = LatentCacheConfig(cache_dir=tmp_path)
-    cpu, _ = load_estimator(DEFAULT_CHECKPOINT, "cpu", bf16=False, latent_cache=cache)
+    cpu, _ = load_estimator(DEFAULT_CHECKPOINT, "cpu", bf16=False, latent_cache=cache, runtime="torch")
     mesh = load_models(OBJECTS, [1])[1]
     obj = ObjectCloud.of(mesh, cpu.config.cloud.object_points)  # as the server samples it: the shipped table's
     scene = obj.points[obj.normals[:, 2] < 0] + np.array([0.0, 0.0, 0.6], dtype=np.float32)

@@ -146,6 +146,26 @@ def test_a_resume_with_other_settings_is_refused_naming_them(dataset, tmp_path, 
     assert json.loads((tmp_path / "eval" / "summary.json").read_text())["settings"]["steps"] == 3
 
 
+def test_evaluate_one_target_a_request_in_eager_torch_records_how_it_ran(dataset, tmp_path):
+    """``--one-at-a-time --runtime torch``: each target its own request, timed alone, every stage in
+    eager torch; the settings say so, and the same targets are answered as by the default run."""
+    save_checkpoint(ScoreModel(tiny()), tmp_path / "m")
+    runs = {}
+    for name, flags in (("eager", ["--one-at-a-time", "--runtime", "torch"]), ("graphs", [])):
+        out = tmp_path / name
+        assert cli(["evaluate", "--data", str(dataset), "--checkpoint", str(tmp_path / "m"), "--out", str(out),
+                    "--particles", "4", "--steps", "3", "--cache-directions", "64", "--limit", "2", "--no-bop19",
+                    "--icp", "flips=0,polish=0,twins=0", *flags]) == 0
+        runs[name] = (read_csv(out / "results.csv"), json.loads((out / "summary.json").read_text())["settings"])
+    (eager, settings), (graphs, default) = runs["eager"], runs["graphs"]
+    assert settings["one_at_a_time"] is True and settings["runtime"] == "torch"
+    assert default["one_at_a_time"] is False and default["runtime"] == "auto"
+    assert len(eager) == len(graphs) == 2
+    for a, b in zip(eager, graphs):
+        assert (a["scene_id"], a["im_id"], a["obj_id"]) == (b["scene_id"], b["im_id"], b["obj_id"])
+        assert a["time"] > 0 and b["time"] > 0
+
+
 def test_evaluate_renders_the_object_without_the_cache(dataset, tmp_path):
     save_checkpoint(ScoreModel(tiny()), tmp_path / "m")
     out = tmp_path / "eval"
