@@ -83,29 +83,29 @@ def trace_step(model: ScoreModel, grid: DirectionGrid, neighbours: int) -> bytes
     return buf.getvalue()
 
 
+# Batches of at most this many particles step on one thread: a lone request's 20 particles are too
+# few for a second thread to pay (79 against 88 ms a request on 2 cores), 80 particles gain a
+# little from it (59.8 against 61.1 ms an object); the results are the same to the bit.
+SMALL_BATCH = 32
+
+
 class StepGraph:
-    """:class:`LangevinStep` of ``model`` and ``grid`` in an ONNX Runtime session on ``threads``
-    CPU threads (torch's count where ``None``); :meth:`bind` gives a batch's step function. The
-    session's threads sleep between runs instead of spinning: spinning ones take the cores from
-    torch's threads, which run the stages around the steps (measured: with ONNX Runtime's
+    """:class:`LangevinStep` of ``model`` and ``grid`` in ONNX Runtime sessions: one on a single
+    thread for batches of at most :data:`SMALL_BATCH` particles, one on ``threads`` CPU threads
+    (torch's count where ``None``) for larger ones; :meth:`bind` gives a batch's step function.
+    The sessions' threads sleep between runs instead of spinning: spinning ones take the cores
+    from torch's threads, which run the stages around the steps (measured: with ONNX Runtime's
     default spinning, the eager stages around it ran 1.8× slower)."""
 
     def __init__(self, model: ScoreModel, grid: DirectionGrid, neighbours: int, threads: int | None = None):
-        import onnxruntime as ort
-
         if next(model.parameters()).device.type != "cpu":
             raise ValueError("StepGraph: the step graph runs on the CPU; a model on another device steps in torch")
         start = time.perf_counter()
         self.grid, self.neighbours = grid, neighbours
         self.version = weights_version(model)
         self.threads = threads or torch.get_num_threads()
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = self.threads
-        options.inter_op_num_threads = 1
-        options.log_severity_level = 3
-        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        self.session = ort.InferenceSession(trace_step(model, grid, neighbours), options,
-                                            providers=["CPUExecutionProvider"])
+        graph = trace_step(model, grid, neighbours)
+        self.sessions = {n: _session(graph, n) for n in sorted({1, self.threads})}
         log.debug("step graph ready", extra={"seconds": round(time.perf_counter() - start, 2), "threads": self.threads})
 
     def current(self, model: ScoreModel) -> bool:
@@ -119,12 +119,25 @@ class StepGraph:
             raise ValueError("StepGraph: the tables were built on another direction grid or neighbour count")
         fixed = {"z_s": _array(z_s), "camera": _array(camera), "latents": _array(tables.latents),
                  "offset": _array(tables.offset)}
+        session = self.sessions[1 if len(z_s) <= SMALL_BATCH else self.threads]
 
         def step(R, t, time, alpha, coef, noise):
             moving = {"R": R, "t": t, "time": time, "alpha": alpha, "coef": coef, "noise": noise}
-            R_out, t_out = self.session.run(None, {**fixed, **{k: _array(v) for k, v in moving.items()}})
+            R_out, t_out = session.run(None, {**fixed, **{k: _array(v) for k, v in moving.items()}})
             return torch.from_numpy(R_out), torch.from_numpy(t_out)
         return step
+
+
+def _session(graph: bytes, threads: int):
+    """An ONNX Runtime session of ``graph`` on ``threads`` intra-op threads that do not spin."""
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
+    options.log_severity_level = 3
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    return ort.InferenceSession(graph, options, providers=["CPUExecutionProvider"])
 
 
 def weights_version(model: nn.Module) -> tuple[int, ...]:

@@ -6,7 +6,7 @@ import torch
 from model.inference.estimator import PoseEstimator
 from model.inference.latent_cache import LatentCacheConfig, PackedTables, packed_latents, posed_latents
 from model.inference.sampler import SamplerConfig, initial_particles, langevin, langevin_update, step_noise
-from model.inference.step_graph import StepGraph
+from model.inference.step_graph import SMALL_BATCH, StepGraph
 from model.inference.types import EstimationRequest, InferenceParams, ObjectCloud
 from model.se3 import random_rotation, rotation_angle
 from server.inference import load_estimator
@@ -159,3 +159,23 @@ def test_warm_up_traces_the_graph_a_request_takes(tiny_model, box_object, box_sc
     monkeypatch.setattr(StepGraph, "__init__", lambda *a, **k: pytest.fail("a request traced the graph"))
     result = est.estimate(EstimationRequest(box_scene, box_object, InferenceParams(particles=4, steps=3, seed=0)))
     assert len(result.hypotheses) == 4
+
+
+def test_a_small_batch_steps_on_one_thread_and_a_large_one_on_all_alike(tiny_model, two_tables):
+    a, _ = two_tables
+    graph = StepGraph(tiny_model, a.grid, a.neighbours, threads=2)
+    assert sorted(graph.sessions) == [1, 2]
+    results = []
+    for n in (SMALL_BATCH, SMALL_BATCH + 1):
+        R, t = poses(n, seed=9)
+        gen = torch.Generator().manual_seed(10)
+        z_s = torch.randn(n, tiny_model.config.encoder.latent_vectors, 3, generator=gen)
+        six = torch.rand(n, 6, generator=gen) * 0.01
+        with torch.inference_mode():
+            moved = graph.bind(z_s, torch.zeros(n, 3), PackedTables.of([a], [n]))(R, t, torch.full((n,), 0.3), six, six, six)
+            z_o = posed_latents([a], R, t, torch.zeros(n, 3), [n])
+            eager = langevin_update(R, t, tiny_model.score(z_s, z_o, R, t, torch.full((n,), 0.3)), six, six, six)
+        results.append((moved, eager))
+    for (R_graph, t_graph), (R_eager, t_eager) in results:  # either session steps as torch does
+        torch.testing.assert_close(R_graph, R_eager, rtol=0, atol=2e-5)
+        torch.testing.assert_close(t_graph, t_eager, rtol=0, atol=2e-5)
