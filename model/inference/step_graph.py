@@ -5,7 +5,7 @@ few dozen small tensor operations around twelve matrix products, the object late
 the tables (:func:`~model.inference.latent_cache.packed_latents`), the score head
 (:meth:`ScoreModel.score <model.network.score_model.ScoreModel.score>`) and the move
 (:func:`~model.inference.sampler.langevin_update`). Traced once into an ONNX graph, the same
-functions with the same weights run in ONNX Runtime in about 0.7 of eager PyTorch's time
+functions with the same weights run in ONNX Runtime in 0.6–0.7 of eager PyTorch's time
 (docs/evaluation.md, "Speed on 2 CPU cores"); the results differ by float rounding only.
 
 The graph is traced per model and direction grid: the grid's candidates are constants of it, the
