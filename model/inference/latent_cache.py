@@ -176,12 +176,19 @@ def posed_latents(tables: list[LatentTable], R: torch.Tensor, t: torch.Tensor, c
     particles) looked up in ``tables[g]``. The tables share one direction grid (those of one
     :class:`LatentCacheConfig` do), so the nearest-direction search runs once for all particles.
     ``R (P, 3, 3)``, ``t, camera (P, 3) -> (P, D, 3)``."""
-    first = tables[0]
-    if any(tab.grid is not first.grid or tab.neighbours != first.neighbours for tab in tables):
-        raise ValueError("posed_latents: the tables differ in their directions or neighbours")
+    first = _one_grid(tables, "posed_latents")
     index, weight = first.blend(viewing_directions(R, t, camera))
     rows = [tab.latents[i] for tab, i in zip(tables, index.split(counts))]
     return blended(weight, torch.cat(rows), R, t)
+
+
+def _one_grid(tables: list[LatentTable], who: str) -> LatentTable:
+    """The first of ``tables``, once every one is seen to share its grid and neighbour count, as
+    one nearest-direction search for all of them needs. Raises ValueError naming ``who``."""
+    first = tables[0]
+    if any(tab.grid is not first.grid or tab.neighbours != first.neighbours for tab in tables):
+        raise ValueError(f"{who}: the tables differ in their directions or neighbours")
+    return first
 
 
 def blend(grid: DirectionGrid, neighbours: int, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -213,9 +220,7 @@ class PackedTables:
     def of(cls, tables: list[LatentTable], counts: list[int]) -> "PackedTables":
         """The tables of consecutive groups of particles, group ``g`` (``counts[g]`` particles)
         looking up ``tables[g]``; a table met again is packed once."""
-        first = tables[0]
-        if any(tab.grid is not first.grid or tab.neighbours != first.neighbours for tab in tables):
-            raise ValueError("PackedTables: the tables differ in their directions or neighbours")
+        first = _one_grid(tables, "PackedTables")
         starts: dict[int, int] = {}
         blocks = []
         for tab in tables:
