@@ -77,7 +77,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="auto")
     parser.add_argument("--torch-threads", type=int, default=0, help="0: torch's default")
     parser.add_argument("--runtime", choices=RUNTIMES, default="auto",
-                        help="the server's runtime: onnxruntime graphs on a CPU, torch, or auto")
+                        help="what takes the server's Langevin steps: onnxruntime (one graph a step, CPU only), "
+                             "torch (eager), or auto")
 
 
 @dataclass(frozen=True)
