@@ -8,8 +8,10 @@ With ``--data``, streams the videos of a BOP split instead (each scene's images 
 every object with a visible mask, as ``particlepose-client stream --bop-scene`` sends them),
 each scene once per mode, the order of the two modes alternating from scene to scene, and scores
 every object of every frame against ``scene_gt.json``: ADD(-S) < 0.1 diameter (ADD-S for the
-objects models_info declares symmetric), and the same up to the symmetries of the object's shape
-(:mod:`model.data.shape_symmetry`). ``--out OUT`` writes the rows to ``OUT/bench_tracking.json``.
+objects models_info declares symmetric), the same up to the symmetries of the object's shape
+(:mod:`model.data.shape_symmetry`), and whether a pose of the first set is right (the first mode
+and the modes flagged indistinguishable from it: what a caller acting on the set gets).
+``--out OUT`` writes the rows to ``OUT/bench_tracking.json``.
 """
 from __future__ import annotations
 
@@ -246,6 +248,9 @@ class Scored:
     add_mm: float  # ADD(-S) of the first-ranked pose; inf when the object failed
     correct: bool  # ADD(-S) < 0.1 diameter
     shape_correct: bool  # the same, up to the symmetries of the shape (model.data.shape_symmetry)
+    # ADD(-S) < 0.1 diameter for a pose of the first set (the first mode and those flagged
+    # indistinguishable from it, ObjectResult.first_set): what a caller that acts on the set gets
+    set_correct: bool
 
 
 class Scorer:
@@ -272,7 +277,7 @@ class Scorer:
             state = (out.tracking or "full") if best is not None else "failed"
             if best is None:
                 scored.append(Scored(frame.scene.scene_id, frame.scene.im_id, q.object_id, q.instance, state,
-                                     float("inf"), False, False))
+                                     float("inf"), False, False, False))
                 continue
             points = self.points[q.object_id]
             error = pose_error(best.R, best.t, R_g, t_g, points, model.symmetric)
@@ -284,8 +289,10 @@ class Scorer:
                     shape_error = float(errors_up_to(best.R[None], best.t[None], R_g, t_g, points,
                                                      self.turns[q.object_id])[0])
             limit = ACC_THRESHOLD * model.diameter
+            in_set = error < limit or any(pose_error(m.R, m.t, R_g, t_g, points, model.symmetric) < limit
+                                          for m in out.first_set[1:])
             scored.append(Scored(frame.scene.scene_id, frame.scene.im_id, q.object_id, q.instance, state,
-                                 error * 1000.0, error < limit, shape_error < limit))
+                                 error * 1000.0, error < limit, shape_error < limit, in_set))
         return scored
 
 
@@ -325,6 +332,7 @@ def video_row(mode: str, results: list[tuple[FrameResult, int]], walls_s: list[f
         "client_ms_per_object": float(1e3 * sum(walls_s) / objects),
         "accuracy": float(np.mean([s.correct for s in scored])),
         "accuracy_up_to_shape": float(np.mean([s.shape_correct for s in scored])),
+        "set_accuracy": float(np.mean([s.set_correct for s in scored])),
         "median_add_mm": float(np.median(adds)),
         "mean_add_mm": float(np.mean(adds[np.isfinite(adds)])) if np.isfinite(adds).any() else float("inf"),
         "failed": int(np.sum(~np.isfinite(adds))),
@@ -337,13 +345,15 @@ def video_row(mode: str, results: list[tuple[FrameResult, int]], walls_s: list[f
 
 def format_video_table(rows: list[dict]) -> str:
     head = (f"{'mode':<10} {'frames':>6} {'objects':>7} {'infer ms/obj':>12} {'server ms/obj':>13} "
-            f"{'client ms/obj':>13} {'ACC-0.1':>8} {'shape ACC':>9} {'median ADD mm':>13} {'lost→right':>10}  states")
+            f"{'client ms/obj':>13} {'ACC-0.1':>8} {'shape ACC':>9} {'set ACC':>7} {'median ADD mm':>13} "
+            f"{'lost→right':>10}  states")
     lines = [head, "-" * len(head)]
     for r in rows:
         states = ", ".join(f"{k} {v}" for k, v in r["states"].items())
         lines.append(f"{r['mode']:<10} {r['frames']:>6} {r['objects']:>7} {r['inference_ms_per_object']:>12.1f} "
                      f"{r['total_ms_per_object']:>13.1f} {r['client_ms_per_object']:>13.1f} "
                      f"{r['accuracy'] * 100:>7.1f}% {r['accuracy_up_to_shape'] * 100:>8.1f}% "
+                     f"{r['set_accuracy'] * 100:>6.1f}% "
                      f"{r['median_add_mm']:>13.1f} {str(r['lost_right_again']) + '/' + str(r['lost']):>10}  {states}")
     return "\n".join(lines)
 

@@ -44,6 +44,9 @@ def test_bench_tracking_streams_bop_videos_in_both_modes(checkpoint, videos, tmp
             assert row[key] > 0
         assert row["inference_ms_per_object"] <= row["total_ms_per_object"]
         assert 0.0 <= row["accuracy"] <= row["accuracy_up_to_shape"] <= 1.0
+        # A right first pose is in the first set; the set may hold the truth where the first is a twin.
+        assert row["accuracy"] <= row["set_accuracy"] <= 1.0
+        assert all(o["set_correct"] for o in report["objects"] if o["mode"] == mode and o["correct"])
         assert 0 <= row["lost_right_again"] <= row["lost"]
     assert set(rows["per-frame"]["states"]) <= {"full", "failed"}
     # Each scene's stream starts its tracks afresh; its later frames warm-start (or recover).
