@@ -252,8 +252,8 @@ class PoseEstimator:
         return results
 
     def _light(self, request: EstimationRequest) -> bool:
-        """A light warm start: no second look."""
-        return request.warm_start is not None and self.light_warm_starts
+        """A track's light warm start: no second look."""
+        return request.warm_start is not None and request.warm_start.tracking and self.light_warm_starts
 
     def _best_poses(self, result: EstimationResult) -> tuple[np.ndarray, np.ndarray]:
         """The first estimate's best poses, those the second look reads: ``R (K, 3, 3), t (K, 3)``."""
@@ -285,13 +285,14 @@ class PoseEstimator:
 
     def _from_first(self, request: EstimationRequest, first: EstimationResult) -> WarmStart | None:
         """Where the shared second look starts: around the first estimate's best pose and the
-        first poses of its other modes (``second_look.shared_start_time``), or None: a full search."""
+        first poses of its other modes (``second_look.shared_start_time``), or None: a full search.
+        Not a track's warm start: refined in full whatever ``light_warm_starts`` says."""
         start = self.second_look.shared_start_time
         if start is None:
             return None
         best = first.best
         others = tuple((m.hypothesis.R, m.hypothesis.t) for m in first.modes[1:3])
-        return WarmStart(best.R, best.t, start, max(1, math.ceil(start * request.params.steps)), others)
+        return WarmStart(best.R, best.t, start, max(1, math.ceil(start * request.params.steps)), others, tracking=False)
 
     def whole_cloud_fit(self, request: EstimationRequest, h: Hypothesis) -> float:
         """The fit residual (metres) of ``h`` on the request's whole cloud, sampled as its estimate

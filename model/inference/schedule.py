@@ -18,19 +18,19 @@ from model.network.config import DiffusionConfig
 @dataclass(frozen=True)
 class Schedule:
     """``steps`` Langevin steps from ``start_time`` down to ``t_min``, the object rendered every
-    ``render_interval`` steps. ``warm``: a warm start's, which never shares a run with a full
-    search, since a light one refines otherwise (:meth:`refine`)."""
+    ``render_interval`` steps. ``tracking``: a track's warm start (``WarmStart.tracking``), which
+    never shares a run with another, since a light one refines otherwise (:meth:`refine`)."""
 
     steps: int
     render_interval: int
     start_time: float
-    warm: bool
+    tracking: bool
 
     @classmethod
     def of(cls, request: EstimationRequest, latent_cache: bool, t_max: float) -> "Schedule":
         ws = request.warm_start
         k = 1 if latent_cache else request.params.render_interval
-        return cls(ws.steps, k, ws.start_time, True) if ws else cls(request.params.steps, k, t_max, False)
+        return cls(ws.steps, k, ws.start_time, ws.tracking) if ws else cls(request.params.steps, k, t_max, False)
 
     def sampler(self, base: SamplerConfig) -> SamplerConfig:
         return replace(base, steps=self.steps, render_interval=self.render_interval)
@@ -39,9 +39,9 @@ class Schedule:
         return replace(base, t_max=self.start_time)
 
     def refine(self, base: RefineConfig | None, light_warm_starts: bool) -> RefineConfig | None:
-        """``base``; for a light warm start, without the polish and with the half turns in its one
-        ICP pass (``PoseEstimator(light_warm_starts=...)``)."""
-        if base is not None and light_warm_starts and self.warm:
+        """``base``; for a track's light warm start, without the polish and with the half turns in
+        its one ICP pass (``PoseEstimator(light_warm_starts=...)``)."""
+        if base is not None and light_warm_starts and self.tracking:
             # A lost track's full search, run afterwards, has the polish and both passes.
             return replace(base, polish=0, flips_before_icp=True)
         return base

@@ -80,13 +80,17 @@ class WarmStart:
     ``others``: more poses ``(R (3, 3), t (3,))`` the particles start around (the modes the last
     frame could not tell from the first), so that a frame that does tell them apart can switch:
     one particle each, for at most half the particles, in the order given; the first pose takes
-    the rest (:func:`~model.inference.sampler.warm_particles`)."""
+    the rest (:func:`~model.inference.sampler.warm_particles`). ``tracking``: a track's warm start,
+    which ``PoseEstimator(light_warm_starts=True)`` refines lightly and gives no second look;
+    ``False`` for the second look of a frame's boxes, which starts from its first look's poses but
+    is refined as a full search is."""
 
     R: np.ndarray
     t: np.ndarray
     start_time: float
     steps: int
     others: tuple[tuple[np.ndarray, np.ndarray], ...] = ()
+    tracking: bool = True
 
     def __post_init__(self):
         if not 0.0 < self.start_time <= 1.0:

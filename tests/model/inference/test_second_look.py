@@ -189,18 +189,23 @@ def test_shared_clouds_leave_the_first_estimate_where_too_few_points_are_explain
     assert shared_clouds(SecondLookConfig(min_points=32), [distance_field(ball)], candidates, [pose], first) == [None]
 
 
-def test_the_estimator_shares_a_frame_s_box_candidates_out_by_its_first_estimates(tiny_model, box_object, box_scene,
-                                                                                  monkeypatch):
+def half_seen_box_query(box_scene: np.ndarray, box_object) -> tuple[EstimationRequest, np.ndarray]:
+    """A box query whose box segmentation gave the object only half its points: its region holds
+    them all, and background 0.3 m behind. ``-> (request, background)``."""
     from model.inference.types import BoxRegion
 
-    truth = np.eye(3), np.array([0.01, -0.02, 0.7])  # box_scene's pose
     background = box_scene[:150] + np.array([0.0, 0.0, 0.3], dtype=np.float32)
-    params = InferenceParams(particles=4, steps=3, seed=1)
-    # The box segmentation gave the object only half its points: the region holds them all, and background.
     first = np.zeros(len(box_scene) + len(background), dtype=bool)
     first[: len(box_scene) // 2] = True
     region = BoxRegion(np.concatenate([box_scene, background]), first, frame=7)
-    request = EstimationRequest(box_scene[: len(box_scene) // 2], box_object, params, region=region)
+    return EstimationRequest(box_scene[: len(box_scene) // 2], box_object, InferenceParams(particles=4, steps=3, seed=1),
+                             region=region), background
+
+
+def test_the_estimator_shares_a_frame_s_box_candidates_out_by_its_first_estimates(tiny_model, box_object, box_scene,
+                                                                                  monkeypatch):
+    truth = np.eye(3), np.array([0.01, -0.02, 0.7])  # box_scene's pose
+    request, background = half_seen_box_query(box_scene, box_object)
     estimator = PoseEstimator(tiny_model, second_look=SecondLookConfig())
     runs = first_estimate_at(estimator, truth, monkeypatch)
     result, = estimator.estimate_batch([request])
@@ -211,3 +216,21 @@ def test_the_estimator_shares_a_frame_s_box_candidates_out_by_its_first_estimate
     np.testing.assert_array_equal(start.t, truth[1])
     assert start.start_time == SecondLookConfig().shared_start_time and start.steps == 1  # ceil(0.15 × 3)
     assert result.second_look_dropped == pytest.approx(len(background) / (len(box_scene) + len(background)))
+
+
+def test_a_box_s_second_look_is_refined_in_full_where_tracks_are_light(tiny_model, box_object, box_scene, monkeypatch):
+    """The second look of a frame's boxes starts from the first look's poses, but it is no track:
+    ``light_warm_starts`` (the server's ``tracking_light``) leaves its polish in."""
+    import model.inference.refine as engine
+
+    truth = np.eye(3), np.array([0.01, -0.02, 0.7])
+    request, _ = half_seen_box_query(box_scene, box_object)
+    estimator = PoseEstimator(tiny_model, second_look=SecondLookConfig(), light_warm_starts=True)
+    runs = first_estimate_at(estimator, truth, monkeypatch)
+    polished_in_run = []
+    icp = engine.icp
+    monkeypatch.setattr(engine, "icp", lambda *a: polished_in_run.append(
+        len(runs) if a[6].scene_points == a[6].polish_scene_points else None) or icp(*a))
+    estimator.estimate_batch([request])
+    assert len(runs) == 2 and runs[1][0].warm_start is not None and not runs[1][0].warm_start.tracking
+    assert set(polished_in_run) - {None} == {0, 1}  # a polish in the first look and in the second
