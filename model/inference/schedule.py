@@ -19,7 +19,7 @@ from model.network.config import DiffusionConfig
 class Schedule:
     """``steps`` Langevin steps from ``start_time`` down to ``t_min``, the object rendered every
     ``render_interval`` steps. ``tracking``: a track's warm start (``WarmStart.tracking``), which
-    never shares a run with another, since a light one refines otherwise (:meth:`refine`)."""
+    shares a run only with other tracks' warm starts, since a light one refines otherwise (:meth:`refine`)."""
 
     steps: int
     render_interval: int
