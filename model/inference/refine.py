@@ -32,6 +32,7 @@ from typing import Literal
 
 import torch
 
+from model.inference.icp_loop import icp_lookup
 from model.inference.nearest import FieldPack, nearest_points, view_index
 from model.inference.render import facing_cosine
 from model.inference.residual import DistanceField, residuals_by_run
@@ -46,6 +47,9 @@ class RefineConfig:
     # polish_model_points and batch_particles apply to the search only: a lookup reads the whole
     # object cloud and holds no particles × points matrix.
     match: Literal["lookup", "search"] = "lookup"
+    # The lookup's iterations on a CPU as one compiled loop (model.inference.icp_loop), in a fifth
+    # of the time of torch's operations; False takes them as torch operations, as on a GPU.
+    compiled: bool = True
     iterations: int = 10
     trim: float = 2.5  # pairs farther than trim × the median pair distance are dropped
     scene_points: int = 256  # observed points matched (the first of the request's random sample)
@@ -312,6 +316,8 @@ def icp(
     """
     if config.match == "lookup" and fields is None:
         raise ValueError("icp: match='lookup' needs the objects' nearest-point fields (model.inference.nearest)")
+    if config.match == "lookup" and config.compiled and R.device.type == "cpu":
+        return icp_lookup(scene, points, normals, R, t, camera, config, *fields)
     if config.match == "search" and len(R) > config.batch_particles:
         per_pose = points.dim() == 3
         chunks = [icp(scene[i:j], points[i:j] if per_pose else points, normals[i:j] if per_pose else normals,

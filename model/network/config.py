@@ -220,8 +220,10 @@ def from_settings(config: type, text: str, base: Any = None):
             if isinstance(default, tuple):
                 item = type(default[0]) if default else float
                 out[name] = tuple(item(x) for x in value.split(":"))
+            elif isinstance(default, bool):  # bool('false') is True
+                out[name] = {"true": True, "false": False, "1": True, "0": False}[value.lower()]
             else:
                 out[name] = value if isinstance(default, str) else type(default)(value)
-        except ValueError:
+        except (ValueError, KeyError):
             raise ValueError(f"setting {name}: '{value}' is not a {type(default).__name__}") from None
     return config(**out) if base is None else dataclasses.replace(base, **out)

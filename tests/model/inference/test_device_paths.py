@@ -2,6 +2,7 @@
 of ``fake_device`` must compute what it computes on the CPU and never mix a device tensor with a
 CPU one (a CUDA error that a CPU-only test suite would otherwise never see)."""
 import copy
+import dataclasses
 
 import numpy as np
 import pytest
@@ -14,6 +15,7 @@ from model.inference.estimator import PoseEstimator
 from model.inference.types import EstimationRequest, InferenceParams, ObjectCloud
 from model.evaluation.run import DEFAULT_CHECKPOINT
 from model.inference.latent_cache import LatentCacheConfig
+from model.inference.refine import RefineConfig
 from model.inference.verify import DepthView
 from server.inference import load_estimator
 
@@ -48,9 +50,10 @@ def test_the_engine_on_an_accelerator_device_computes_what_it_computes_on_the_cp
         tiny_model, box_object, box_scene, tmp_path, cache):
     latent_cache = LatentCacheConfig(directions=64, cache_dir=tmp_path) if cache else None
     requests = requests_of(box_scene, box_object)
-    # A device steps in torch: the CPU run it is held to does too (the step graph rounds otherwise).
-    on_cpu = PoseEstimator(copy.deepcopy(tiny_model), latent_cache=latent_cache,
-                           runtime="torch").estimate_batch(requests)
+    # A device steps and runs ICP in torch: the CPU run it is held to does too (the step graph and
+    # the compiled ICP loop round otherwise).
+    on_cpu = PoseEstimator(copy.deepcopy(tiny_model), latent_cache=latent_cache, runtime="torch",
+                           refine=RefineConfig(compiled=False)).estimate_batch(requests)
     with FakeDevice():
         estimator = PoseEstimator(copy.deepcopy(tiny_model), device=DEVICE, latent_cache=latent_cache)
         assert all(isinstance(p, OnDevice) for p in estimator.model.parameters())
@@ -64,6 +67,7 @@ def test_the_shipped_model_loads_and_serves_on_an_accelerator_device(tmp_path):
     """The server's loader: checkpoint, shipped latent tables, default pipeline (ICP, check)."""
     cache = LatentCacheConfig(cache_dir=tmp_path)
     cpu, _ = load_estimator(DEFAULT_CHECKPOINT, "cpu", bf16=False, latent_cache=cache, runtime="torch")
+    cpu.refine = dataclasses.replace(cpu.refine, compiled=False)  # ICP in torch, as on the device
     mesh = load_models(OBJECTS, [1])[1]
     obj = ObjectCloud.of(mesh, cpu.config.cloud.object_points)  # as the server samples it: the shipped table's
     scene = obj.points[obj.normals[:, 2] < 0] + np.array([0.0, 0.0, 0.6], dtype=np.float32)

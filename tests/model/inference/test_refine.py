@@ -24,8 +24,13 @@ def fields_of(clouds: list[tuple[torch.Tensor, torch.Tensor]], which: torch.Tens
     return FieldPack.of([nearest_field(points, normals) for points, normals in clouds]), which
 
 
-@pytest.mark.parametrize("match", ["lookup", "search"])
-def test_icp_pulls_perturbed_poses_onto_the_observed_surface_despite_an_occluder(match):
+# The lookup compiled (the CPU's default), the lookup as torch operations (a GPU's), the search.
+MATCHES = pytest.mark.parametrize("match, compiled", [("lookup", True), ("lookup", False), ("search", False)],
+                                  ids=["lookup", "lookup-torch", "search"])
+
+
+@MATCHES
+def test_icp_pulls_perturbed_poses_onto_the_observed_surface_despite_an_occluder(match, compiled):
     gen = torch.Generator().manual_seed(1)
     points, normals = ellipsoid(1500, gen)
     R_true, t_true = random_rotation(1, gen), torch.tensor([[0.02, -0.01, 0.8]])
@@ -37,7 +42,7 @@ def test_icp_pulls_perturbed_poses_onto_the_observed_surface_despite_an_occluder
     scene = torch.cat([observed, clutter])[torch.randperm(340, generator=gen)][None].expand(8, -1, -1)
     R = R_true @ so3_exp(0.12 * torch.randn(8, 3, generator=gen))
     t = t_true + 0.01 * torch.randn(8, 3, generator=gen)
-    R_fit, t_fit = icp(scene, points, normals, R, t, camera.expand(8, 3), RefineConfig(match=match, scene_points=340),
+    R_fit, t_fit = icp(scene, points, normals, R, t, camera.expand(8, 3), RefineConfig(match=match, compiled=compiled, scene_points=340),
                        fields_of([(points, normals)], torch.zeros(8, dtype=torch.long)))
     before = rotation_angle(R, R_true.expand(8, 3, 3))
     after = rotation_angle(R_fit, R_true.expand(8, 3, 3))
@@ -79,8 +84,8 @@ def test_refined_hypotheses_fit_the_depth_better_and_are_ranked_where_they_end(t
         np.testing.assert_allclose(h.R @ h.R.T, np.eye(3), atol=1e-5)
 
 
-@pytest.mark.parametrize("match", ["lookup", "search"])
-def test_icp_of_several_objects_in_one_padded_batch_equals_icp_of_each_alone(match):
+@MATCHES
+def test_icp_of_several_objects_in_one_padded_batch_equals_icp_of_each_alone(match, compiled):
     """The engine refines every particle of a device batch in one call, each against its own
     object cloud padded to the batch's largest: the same poses as one call per object."""
     from model.inference.objects import padded_clouds
@@ -96,7 +101,7 @@ def test_icp_of_several_objects_in_one_padded_batch_equals_icp_of_each_alone(mat
         observed = posed[0][cos[0] < 0][:150]
         scenes.append(observed[None].expand(3, -1, -1))
         poses.append((R_true @ so3_exp(0.1 * torch.randn(3, 3, generator=gen)), t_true + 0.01 * torch.randn(3, 3, generator=gen)))
-    config = RefineConfig(match=match, scene_points=150)
+    config = RefineConfig(match=match, compiled=compiled, scene_points=150)
     alone = [icp(sc, p, n, R, t, camera[:3], config, fields_of([(p, n)], torch.zeros(3, dtype=torch.long)))
              for sc, (p, n), (R, t) in zip(scenes, clouds, poses)]
     points, normals, valid = padded_clouds(clouds)
@@ -132,14 +137,49 @@ def test_settled_poses_stop_iterating_and_end_where_every_iteration_would_take_t
     real_step = refine.icp_step
     monkeypatch.setattr(refine, "icp_step", lambda scene, *a: served.append(len(scene)) or real_step(scene, *a))
     fields = fields_of([(points, normals)], torch.zeros(6, dtype=torch.long))
-    R_fit, t_fit = icp(scene, points, normals, R, t, camera.expand(6, 3), RefineConfig(iterations=20), fields)
+    config = RefineConfig(iterations=20, compiled=False)  # the torch loop, whose steps can be counted
+    R_fit, t_fit = icp(scene, points, normals, R, t, camera.expand(6, 3), config, fields)
     R_all, t_all = icp(scene, points, normals, R, t, camera.expand(6, 3),
-                       RefineConfig(iterations=20, settled_turn=0.0, settled_shift=0.0), fields)
+                       dataclasses.replace(config, settled_turn=0.0, settled_shift=0.0), fields)
     settling, every = served[: len(served) - 20], served[len(served) - 20:]
     assert every == [6] * 20
     assert len(settling) < 20 and sum(settling) < 0.5 * sum(every)
     assert settling[-1] < 6  # the near ones dropped out while the far one still turned
     assert float(rotation_angle(R_fit, R_all).max()) < 1e-3 and float((t_fit - t_all).norm(dim=-1).max()) < 1e-4
+
+
+def test_the_compiled_lookup_takes_the_steps_of_the_torch_lookup():
+    """The compiled loop (model.inference.icp_loop) is the torch lookup's arithmetic in float64:
+    run in float64 too, the torch lookup ends every pose where it does, near starts that settle
+    after a few iterations and far ones that run them all, of two objects in one padded batch."""
+    from model.inference.objects import padded_clouds
+
+    gen = torch.Generator().manual_seed(5)
+    clouds = [ellipsoid(1200, gen), ellipsoid(500, gen)]
+    clouds[1] = (clouds[1][0] * 0.6, clouds[1][1])
+    camera = torch.tensor([[0.0, 0.0, 0.0]]).expand(8, 3)
+    scenes, Rs, ts = [], [], []
+    for points, normals in clouds:
+        R_true, t_true = random_rotation(1, gen), torch.tensor([[-0.02, 0.03, 0.9]])
+        posed, cos = facing_cosine(points, normals, R_true, t_true, camera[:1])
+        observed = posed[0][cos[0] < 0]
+        scenes.append(observed[torch.randperm(len(observed), generator=gen)[:200]][None].expand(4, -1, -1))
+        spread = torch.tensor([0.002, 0.05, 0.2, 0.6])[:, None]  # settles at once .. half a turn off
+        Rs.append(R_true @ so3_exp(spread * torch.randn(4, 3, generator=gen)))
+        ts.append(t_true + spread / 10 * torch.randn(4, 3, generator=gen))
+    groups = torch.tensor([0, 0, 0, 0, 1, 1, 1, 1])
+    pack, _ = fields_of(clouds, groups)
+    assert pack.index.dtype == torch.int16
+    points, normals, _ = padded_clouds(clouds)
+    args = torch.cat(scenes), points[groups], normals[groups], torch.cat(Rs), torch.cat(ts), camera
+    config = RefineConfig(scene_points=200)
+    R_c, t_c = icp(*args, config, (pack, groups))
+    pack64 = dataclasses.replace(pack, lo=pack.lo.double(), hi=pack.hi.double())
+    R_t, t_t = icp(*[x.double() for x in args], dataclasses.replace(config, compiled=False), (pack64, groups))
+    assert R_c.dtype == torch.float32
+    torch.testing.assert_close(R_c.double(), R_t, atol=1e-6, rtol=0)
+    torch.testing.assert_close(t_c.double(), t_t, atol=1e-6, rtol=0)
+    assert float(rotation_angle(R_c, torch.cat(Rs)).max()) > 0.1  # the far starts did move
 
 
 def test_best_of_each_takes_the_smallest_keys_of_every_request_and_all_of_a_small_one():

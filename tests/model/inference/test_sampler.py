@@ -240,6 +240,11 @@ def test_icp_settings_apply_where_icp_is_on():
     assert pipeline("paper", refine=True, icp="iterations=5").refine.iterations == 5
     with pytest.raises(ValueError, match="iteratons"):
         pipeline(icp="iteratons=5")
+    # A boolean setting reads true/false/1/0 (not Python's bool('false'), which is True), else says which.
+    assert pipeline(icp="compiled=false").refine.compiled is False
+    assert pipeline(icp="flips_before_icp=1,compiled=True").refine.flips_before_icp is True
+    with pytest.raises(ValueError, match="setting compiled: 'no' is not a bool"):
+        pipeline(icp="compiled=no")
 
 
 def test_the_second_look_is_on_in_the_default_pipeline_only_unless_set():
