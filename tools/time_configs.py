@@ -8,7 +8,11 @@ other jobs falls on all of them alike: compare their ratios, not their absolute 
 
 A config is ``STEPS,PARTICLES,ICP_SETTINGS,SAMPLER_SETTINGS``, each list of settings
 ``FIELD=VALUE;FIELD=VALUE`` (as ``evaluate --icp`` and ``--sampler`` take them, ``;`` for ``,``).
-Each config runs under each ``--runtime`` (``PoseEstimator(runtime=...)``; default ``auto``).
+Each config runs under each ``--runtime`` (``PoseEstimator(runtime=...)``; default ``auto``) and
+for each ``--input``: the targets' masks, or their ``bbox_visib`` or ``bbox_obj`` boxes (``evaluate
+--boxes``), so that what a box adds is timed against masks in one process:
+
+    python tools/time_configs.py --data ../shared/data/ycbv_real_dev --model ycbv --config 25,20,, --input masks --input visib
 """
 from __future__ import annotations
 
@@ -36,6 +40,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--config", action="append", required=True, metavar="STEPS,PARTICLES,ICP,SAMPLER")
     p.add_argument("--runtime", action="append", choices=RUNTIMES, help="repeat to compare (default: auto)")
     p.add_argument("--one-at-a-time", action="store_true", help="each target a request of its own, timed alone")
+    p.add_argument("--input", action="append", choices=["masks", "visib", "obj"],
+                   help="masks, or boxes (bbox_visib, bbox_obj); repeat to compare (default: masks)")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     checkpoint = checkpoint_of(args.model, DEFAULT_CHECKPOINT)
@@ -43,17 +49,21 @@ def main(argv: list[str] | None = None) -> int:
     for runtime in args.runtime or ["auto"]:
         base = PoseEstimator.from_checkpoint(checkpoint, latent_cache=LatentCacheConfig(cache_dir=default_cache_dir()),
                                              runtime=runtime)
-        run_evaluation(base, args.data, "test", InferenceParams(steps=2), limit=args.targets, progress=False)  # warm-up
         for text in args.config:
             steps, particles, icp, sampler = (text.split(",", 3) + [""])[:4]
-            label = text if args.runtime is None else f"{text} {runtime}"
-            runs.append((label, base.with_pipeline(pipeline(icp=icp.replace(";", ","), sampler=sampler.replace(";", ","))),
-                         InferenceParams(steps=int(steps), particles=int(particles))))
-    totals: dict[str, dict[str, float]] = {text: defaultdict(float) for text, _, _ in runs}
+            estimator = base.with_pipeline(pipeline(icp=icp.replace(";", ","), sampler=sampler.replace(";", ",")))
+            for given in args.input or ["masks"]:
+                boxes = None if given == "masks" else given
+                # warm-up: every object's tables and fields, and each path's first calls
+                run_evaluation(estimator, args.data, "test", InferenceParams(steps=2), limit=args.targets,
+                               progress=False, boxes=boxes)
+                label = " ".join([text] + ([runtime] if args.runtime else []) + ([given] if args.input else []))
+                runs.append((label, estimator, InferenceParams(steps=int(steps), particles=int(particles)), boxes))
+    totals: dict[str, dict[str, float]] = {text: defaultdict(float) for text, _, _, _ in runs}
     for _ in range(args.rounds):
-        for text, estimator, params in runs:
+        for text, estimator, params, boxes in runs:
             results = run_evaluation(estimator, args.data, "test", params, limit=args.targets, progress=False,
-                                     per_target=args.one_at_a_time)
+                                     per_target=args.one_at_a_time, boxes=boxes)
             images = {(r.scene_id, r.im_id): r for r in results}
             for r in images.values():
                 totals[text]["total"] += r.seconds / len(results) / args.rounds

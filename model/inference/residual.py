@@ -11,6 +11,10 @@ pose that fits it does not. Not part of the paper's method; the ``joint`` rankin
 The surface distance is looked up in a distance field: a grid over the object's bounding box,
 grown by the cap, holding each cell's distance to the nearest point of the object cloud. One
 lookup per observed point and pose replaces a nearest-neighbour search, on a CPU or a GPU alike.
+On a GPU the lookups are torch's ``grid_sample``; on a CPU one loop compiled by numba, which
+interpolates the same way in float64 (to 3e-7 of ``grid_sample``) in about a third of its time
+there: the second look of a frame's boxes weighs every candidate point of every box against every
+box's best poses.
 
 Example:
     >>> pts = torch.tensor([[0.0, 0, 0], [1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]])
@@ -26,6 +30,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -33,6 +38,9 @@ from scipy.spatial import cKDTree
 
 TRUNCATE = 0.1  # diameters; distances beyond it count as this
 RESOLUTION = 64  # cells along the longest side of the grid
+# False: grid_sample on a CPU too, as a GPU computes it (what tests of the GPU's code paths hold
+# a CPU run to: a ranking's near-ties can turn on the last bit).
+COMPILED_ON_CPU = True
 
 
 @dataclass(frozen=True)
@@ -92,6 +100,17 @@ def surface_distances(field: DistanceField, scene: torch.Tensor, R: torch.Tensor
     """Each observed point's capped distance to the model posed by ``(R, t)``: ``scene (P, N, 3)``
     or ``(N, 3)`` shared, ``R (P, 3, 3)``, ``t (P, 3)`` -> ``(P, N)``, in the field's units. A point
     outside the grid is farther than the cap from the model."""
+    if COMPILED_ON_CPU and scene.device.type == "cpu" and not (scene.requires_grad or R.requires_grad
+                                                               or t.requires_grad):
+        scenes = scene[None] if scene.dim() == 2 else scene
+        out = _sampled(field.grid.numpy(), field.lo.double().numpy(), field.hi.double().numpy(), field.cap,
+                       scenes.numpy(), R.numpy(), t.numpy())
+        return torch.from_numpy(out).to(scene.dtype)
+    return grid_sampled(field, scene, R, t)
+
+
+def grid_sampled(field: DistanceField, scene: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """:func:`surface_distances` by torch's ``grid_sample``: a GPU's way, and a gradient's."""
     local = torch.einsum("pij,pnj->pni", R.transpose(1, 2), scene.expand(len(R), -1, -1) - t[:, None])
     coords = 2.0 * (local - field.lo) / (field.hi - field.lo) - 1.0  # grid_sample's [-1, 1], x first
     volume = field.grid[None, None].to(scene.dtype)
@@ -99,3 +118,36 @@ def surface_distances(field: DistanceField, scene: torch.Tensor, R: torch.Tensor
                             align_corners=True).reshape(len(R), -1)
     outside = (coords.abs() > 1.0).any(dim=-1)
     return torch.where(outside, torch.full_like(sampled, field.cap), sampled)
+
+
+@numba.njit(cache=True)
+def _sampled(grid, lo, hi, cap, scenes, R, t):
+    """:func:`surface_distances` as one loop: ``grid (D, H, W)``, ``lo, hi (3,)``, ``scenes (1 or P,
+    N, 3)``, ``R (P, 3, 3)``, ``t (P, 3)`` -> ``(P, N)`` float64. Trilinear between the cells as
+    ``grid_sample`` with ``align_corners=True``."""
+    P, N = R.shape[0], scenes.shape[1]
+    cells = np.array([grid.shape[2], grid.shape[1], grid.shape[0]])  # along x, y, z
+    out = np.empty((P, N))
+    at = np.empty(3)
+    for p in range(P):
+        s = scenes[0 if scenes.shape[0] == 1 else p]
+        for n in range(N):
+            d0, d1, d2 = s[n, 0] - t[p, 0], s[n, 1] - t[p, 1], s[n, 2] - t[p, 2]
+            inside = True
+            for a in range(3):  # R^T (s - t) along axis a, as a fraction of the grid's extent
+                f = ((R[p, 0, a] * d0 + R[p, 1, a] * d1 + R[p, 2, a] * d2) - lo[a]) / (hi[a] - lo[a])
+                inside &= 0.0 <= f <= 1.0
+                at[a] = f * (cells[a] - 1)
+            if not inside:
+                out[p, n] = cap
+                continue
+            x, y, z = min(int(at[0]), cells[0] - 2), min(int(at[1]), cells[1] - 2), min(int(at[2]), cells[2] - 2)
+            wx, wy, wz = at[0] - x, at[1] - y, at[2] - z
+            total = 0.0
+            for dz in range(2):
+                for dy in range(2):
+                    row = grid[z + dz, y + dy]
+                    weight = (wz if dz else 1.0 - wz) * (wy if dy else 1.0 - wy)
+                    total += weight * ((1.0 - wx) * row[x] + wx * row[x + 1])
+            out[p, n] = total
+    return out

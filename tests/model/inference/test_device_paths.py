@@ -15,6 +15,7 @@ from model.inference.estimator import PoseEstimator
 from model.inference.types import EstimationRequest, InferenceParams, ObjectCloud
 from model.evaluation.run import DEFAULT_CHECKPOINT
 from model.inference.latent_cache import LatentCacheConfig
+from model.inference import residual
 from model.inference.refine import RefineConfig
 from model.inference.verify import DepthView
 from server.inference import load_estimator
@@ -47,11 +48,12 @@ def assert_same_hypotheses(on_device, on_cpu):
 
 @pytest.mark.parametrize("cache", [False, True], ids=["rendered", "latent_cache"])
 def test_the_engine_on_an_accelerator_device_computes_what_it_computes_on_the_cpu(
-        tiny_model, box_object, box_scene, tmp_path, cache):
+        tiny_model, box_object, box_scene, tmp_path, cache, monkeypatch):
     latent_cache = LatentCacheConfig(directions=64, cache_dir=tmp_path) if cache else None
     requests = requests_of(box_scene, box_object)
-    # A device steps and runs ICP in torch: the CPU run it is held to does too (the step graph and
-    # the compiled ICP loop round otherwise).
+    # A device steps, runs ICP and reads the fit residual in torch: the CPU run it is held to does
+    # too (the step graph and the compiled loops round otherwise).
+    monkeypatch.setattr(residual, "COMPILED_ON_CPU", False)
     on_cpu = PoseEstimator(copy.deepcopy(tiny_model), latent_cache=latent_cache, runtime="torch",
                            refine=RefineConfig(compiled=False)).estimate_batch(requests)
     with FakeDevice():
@@ -63,11 +65,12 @@ def test_the_engine_on_an_accelerator_device_computes_what_it_computes_on_the_cp
                for r in on_device[:2] for h in r.hypotheses)
 
 
-def test_the_shipped_model_loads_and_serves_on_an_accelerator_device(tmp_path):
+def test_the_shipped_model_loads_and_serves_on_an_accelerator_device(tmp_path, monkeypatch):
     """The server's loader: checkpoint, shipped latent tables, default pipeline (ICP, check)."""
     cache = LatentCacheConfig(cache_dir=tmp_path)
     cpu, _ = load_estimator(DEFAULT_CHECKPOINT, "cpu", bf16=False, latent_cache=cache, runtime="torch")
-    cpu.refine = dataclasses.replace(cpu.refine, compiled=False)  # ICP in torch, as on the device
+    cpu.refine = dataclasses.replace(cpu.refine, compiled=False)  # ICP and the residual in torch, as on the device
+    monkeypatch.setattr(residual, "COMPILED_ON_CPU", False)
     mesh = load_models(OBJECTS, [1])[1]
     obj = ObjectCloud.of(mesh, cpu.config.cloud.object_points)  # as the server samples it: the shipped table's
     scene = obj.points[obj.normals[:, 2] < 0] + np.array([0.0, 0.0, 0.6], dtype=np.float32)

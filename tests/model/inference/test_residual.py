@@ -56,3 +56,24 @@ def test_each_object_gets_one_distance_field_and_one_table_however_many_requests
     est.estimate_batch([EstimationRequest(box_scene, box_object, params)] * 2)
     est.estimate(EstimationRequest(box_scene, box_object, params))
     assert len(built) == 1 and len(est.objects.tables) == 1
+
+
+def test_the_compiled_lookup_on_a_cpu_interpolates_as_grid_sample():
+    from model.inference.residual import grid_sampled, surface_distances
+    from model.se3 import random_rotation
+
+    gen = torch.Generator().manual_seed(3)
+    model = sphere(1500, 0.05) * torch.tensor([1.0, 0.6, 0.3])
+    field = distance_field(model)
+    R, t = random_rotation(6, gen), 0.01 * torch.randn(6, 3, generator=gen)
+    # Points on, near and far from the posed surfaces: inside the grid and beyond it.
+    near = model[torch.randint(0, 1500, (300,), generator=gen)] @ R[0].T + t[0]
+    scene = torch.cat([near + 0.003 * torch.randn(300, 3, generator=gen), 0.08 * torch.randn(200, 3, generator=gen)])
+    got = surface_distances(field, scene, R, t)  # shared (N, 3)
+    want = grid_sampled(field, scene, R, t)
+    assert got.shape == (6, 500) and got.dtype == torch.float32
+    assert 0.1 < float((want == field.cap).float().mean()) < 0.9  # both kinds of point are there
+    torch.testing.assert_close(got, want, atol=1e-6, rtol=0)
+    per_pose = scene[None] + 0.002 * torch.randn(6, 500, 3, generator=gen)  # (P, N, 3)
+    torch.testing.assert_close(surface_distances(field, per_pose, R, t), grid_sampled(field, per_pose, R, t),
+                               atol=1e-6, rtol=0)
