@@ -18,7 +18,7 @@ from __future__ import annotations
 import torch
 
 # Below this angle the closed forms lose precision; their Taylor series take over.
-_SMALL_ANGLE = 1e-4
+SMALL_ANGLE = 1e-4
 
 
 def hat(v: torch.Tensor) -> torch.Tensor:
@@ -34,7 +34,7 @@ def so3_exp(omega: torch.Tensor) -> torch.Tensor:
     """Rodrigues' formula. ``omega (..., 3)`` axis-angle -> ``R (..., 3, 3)``."""
     theta2 = (omega * omega).sum(-1, keepdim=True)
     theta = theta2.clamp_min(1e-24).sqrt()
-    small = theta < _SMALL_ANGLE
+    small = theta < SMALL_ANGLE
     # a = sin θ / θ, b = (1 − cos θ) / θ², with series near 0 to avoid 0/0.
     a = torch.where(small, 1.0 - theta2 / 6.0, torch.sin(theta) / theta)
     b = torch.where(small, 0.5 - theta2 / 24.0, (1.0 - torch.cos(theta)) / theta2.clamp_min(1e-24))
@@ -56,7 +56,7 @@ def so3_log(R: torch.Tensor) -> torch.Tensor:
         [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], dim=-1
     )
     sin = torch.sin(theta)
-    small = theta < _SMALL_ANGLE
+    small = theta < SMALL_ANGLE
     # θ / (2 sin θ), with its series near 0.
     scale = torch.where(small, 0.5 + theta * theta / 12.0, theta / (2.0 * sin.clamp_min(1e-12)))
     omega = scale[..., None] * vee

@@ -39,9 +39,9 @@ import numpy as np
 import torch
 
 from model.inference.nearest import VIEWS, FieldPack
+from model.se3 import SMALL_ANGLE
 
 _VIEWS = VIEWS.double().numpy()
-_SMALL_ANGLE = 1e-4  # as model.se3's so3_exp: below it Rodrigues' closed form gives way to its series
 
 
 def icp_lookup(
@@ -182,7 +182,7 @@ def _solve_spd(A, b):
 def _so3_exp(w):
     theta2 = np.sum(w**2)
     theta = np.sqrt(max(theta2, 1e-24))
-    if theta < _SMALL_ANGLE:
+    if theta < SMALL_ANGLE:  # as model.se3's so3_exp
         a, b = 1.0 - theta2 / 6.0, 0.5 - theta2 / 24.0
     else:
         a, b = np.sin(theta) / theta, (1.0 - np.cos(theta)) / max(theta2, 1e-24)
