@@ -21,7 +21,10 @@ object's part of each box of a frame, the frame's boxes together:
 5. ``surface``: of a box's pixels, those within ``diameter_margin`` diameters of a main surface's
    median point. The main surface is, of the ``main_candidates`` largest weighted towards the
    box's centre, the one whose part spans the box best: what is seen of the object reaches the
-   box's four sides, an occluder in front of it or a neighbour need not.
+   box's four sides, an occluder in front of it or a neighbour need not. With ``drop_occluders``,
+   the surfaces that lie in front of the main one where the two meet in the image go too: an
+   occluder the box takes in, within a diameter of the object but nearer the camera by a depth
+   jump along their common edge (:func:`_occluders`).
 
 The result is each box's mask, which then goes through the usual cleaning
 (:mod:`model.inference.clean`), and its candidates, the pixels steps 1-3 left: where objects touch
@@ -43,13 +46,13 @@ from dataclasses import dataclass, replace
 from typing import Sequence
 
 import numpy as np
-from scipy.ndimage import distance_transform_edt, label
+from scipy.ndimage import binary_dilation, distance_transform_edt, label
 
 from model.data.pointcloud import CameraIntrinsics, backproject
 from model.inference.clean.config import CleanConfig
-from model.inference.clean.geometry import axis_rays, point_map
+from model.inference.clean.geometry import axis_rays, lengths, point_map
 from model.inference.clean.plane import surface_normals
-from model.inference.clean.surfaces import label_surfaces
+from model.inference.clean.surfaces import depth_jump, label_surfaces
 from model.inference.clean.windows import bbox_window
 
 BOX_STEPS = ("claimed", "plane", "far", "surface")  # and ``shared``, BoxSegment.shared
@@ -99,9 +102,10 @@ class BoxConfig:
     in its larger side, a plane of it must go on to be background, of at most ``box_planes`` planes
     each holding at least ``min_plane_share`` of the box's pixels (``plane``); ``main_candidates``
     surfaces tried as the main one, their spans compared in steps of ``span_step``, and
-    ``diameter_margin`` diameters from its median point kept (``surface``); ``centre_sigma``: the
-    centre weight's spread, in halves of the box's sides; ``surfaces``: the depth jumps that
-    separate surfaces and the plane tolerances (the mask cleaning's)."""
+    ``diameter_margin`` diameters from its median point kept, less the surfaces in front of it
+    where ``drop_occluders`` (``surface``); ``centre_sigma``: the centre weight's spread, in halves
+    of the box's sides; ``surfaces``: the depth jumps that separate surfaces and the plane
+    tolerances (the mask cleaning's)."""
 
     depth_margin: float = 0.3
     plane_reach: float = 0.2
@@ -111,6 +115,7 @@ class BoxConfig:
     span_step: float = 0.1
     diameter_margin: float = 1.0
     centre_sigma: float = 0.5
+    drop_occluders: bool = True
     surfaces: CleanConfig = CleanConfig()
 
     def __post_init__(self) -> None:
@@ -387,24 +392,62 @@ def _main_part(mine: np.ndarray, labels: np.ndarray, points: np.ndarray, box: Bo
     ``diameter_margin`` diameters of the median point of a main surface. The main surface is, of
     the largest few, the one whose pixels with those around it span the box best, then the one with
     most pixels weighted towards the box's centre: a detector's box is the box of what is seen of
-    the object, which reaches its four sides, where an occluder in front of it or a neighbour need not."""
+    the object, which reaches its four sides, where an occluder in front of it or a neighbour need
+    not. With ``config.drop_occluders``, less the surfaces in front of the main one (:func:`_occluders`)."""
     rows, cols = np.nonzero(mine)
     if not len(rows):
         return mine
     own = labels[rows, cols]
     weight = np.bincount(own, weights=_centre_weight(box, rows, cols, config.centre_sigma))
-    best, keep = None, None
+    xyz = points[rows, cols]
+    best, keep, chosen = None, None, None
     for main in np.argsort(weight)[::-1][: config.main_candidates]:
         if weight[main] <= 0:
             break
         on_main = own == main
-        centre = np.median(points[rows[on_main], cols[on_main]], axis=0)
-        near = (np.linalg.norm(points[rows, cols] - centre, axis=1) <= config.diameter_margin * diameter) | on_main
+        centre = np.median(xyz[on_main], axis=0)
+        near = (lengths(*(xyz - centre).T) <= config.diameter_margin * diameter) | on_main
         r, c = rows[near], cols[near]
         span = min((r.max() - r.min() + 1) / box.height, 1.0) * min((c.max() - c.min() + 1) / box.width, 1.0)
         score = (round(span / config.span_step), weight[main])
         if best is None or score > best:
-            best, keep = score, near
+            best, keep, chosen = score, near, main
+    if config.drop_occluders and chosen is not None:
+        keep &= ~np.isin(own, _occluders(own, rows, cols, chosen, points[..., 2], config))
     out = np.zeros_like(mine)
     out[rows[keep], cols[keep]] = True
     return out
+
+
+def _occluders(own: np.ndarray, rows: np.ndarray, cols: np.ndarray, main: int, depth_m: np.ndarray,
+               config: BoxConfig, min_px: int = 20, border: int = 5) -> np.ndarray:
+    """The labels of the surfaces, among the pixels ``rows, cols`` (N,) with surface labels ``own
+    (N,)``, of at least ``min_px`` pixels that lie in front of the ``main`` surface where the two
+    meet in the image: on the pixels of each within ``border`` px of the other, the surface's median
+    depth (``depth_m (H, W)``) is nearer than the main one's by more than a depth jump. An occluder
+    that a box takes in is such a surface. The object's faces that join the main one without a
+    jump are one surface with it, and what lies behind the main surface is not dropped here.
+
+    On the held-out settings' boxes (time of flight, a bin, occluders that are not queries) this
+    rule raised the kept pixels' mean precision from 0.889 to 0.908 for a mean recall of 0.872
+    against 0.891, and on the real dev frames from 0.919 to 0.943 at the same recall
+    (docs/history/2026-12-25.md); 3 to 12 px of ``border`` and 5 to 60 of ``min_px`` gave the same."""
+    top, left = rows.min(), cols.min()
+    local = np.full((rows.max() - top + 1, cols.max() - left + 1), -1, dtype=np.int64)
+    local[rows - top, cols - left] = own
+    z = depth_m[top:top + local.shape[0], left:left + local.shape[1]]
+    on_main = local == main
+    structure = np.ones((3, 3), dtype=bool)
+    near_main = binary_dilation(on_main, structure, iterations=border)
+    labels, counts = np.unique(own, return_counts=True)
+    out = []
+    for surface in labels[(counts >= min_px) & (labels != main) & (labels >= 0)]:
+        on = local == surface
+        edge = on & near_main
+        main_edge = on_main & binary_dilation(on, structure, iterations=border)
+        if np.count_nonzero(edge) < 5 or np.count_nonzero(main_edge) < 5:
+            continue
+        main_depth = np.median(z[main_edge])
+        if np.median(z[edge]) < main_depth - depth_jump(main_depth, config.surfaces):
+            out.append(surface)
+    return np.array(out, dtype=own.dtype)

@@ -92,6 +92,20 @@ def test_overlapping_boxes_share_their_pixels_out():
         assert precision > 0.9 and recall > 0.8
 
 
+def test_an_occluder_in_front_of_the_object_inside_its_box_is_dropped():
+    # A small ball that is no query floats 8 cm in front of the object, within a diameter of it, and
+    # covers part of the object's visible box: only the depth jump along their edge tells them apart.
+    ball = on_table(0.0, 0.75, 0.05)
+    depth, (seen, occluder) = cast([(ball, 0.05), (ball + np.array([0.035, -0.01, -0.08]), 0.02)])
+    box = tight_box(seen)
+    assert np.count_nonzero(occluder[box.slices]) > 300
+    kept = segment_boxes(depth, K, [box], [0.1], config=BoxConfig(drop_occluders=False))[0]
+    assert np.count_nonzero(kept & occluder) > 300  # the main surface's diameter keeps it
+    mask = segment_boxes(depth, K, [box], [0.1])[0]
+    assert not (mask & occluder).any()
+    assert precision_recall(mask, seen) == (1.0, 1.0)
+
+
 def test_pixels_another_query_s_mask_claims_stay_with_it():
     front = (on_table(-0.02, 0.62, 0.04), 0.04)
     back = (on_table(0.04, 0.72, 0.05), 0.05)
