@@ -426,12 +426,9 @@ def _occluders(own: np.ndarray, rows: np.ndarray, cols: np.ndarray, main: int, d
     meet in the image: on the pixels of each within ``border`` px of the other, the surface's median
     depth (``depth_m (H, W)``) is nearer than the main one's by more than a depth jump. An occluder
     that a box takes in is such a surface. The object's faces that join the main one without a
-    jump are one surface with it, and what lies behind the main surface is not dropped here.
-
-    On the held-out settings' boxes (time of flight, a bin, occluders that are not queries) this
-    rule raised the kept pixels' mean precision from 0.889 to 0.908 for a mean recall of 0.872
-    against 0.891, and on the real dev frames from 0.919 to 0.943 at the same recall
-    (docs/history/2026-12-25.md); 3 to 12 px of ``border`` and 5 to 60 of ``min_px`` gave the same."""
+    jump are one surface with it, and what lies behind the main surface is not dropped here: doing
+    so cost more of the object than of the background (docs/evaluation.md, "Boxes and a segmenter's
+    mask errors")."""
     top, left = rows.min(), cols.min()
     local = np.full((rows.max() - top + 1, cols.max() - left + 1), -1, dtype=np.int64)
     local[rows - top, cols - left] = own
@@ -441,7 +438,7 @@ def _occluders(own: np.ndarray, rows: np.ndarray, cols: np.ndarray, main: int, d
     near_main = binary_dilation(on_main, structure, iterations=border)
     labels, counts = np.unique(own, return_counts=True)
     out = []
-    for surface in labels[(counts >= min_px) & (labels != main) & (labels >= 0)]:
+    for surface in labels[(counts >= min_px) & (labels != main)]:
         on = local == surface
         edge = on & near_main
         main_edge = on_main & binary_dilation(on, structure, iterations=border)
