@@ -46,14 +46,14 @@ from dataclasses import dataclass, replace
 from typing import Sequence
 
 import numpy as np
-from scipy.ndimage import binary_dilation, distance_transform_edt, label
+from scipy.ndimage import distance_transform_edt, label
 
 from model.data.pointcloud import CameraIntrinsics, backproject
 from model.inference.clean.config import CleanConfig
-from model.inference.clean.geometry import axis_rays, lengths, point_map
+from model.inference.clean.geometry import axis_rays, cross, lengths, point_map, rows_dot
 from model.inference.clean.plane import surface_normals
 from model.inference.clean.surfaces import depth_jump, label_surfaces
-from model.inference.clean.windows import bbox_window
+from model.inference.clean.windows import bbox_window, grow
 
 BOX_STEPS = ("claimed", "plane", "far", "surface")  # and ``shared``, BoxSegment.shared
 
@@ -171,7 +171,8 @@ def segment_boxes_in_detail(depth_m: np.ndarray, intrinsics: CameraIntrinsics, b
         candidates = np.count_nonzero(segment.candidates)
         mine = np.zeros(depth_m.shape, dtype=bool)
         mine.ravel()[at[owner == i]] = True
-        segment.shared = int(np.count_nonzero(segment.candidates & (labels >= 0) & ~mine))
+        inner = box.slices
+        segment.shared = int(np.count_nonzero(segment.candidates[inner] & (labels[inner] >= 0) & ~mine[inner]))
         segment.mask = _main_part(mine, labels, points, box, diameter, config)
         segment.dropped["surface"] = candidates - segment.shared - int(np.count_nonzero(segment.mask))
     return segments
@@ -260,7 +261,8 @@ def fit_plane(points: np.ndarray, tolerance: np.ndarray, rng: np.random.Generato
         pick = rng.choice(len(points), sample, replace=False)
         points, tolerance = points[pick], tolerance[pick]
     p = points[rng.integers(0, len(points), (iterations, 3))]  # (I, 3, 3)
-    n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    u, v = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
+    n = np.stack(cross(u.T, v.T), axis=1)  # np.cross's arithmetic, without its checks, which cost more here
     norm = np.linalg.norm(n, axis=1)
     usable = norm > 1e-12  # a repeated point, or three on a line, spans no plane
     if not usable.any():
@@ -290,7 +292,6 @@ def _planes_going_on(window: np.ndarray, keep: np.ndarray, at: tuple[slice, slic
     rng = np.random.default_rng(config.surfaces.seed)
     grid = np.ascontiguousarray(window[::2, ::2])
     facing = np.flatnonzero(grid[..., 2] > 0)
-    normals = surface_normals(grid, facing, 2)
     grid_tolerance, grid_beyond = tolerance[::2, ::2], beyond[::2, ::2]
     points, box_tolerance = window[at], tolerance[at]
     rows, cols = np.ogrid[at[0], at[1]]
@@ -310,8 +311,9 @@ def _planes_going_on(window: np.ndarray, keep: np.ndarray, at: tuple[slice, slic
         # Facing as the plane does, too: a slanted plane passes within tolerance of pixels all over
         # the scene, which would join the object's faces to the background.
         on = np.zeros(grid.shape[:2], dtype=bool)
-        near = np.abs(np.take(grid.reshape(-1, 3), facing, axis=0) @ n - offset) < grid_tolerance.ravel()[facing]
-        on.ravel()[facing] = near & (np.abs(normals @ n) >= config.surfaces.plane_normal_cos)
+        near = facing[np.abs(np.take(grid.reshape(-1, 3), facing, axis=0) @ n - offset) < grid_tolerance.ravel()[facing]]
+        # The normals of the pixels near the plane alone: most of the window is not.
+        on.ravel()[near] = np.abs(rows_dot(surface_normals(grid, near, 2), n)) >= config.surfaces.plane_normal_cos
         parts = label(on, structure=np.ones((3, 3), dtype=bool))[0]
         out = np.unique(parts[grid_beyond & on])
         going = np.isin(parts.ravel(), out[out > 0])
@@ -394,9 +396,12 @@ def _main_part(mine: np.ndarray, labels: np.ndarray, points: np.ndarray, box: Bo
     most pixels weighted towards the box's centre: a detector's box is the box of what is seen of
     the object, which reaches its four sides, where an occluder in front of it or a neighbour need
     not. With ``config.drop_occluders``, less the surfaces in front of the main one (:func:`_occluders`)."""
-    rows, cols = np.nonzero(mine)
+    # A box's pixels all lie inside it: finding them there skips the rest of the frame.
+    rows, cols = np.nonzero(mine[box.slices])
     if not len(rows):
         return mine
+    rows += box.y
+    cols += box.x
     own = labels[rows, cols]
     weight = np.bincount(own, weights=_centre_weight(box, rows, cols, config.centre_sigma))
     xyz = points[rows, cols]
@@ -434,14 +439,13 @@ def _occluders(own: np.ndarray, rows: np.ndarray, cols: np.ndarray, main: int, d
     local[rows - top, cols - left] = own
     z = depth_m[top:top + local.shape[0], left:left + local.shape[1]]
     on_main = local == main
-    structure = np.ones((3, 3), dtype=bool)
-    near_main = binary_dilation(on_main, structure, iterations=border)
+    near_main = grow(on_main, border)
     labels, counts = np.unique(own, return_counts=True)
     out = []
     for surface in labels[(counts >= min_px) & (labels != main)]:
         on = local == surface
         edge = on & near_main
-        main_edge = on_main & binary_dilation(on, structure, iterations=border)
+        main_edge = on_main & grow(on, border)
         if np.count_nonzero(edge) < 5 or np.count_nonzero(main_edge) < 5:
             continue
         main_depth = np.median(z[main_edge])
