@@ -22,9 +22,10 @@ object's part of each box of a frame, the frame's boxes together:
    median point. The main surface is, of the ``main_candidates`` largest weighted towards the
    box's centre, the one whose part spans the box best: what is seen of the object reaches the
    box's four sides, an occluder in front of it or a neighbour need not. With ``drop_occluders``,
-   the surfaces that lie in front of the main one where the two meet in the image go too: an
-   occluder the box takes in, within a diameter of the object but nearer the camera by a depth
-   jump along their common edge (:func:`_occluders`).
+   the surfaces in front of the main one go too: an occluder the box takes in, within a diameter
+   of the object but nearer the camera by a depth jump, along their common edge where the two
+   meet in the image, or, where they do not and it is the smaller, than nearly all of the main
+   surface (:func:`_occluders`).
 
 The result is each box's mask, which then goes through the usual cleaning
 (:mod:`model.inference.clean`), and its candidates, the pixels steps 1-3 left: where objects touch
@@ -425,30 +426,41 @@ def _main_part(mine: np.ndarray, labels: np.ndarray, points: np.ndarray, box: Bo
 
 
 def _occluders(own: np.ndarray, rows: np.ndarray, cols: np.ndarray, main: int, depth_m: np.ndarray,
-               config: BoxConfig, min_px: int = 20, border: int = 5) -> np.ndarray:
+               config: BoxConfig, min_px: int = 20, border: int = 5, front_share: float = 0.05) -> np.ndarray:
     """The labels of the surfaces, among the pixels ``rows, cols`` (N,) with surface labels ``own
-    (N,)``, of at least ``min_px`` pixels that lie in front of the ``main`` surface where the two
-    meet in the image: on the pixels of each within ``border`` px of the other, the surface's median
-    depth (``depth_m (H, W)``) is nearer than the main one's by more than a depth jump. An occluder
-    that a box takes in is such a surface. The object's faces that join the main one without a
-    jump are one surface with it, and what lies behind the main surface is not dropped here: doing
-    so cost more of the object than of the background (docs/evaluation.md, "Boxes and a segmenter's
-    mask errors")."""
+    (N,)``, of at least ``min_px`` pixels that lie in front of the ``main`` surface: where the two
+    meet in the image (each has 5 pixels or more within ``border`` px of the other), the surface's
+    median depth (``depth_m (H, W)``) on those pixels is nearer than the main one's by more than a
+    depth jump; where they do not, it has fewer pixels than the main one and its median depth is
+    nearer than the ``front_share`` quantile of the main surface's depths by more than a jump, in
+    front of nearly all of it. An occluder that a box takes in is such a surface, whether it
+    touches the object in the image or stands apart from it with the background showing between;
+    a larger surface apart from the main one is more likely the object itself, the main one a
+    fragment beside it. The object's faces that join the main one without a jump are one surface
+    with it, and what lies behind the main surface is not dropped here: doing so cost more of the
+    object than of the background (docs/evaluation.md, "Boxes and a segmenter's mask errors")."""
     top, left = rows.min(), cols.min()
     local = np.full((rows.max() - top + 1, cols.max() - left + 1), -1, dtype=np.int64)
     local[rows - top, cols - left] = own
     z = depth_m[top:top + local.shape[0], left:left + local.shape[1]]
     on_main = local == main
     near_main = grow(on_main, border)
+    front = np.quantile(z[on_main], front_share)
+    front -= depth_jump(front, config.surfaces)
     labels, counts = np.unique(own, return_counts=True)
+    main_count = np.count_nonzero(on_main)
     out = []
-    for surface in labels[(counts >= min_px) & (labels != main)]:
+    for surface, count in zip(labels, counts):
+        if count < min_px or surface == main:
+            continue
         on = local == surface
         edge = on & near_main
         main_edge = on_main & grow(on, border)
-        if np.count_nonzero(edge) < 5 or np.count_nonzero(main_edge) < 5:
-            continue
-        main_depth = np.median(z[main_edge])
-        if np.median(z[edge]) < main_depth - depth_jump(main_depth, config.surfaces):
+        if np.count_nonzero(edge) >= 5 and np.count_nonzero(main_edge) >= 5:
+            main_depth = np.median(z[main_edge])
+            nearer = np.median(z[edge]) < main_depth - depth_jump(main_depth, config.surfaces)
+        else:
+            nearer = count < main_count and np.median(z[on]) < front
+        if nearer:
             out.append(surface)
     return np.array(out, dtype=own.dtype)

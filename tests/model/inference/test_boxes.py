@@ -3,9 +3,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.ndimage import distance_transform_edt
 
 from model.data.pointcloud import CameraIntrinsics
-from model.inference.boxes import Box, BoxConfig, segment_boxes, segment_boxes_in_detail
+from model.inference.boxes import Box, BoxConfig, _occluders, segment_boxes, segment_boxes_in_detail
 
 K = CameraIntrinsics(500.0, 500.0, 160.0, 120.0, 320, 240)
 # The table: the plane through TABLE_POINT with unit normal TABLE_UP (towards the camera and up).
@@ -104,6 +105,37 @@ def test_an_occluder_in_front_of_the_object_inside_its_box_is_dropped():
     mask = segment_boxes(depth, K, [box], [0.1])[0]
     assert not (mask & occluder).any()
     assert precision_recall(mask, seen) == (1.0, 1.0)
+
+
+def test_an_occluder_apart_from_the_object_in_the_image_is_dropped():
+    # A bead 10 cm in front of the object, in a corner of its box where the table shows between
+    # the two: no edge joins them, so only its depth against the whole object's tells it apart.
+    ball = on_table(0.0, 0.7, 0.08)
+    box = tight_box(cast([(ball, 0.08)])[1][0])
+    z = ball[2] - 0.1
+    bead = np.array([(box.x + 6 - K.cx) / K.fx * z, (box.y + 6 - K.cy) / K.fy * z, z])
+    depth, (seen, occluder) = cast([(ball, 0.08), (bead, 0.01)])
+    assert tight_box(seen) == box and np.count_nonzero(occluder[box.slices]) > 150
+    assert distance_transform_edt(~seen)[occluder].min() > 6  # farther apart than the edge rule looks
+    kept = segment_boxes(depth, K, [box], [0.16], config=BoxConfig(drop_occluders=False))[0]
+    assert np.count_nonzero(kept & occluder) > 150
+    mask = segment_boxes(depth, K, [box], [0.16])[0]
+    assert not (mask & occluder).any()
+    assert precision_recall(mask, seen) == (1.0, 1.0)
+
+
+def test_a_surface_apart_from_the_main_one_goes_only_where_it_is_smaller_and_in_front():
+    # The main surface 1 m away; apart from it in the image, two surfaces 20 cm nearer: a small one
+    # (an occluder) and one larger than the main surface (more likely the object, the main one a
+    # fragment beside it); and a small one as deep as the main surface.
+    depth = np.zeros((40, 60))
+    labels = np.full(depth.shape, -1)
+    for label, rows, cols, z in [(0, slice(0, 6), slice(0, 6), 1.0), (1, slice(20, 30), slice(20, 30), 0.8),
+                                 (2, slice(0, 5), slice(30, 35), 0.8), (3, slice(30, 35), slice(50, 55), 1.0)]:
+        depth[rows, cols], labels[rows, cols] = z, label
+    rows, cols = np.nonzero(labels >= 0)
+    dropped = _occluders(labels[rows, cols], rows, cols, 0, depth, BoxConfig())
+    assert dropped.tolist() == [2]
 
 
 def test_pixels_another_query_s_mask_claims_stay_with_it():
