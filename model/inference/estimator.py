@@ -46,7 +46,8 @@ from model.inference.sampler import (LatentFn, SamplerConfig, SamplerResult, Sco
                                      rank_moved, step_noise, warm_particles)
 from model.inference.scene_cloud import scene_sample
 from model.inference.schedule import by_schedule
-from model.inference.second_look import SecondLookConfig, second_cloud_in_metres, shared_clouds_in_metres
+from model.inference.second_look import (SecondLookConfig, first_stands, second_cloud_in_metres,
+                                         shared_clouds_in_metres)
 from model.inference.selection import latent_distance
 from model.inference.step_graph import StepGraph
 from model.inference.types import SCORE_KEY_KINDS, EstimationRequest, EstimationResult, Hypothesis, ObjectCloud, WarmStart
@@ -246,7 +247,12 @@ class PoseEstimator:
             if keep is not None:
                 again.append(dataclasses.replace(req, scene_points=np.asarray(req.scene_points)[keep]))
                 where.append((i, 1.0 - float(keep.mean())))
-        for (i, dropped), res in zip(where, self.estimate_once(again) if again else []):
+        for (i, dropped), second, res in zip(where, again, self.estimate_once(again) if again else []):
+            if requests[i].region is not None and first_stands(
+                    self.second_look, self.whole_cloud_fit(second, results[i].best),
+                    self.whole_cloud_fit(second, res.best)):
+                results[i].after_second_look(res)
+                continue
             res.after_first_look(results[i], dropped, self.whole_cloud_fit(requests[i], res.best))
             results[i] = res
         return results

@@ -55,6 +55,10 @@ class SecondLookConfig:
     # diffusion time, for this share of the full search's steps (as a tracked frame does); None:
     # a full search again.
     shared_start_time: float | None = 0.15
+    # A box's second look gives way to its first estimate where the first's best pose fits the
+    # second look's own cloud better than the second's best pose does by more than this share of
+    # the second's fit (first_stands); None: the second look always replaces the first.
+    first_fit_margin: float | None = 0.05
 
     def __post_init__(self):
         if self.top < 1:
@@ -68,6 +72,8 @@ class SecondLookConfig:
             raise ValueError(f"second look min_points must be ≥ 1, got {self.min_points}")
         if self.shared_start_time is not None and not 0.0 < self.shared_start_time <= 1.0:
             raise ValueError(f"second look shared_start_time must be in (0, 1] or None, got {self.shared_start_time}")
+        if self.first_fit_margin is not None and not 0.0 <= self.first_fit_margin < 1.0:
+            raise ValueError(f"second look first_fit_margin must be in [0, 1) or None, got {self.first_fit_margin}")
 
 
 def nearest_surface(field: DistanceField, scene: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
@@ -121,6 +127,24 @@ def shared_clouds(config: SecondLookConfig, fields: list[DistanceField], candida
         changed = np.count_nonzero(keep != firsts[i]) / max(np.count_nonzero(firsts[i]), 1)
         out.append(keep if keep.sum() >= config.min_points and changed >= config.min_dropped else None)
     return out
+
+
+def first_stands(config: SecondLookConfig, first_fit: float, second_fit: float) -> bool:
+    """Whether a box's first estimate stands after its second look: where the first's best pose
+    fits the second look's cloud, ``first_fit``, better than the second's best pose does,
+    ``second_fit`` (fit residuals on the same sample of that cloud), by more than
+    ``config.first_fit_margin`` of ``second_fit``. The shared second look starts from the first
+    estimate's best pose and its modes, on a cloud that often differs from the first in a few
+    points only; its search then settles on another mode of a (nearly) symmetric shape about as
+    often as it corrects the first, and a pose that explains the cleaner cloud better is the
+    better answer.
+
+    Example:
+        >>> config = SecondLookConfig(first_fit_margin=0.05)
+        >>> first_stands(config, 0.0030, 0.0040), first_stands(config, 0.0039, 0.0040)
+        (True, False)
+    """
+    return config.first_fit_margin is not None and first_fit < (1.0 - config.first_fit_margin) * second_fit
 
 
 def _in_units(points: np.ndarray, R: np.ndarray, t: np.ndarray, unit_m: float, device: torch.device

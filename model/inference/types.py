@@ -218,8 +218,19 @@ class EstimationResult:
         """Make this second look's result the request's answer: it adds the first look's time and
         encodes to its own, and records the share of the cloud it ``dropped`` and its best pose's
         fit on the whole cloud, metres (:mod:`model.inference.second_look`)."""
-        self.seconds += first.seconds
-        self.stage_seconds = {k: v + first.stage_seconds.get(k, 0.0) for k, v in self.stage_seconds.items()}
-        self.object_encodes += first.object_encodes
+        self._add_costs(first)
         self.second_look_dropped = dropped
         self.whole_cloud_fit = whole_cloud_fit
+
+    def after_second_look(self, second: "EstimationResult") -> None:
+        """Keep this first estimate as the request's answer over its ``second`` look
+        (:func:`model.inference.second_look.first_stands`): it adds the second look's time and
+        encodes to its own."""
+        self._add_costs(second)
+
+    def _add_costs(self, other: "EstimationResult") -> None:
+        """Add the time, stage times and encodes of the ``other`` look at the same request."""
+        self.seconds += other.seconds
+        self.stage_seconds = {k: self.stage_seconds.get(k, 0.0) + other.stage_seconds.get(k, 0.0)
+                              for k in self.stage_seconds | other.stage_seconds}
+        self.object_encodes += other.object_encodes

@@ -7,7 +7,7 @@ import torch
 from model.inference.estimator import PoseEstimator
 from model.inference.types import EstimationRequest, InferenceParams
 from model.inference.residual import diameter, distance_field
-from model.inference.second_look import SecondLookConfig, explained, second_cloud
+from model.inference.second_look import SecondLookConfig, explained, first_stands, second_cloud
 from model.se3 import so3_exp
 
 
@@ -21,22 +21,28 @@ def elongated():
     return sphere(3000, 0.05) * torch.tensor([1.0, 0.4, 0.2])
 
 
-def first_estimate_at(estimator: PoseEstimator, pose: tuple[np.ndarray, np.ndarray], monkeypatch) -> list:
-    """Every run's requests, as the estimator runs them, with the first run's poses all put at
-    ``pose``: the untrained model's poses are anywhere."""
+def runs_at(estimator: PoseEstimator, poses: list[tuple[np.ndarray, np.ndarray]], monkeypatch) -> list:
+    """Every run's requests, as the estimator runs them, with run k's poses all put at
+    ``poses[k]`` (runs after the last pose as they come): the untrained model's poses are anywhere."""
     runs = []
     run = estimator.estimate_once
 
-    def first_run_at_the_pose(batch):
+    def run_at_the_pose(batch):
         results = run(batch)
         runs.append(list(batch))
-        if len(runs) == 1:
+        if len(runs) <= len(poses):
+            R, t = poses[len(runs) - 1]
             for res in results:
-                res.hypotheses = [dataclasses.replace(h, R=pose[0], t=pose[1]) for h in res.hypotheses]
+                res.hypotheses = [dataclasses.replace(h, R=R, t=t) for h in res.hypotheses]
         return results
 
-    monkeypatch.setattr(estimator, "estimate_once", first_run_at_the_pose)
+    monkeypatch.setattr(estimator, "estimate_once", run_at_the_pose)
     return runs
+
+
+def first_estimate_at(estimator: PoseEstimator, pose: tuple[np.ndarray, np.ndarray], monkeypatch) -> list:
+    """:func:`runs_at` with the first run's poses put at ``pose``."""
+    return runs_at(estimator, [pose], monkeypatch)
 
 
 def test_a_point_is_explained_by_any_of_the_poses_near_it():
@@ -78,7 +84,8 @@ def test_the_first_estimate_stands_unless_a_minority_worth_a_second_run_is_unexp
 
 
 @pytest.mark.parametrize("setting", [{"top": 0}, {"within": 0.0}, {"within": 0.2}, {"min_dropped": 1.5},
-                                     {"min_kept": -0.1}, {"min_points": 0}, {"shared_start_time": 0.0}])
+                                     {"min_kept": -0.1}, {"min_points": 0}, {"shared_start_time": 0.0},
+                                     {"first_fit_margin": -0.1}, {"first_fit_margin": 1.0}])
 def test_bad_settings_are_refused_by_name(setting):
     with pytest.raises(ValueError, match=f"second look {next(iter(setting))}"):
         SecondLookConfig(**setting)
@@ -206,7 +213,8 @@ def test_the_estimator_shares_a_frame_s_box_candidates_out_by_its_first_estimate
                                                                                   monkeypatch):
     truth = np.eye(3), np.array([0.01, -0.02, 0.7])  # box_scene's pose
     request, background = half_seen_box_query(box_scene, box_object)
-    estimator = PoseEstimator(tiny_model, second_look=SecondLookConfig())
+    # The untrained model's second look fits worse than the first's true pose: here it always replaces it.
+    estimator = PoseEstimator(tiny_model, second_look=SecondLookConfig(first_fit_margin=None))
     runs = first_estimate_at(estimator, truth, monkeypatch)
     result, = estimator.estimate_batch([request])
     assert len(runs) == 2
@@ -216,6 +224,39 @@ def test_the_estimator_shares_a_frame_s_box_candidates_out_by_its_first_estimate
     np.testing.assert_array_equal(start.t, truth[1])
     assert start.start_time == SecondLookConfig().shared_start_time and start.steps == 1  # ceil(0.15 × 3)
     assert result.second_look_dropped == pytest.approx(len(background) / (len(box_scene) + len(background)))
+
+
+@pytest.mark.parametrize("first_off_m, second_off_m", [(0.0, 0.04), (0.008, 0.0)])
+def test_a_box_s_first_estimate_stands_where_it_fits_the_second_look_s_cloud_better(
+        tiny_model, box_object, box_scene, monkeypatch, first_off_m, second_off_m):
+    truth = np.eye(3), np.array([0.01, -0.02, 0.7])  # box_scene's pose
+    first_pose = truth[0], truth[1] + np.array([0.0, first_off_m, 0.0])
+    second_pose = truth[0], truth[1] + np.array([0.0, second_off_m, 0.0])
+    first_stays = first_off_m < second_off_m
+    request, background = half_seen_box_query(box_scene, box_object)
+    estimator = PoseEstimator(tiny_model, second_look=SecondLookConfig(first_fit_margin=0.05))
+    runs = runs_at(estimator, [first_pose, second_pose], monkeypatch)
+    with_second = []
+    measure = estimator.whole_cloud_fit
+    monkeypatch.setattr(estimator, "whole_cloud_fit", lambda req, h: with_second.append(req) or measure(req, h))
+    result, = estimator.estimate_batch([request])
+    assert len(runs) == 2
+    # Both poses were weighed on the second look's own cloud.
+    assert with_second[0] is runs[1][0] and with_second[1] is runs[1][0]
+    kept = first_pose if first_stays else second_pose
+    np.testing.assert_allclose(result.best.t, kept[1])
+    if first_stays:  # the first estimate's answer, and the cost of both looks
+        assert result.second_look_dropped == 0.0
+    else:  # the second look's answer: the background, and what the first pose left unexplained, out
+        assert result.second_look_dropped >= len(background) / (len(box_scene) + len(background))
+    assert result.seconds > 0 and set(result.stage_seconds) >= {"steps", "encode"}
+
+
+def test_first_stands_only_where_it_fits_better_by_the_margin():
+    assert first_stands(SecondLookConfig(first_fit_margin=0.0), 0.0039, 0.0040)
+    assert not first_stands(SecondLookConfig(first_fit_margin=0.05), 0.0039, 0.0040)
+    assert first_stands(SecondLookConfig(first_fit_margin=0.05), 0.0037, 0.0040)
+    assert not first_stands(SecondLookConfig(first_fit_margin=None), 0.0, 0.0040)
 
 
 def test_a_box_s_second_look_is_refined_in_full_where_tracks_are_light(tiny_model, box_object, box_scene, monkeypatch):
