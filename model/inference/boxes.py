@@ -426,10 +426,11 @@ def _main_part(mine: np.ndarray, labels: np.ndarray, points: np.ndarray, box: Bo
 
 
 def _occluders(own: np.ndarray, rows: np.ndarray, cols: np.ndarray, main: int, depth_m: np.ndarray,
-               config: BoxConfig, min_px: int = 20, border: int = 5, front_share: float = 0.05) -> np.ndarray:
+               config: BoxConfig, min_px: int = 20, border: int = 5, front_share: float = 0.05,
+               min_edge_px: int = 5) -> np.ndarray:
     """The labels of the surfaces, among the pixels ``rows, cols`` (N,) with surface labels ``own
     (N,)``, of at least ``min_px`` pixels that lie in front of the ``main`` surface: where the two
-    meet in the image (each has 5 pixels or more within ``border`` px of the other), the surface's
+    meet in the image (each has ``min_edge_px`` pixels or more within ``border`` px of the other), the surface's
     median depth (``depth_m (H, W)``) on those pixels is nearer than the main one's by more than a
     depth jump; where they do not, it has fewer pixels than the main one and its median depth is
     nearer than the ``front_share`` quantile of the main surface's depths by more than a jump, in
@@ -438,7 +439,11 @@ def _occluders(own: np.ndarray, rows: np.ndarray, cols: np.ndarray, main: int, d
     a larger surface apart from the main one is more likely the object itself, the main one a
     fragment beside it. The object's faces that join the main one without a jump are one surface
     with it, and what lies behind the main surface is not dropped here: doing so cost more of the
-    object than of the background (docs/evaluation.md, "Boxes and a segmenter's mask errors")."""
+    object than of the background (docs/evaluation.md, "Boxes and a segmenter's mask errors"). The
+    object's own nearer parts that a depth edge parts from the main surface (a duck's head before
+    its body) go too; they stay among the box's candidates, from which the second look takes back
+    what the first estimate's poses explain. Keeping only surfaces that go on past the box lost
+    accuracy (docs/history/2026-12-25.md)."""
     top, left = rows.min(), cols.min()
     local = np.full((rows.max() - top + 1, cols.max() - left + 1), -1, dtype=np.int64)
     local[rows - top, cols - left] = own
@@ -456,7 +461,7 @@ def _occluders(own: np.ndarray, rows: np.ndarray, cols: np.ndarray, main: int, d
         on = local == surface
         edge = on & near_main
         main_edge = on_main & grow(on, border)
-        if np.count_nonzero(edge) >= 5 and np.count_nonzero(main_edge) >= 5:
+        if np.count_nonzero(edge) >= min_edge_px and np.count_nonzero(main_edge) >= min_edge_px:
             main_depth = np.median(z[main_edge])
             nearer = np.median(z[edge]) < main_depth - depth_jump(main_depth, config.surfaces)
         else:
