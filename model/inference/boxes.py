@@ -275,7 +275,9 @@ def fit_plane(points: np.ndarray, tolerance: np.ndarray, rng: np.random.Generato
     if len(chosen) < 3:
         return None
     centroid = chosen.mean(axis=0)
-    return np.linalg.svd(chosen - centroid, full_matrices=False)[2][-1], centroid
+    spread = chosen - centroid
+    # The normal is the scatter's least direction: its 3 × 3 matrix's, not an SVD of every point.
+    return np.linalg.eigh(spread.T @ spread)[1][:, 0], centroid
 
 
 def _planes_going_on(window: np.ndarray, keep: np.ndarray, at: tuple[slice, slice], beyond: np.ndarray,
@@ -293,7 +295,8 @@ def _planes_going_on(window: np.ndarray, keep: np.ndarray, at: tuple[slice, slic
     rng = np.random.default_rng(config.surfaces.seed)
     grid = np.ascontiguousarray(window[::2, ::2])
     facing = np.flatnonzero(grid[..., 2] > 0)
-    grid_tolerance, grid_beyond = tolerance[::2, ::2], beyond[::2, ::2]
+    facing_points, facing_tolerance = grid.reshape(-1, 3)[facing], tolerance[::2, ::2].ravel()[facing]
+    grid_beyond = beyond[::2, ::2]
     points, box_tolerance = window[at], tolerance[at]
     rows, cols = np.ogrid[at[0], at[1]]
     cell = (rows // 2) * grid.shape[1] + cols // 2  # (h, w): each box pixel's grid cell
@@ -312,13 +315,14 @@ def _planes_going_on(window: np.ndarray, keep: np.ndarray, at: tuple[slice, slic
         # Facing as the plane does, too: a slanted plane passes within tolerance of pixels all over
         # the scene, which would join the object's faces to the background.
         on = np.zeros(grid.shape[:2], dtype=bool)
-        near = facing[np.abs(np.take(grid.reshape(-1, 3), facing, axis=0) @ n - offset) < grid_tolerance.ravel()[facing]]
+        near = facing[np.abs(facing_points @ n - offset) < facing_tolerance]
         # The normals of the pixels near the plane alone: most of the window is not.
         on.ravel()[near] = np.abs(rows_dot(surface_normals(grid, near, 2), n)) >= config.surfaces.plane_normal_cos
         parts = label(on, structure=np.ones((3, 3), dtype=bool))[0]
-        out = np.unique(parts[grid_beyond & on])
-        going = np.isin(parts.ravel(), out[out > 0])
-        gone |= on_box & np.take(going, cell)
+        going = np.zeros(parts.max() + 1, dtype=bool)
+        going[parts[grid_beyond & on]] = True
+        going[0] = False  # off the plane
+        gone |= on_box & np.take(going[parts].ravel(), cell)
         left &= ~on_box
     return gone
 
@@ -405,14 +409,14 @@ def _main_part(mine: np.ndarray, labels: np.ndarray, points: np.ndarray, box: Bo
     cols += box.x
     own = labels[rows, cols]
     weight = np.bincount(own, weights=_centre_weight(box, rows, cols, config.centre_sigma))
-    xyz = points[rows, cols]
+    x, y, z = np.ascontiguousarray(points[rows, cols].T)  # each (N,): the medians go along one row each
     best, keep, chosen = None, None, None
     for main in np.argsort(weight)[::-1][: config.main_candidates]:
         if weight[main] <= 0:
             break
         on_main = own == main
-        centre = np.median(xyz[on_main], axis=0)
-        near = (lengths(*(xyz - centre).T) <= config.diameter_margin * diameter) | on_main
+        near = (lengths(x - np.median(x[on_main]), y - np.median(y[on_main]), z - np.median(z[on_main]))
+                <= config.diameter_margin * diameter) | on_main
         r, c = rows[near], cols[near]
         span = min((r.max() - r.min() + 1) / box.height, 1.0) * min((c.max() - c.min() + 1) / box.width, 1.0)
         score = (round(span / config.span_step), weight[main])
