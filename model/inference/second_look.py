@@ -135,9 +135,9 @@ def first_stands(config: SecondLookConfig, first_fit: float, second_fit: float) 
     ``second_fit`` (fit residuals on the same sample of that cloud), by more than
     ``config.first_fit_margin`` of ``second_fit``. The shared second look starts from the first
     estimate's best pose and its modes, on a cloud that often differs from the first in a few
-    points only; its search then settles on another mode of a (nearly) symmetric shape about as
-    often as it corrects the first, and a pose that explains the cleaner cloud better is the
-    better answer.
+    points only, and its search can settle there on another mode of a (nearly) symmetric shape;
+    where the first's pose explains the second look's own cloud clearly better, it is the better
+    answer.
 
     Example:
         >>> config = SecondLookConfig(first_fit_margin=0.05)

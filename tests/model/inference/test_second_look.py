@@ -21,15 +21,19 @@ def elongated():
     return sphere(3000, 0.05) * torch.tensor([1.0, 0.4, 0.2])
 
 
-def runs_at(estimator: PoseEstimator, poses: list[tuple[np.ndarray, np.ndarray]], monkeypatch) -> list:
+def runs_at(estimator: PoseEstimator, poses: list[tuple[np.ndarray, np.ndarray]], monkeypatch,
+            seconds: list | None = None) -> list:
     """Every run's requests, as the estimator runs them, with run k's poses all put at
-    ``poses[k]`` (runs after the last pose as they come): the untrained model's poses are anywhere."""
+    ``poses[k]`` (runs after the last pose as they come): the untrained model's poses are anywhere.
+    ``seconds``: each run's results' times are appended to it as they come."""
     runs = []
     run = estimator.estimate_once
 
     def run_at_the_pose(batch):
         results = run(batch)
         runs.append(list(batch))
+        if seconds is not None:
+            seconds.append([r.seconds for r in results])
         if len(runs) <= len(poses):
             R, t = poses[len(runs) - 1]
             for res in results:
@@ -235,7 +239,8 @@ def test_a_box_s_first_estimate_stands_where_it_fits_the_second_look_s_cloud_bet
     first_stays = first_off_m < second_off_m
     request, background = half_seen_box_query(box_scene, box_object)
     estimator = PoseEstimator(tiny_model, second_look=SecondLookConfig(first_fit_margin=0.05))
-    runs = runs_at(estimator, [first_pose, second_pose], monkeypatch)
+    seconds = []
+    runs = runs_at(estimator, [first_pose, second_pose], monkeypatch, seconds)
     with_second = []
     measure = estimator.whole_cloud_fit
     monkeypatch.setattr(estimator, "whole_cloud_fit", lambda req, h: with_second.append(req) or measure(req, h))
@@ -245,11 +250,13 @@ def test_a_box_s_first_estimate_stands_where_it_fits_the_second_look_s_cloud_bet
     assert with_second[0] is runs[1][0] and with_second[1] is runs[1][0]
     kept = first_pose if first_stays else second_pose
     np.testing.assert_allclose(result.best.t, kept[1])
-    if first_stays:  # the first estimate's answer, and the cost of both looks
+    if first_stays:  # the first estimate's answer
         assert result.second_look_dropped == 0.0
     else:  # the second look's answer: the background, and what the first pose left unexplained, out
         assert result.second_look_dropped >= len(background) / (len(box_scene) + len(background))
-    assert result.seconds > 0 and set(result.stage_seconds) >= {"steps", "encode"}
+    # Either way the answer costs both looks.
+    assert result.seconds == pytest.approx(seconds[0][0] + seconds[1][0])
+    assert set(result.stage_seconds) >= {"steps", "encode"}
 
 
 def test_first_stands_only_where_it_fits_better_by_the_margin():
