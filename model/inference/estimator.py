@@ -249,8 +249,7 @@ class PoseEstimator:
                 where.append((i, 1.0 - float(keep.mean())))
         for (i, dropped), second, res in zip(where, again, self.estimate_once(again) if again else []):
             if requests[i].region is not None and first_stands(
-                    self.second_look, self.whole_cloud_fit(second, results[i].best),
-                    self.whole_cloud_fit(second, res.best)):
+                    self.second_look, *self.cloud_fits(second, [results[i].best, res.best])):
                 results[i].after_second_look(res)
                 continue
             res.after_first_look(results[i], dropped, self.whole_cloud_fit(requests[i], res.best))
@@ -303,12 +302,17 @@ class PoseEstimator:
     def whole_cloud_fit(self, request: EstimationRequest, h: Hypothesis) -> float:
         """The fit residual (metres) of ``h`` on the request's whole cloud, sampled as its estimate
         samples it: for a request without a second look, ``h.fit_residual`` itself."""
+        return self.cloud_fits(request, [h])[0]
+
+    def cloud_fits(self, request: EstimationRequest, hs: list[Hypothesis]) -> list[float]:
+        """:meth:`whole_cloud_fit` of each of ``hs``, on one sample of the request's cloud."""
         unit = self.config.cloud.unit_m
         _, scene, centroid = scene_sample(request.scene_points, request.params.seed, self.config.cloud.points, unit)
         scene, centroid = scene.to(self.device), centroid.to(self.device)
-        R = torch.as_tensor(h.R, dtype=torch.float32, device=self.device)[None]
-        t = torch.as_tensor(h.t, dtype=torch.float32, device=self.device)[None] / unit - centroid
-        return float(residual(self.objects.field(self.objects.samples(request.obj)), scene, R, t)[0]) * unit
+        R = torch.as_tensor(np.stack([h.R for h in hs]), dtype=torch.float32, device=self.device)
+        t = torch.as_tensor(np.stack([h.t for h in hs]), dtype=torch.float32, device=self.device) / unit - centroid
+        fits = residual(self.objects.field(self.objects.samples(request.obj)), scene, R, t)
+        return [float(f) * unit for f in fits]
 
     @torch.inference_mode()
     def estimate_once(self, requests: list[EstimationRequest]) -> list[EstimationResult]:

@@ -241,13 +241,13 @@ def test_a_box_s_first_estimate_stands_where_it_fits_the_second_look_s_cloud_bet
     estimator = PoseEstimator(tiny_model, second_look=SecondLookConfig(first_fit_margin=0.05))
     seconds = []
     runs = runs_at(estimator, [first_pose, second_pose], monkeypatch, seconds)
-    with_second = []
-    measure = estimator.whole_cloud_fit
-    monkeypatch.setattr(estimator, "whole_cloud_fit", lambda req, h: with_second.append(req) or measure(req, h))
+    weighed = []
+    measure = estimator.cloud_fits
+    monkeypatch.setattr(estimator, "cloud_fits", lambda req, hs: weighed.append((req, hs)) or measure(req, hs))
     result, = estimator.estimate_batch([request])
     assert len(runs) == 2
     # Both poses were weighed on the second look's own cloud.
-    assert with_second[0] is runs[1][0] and with_second[1] is runs[1][0]
+    assert weighed[0][0] is runs[1][0] and len(weighed[0][1]) == 2
     kept = first_pose if first_stays else second_pose
     np.testing.assert_allclose(result.best.t, kept[1])
     if first_stays:  # the first estimate's answer
