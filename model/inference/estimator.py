@@ -43,7 +43,7 @@ from model.inference.render import partial_render
 from model.inference.residual import residual, residuals_by_run
 from model.inference import twins
 from model.inference.sampler import (LatentFn, SamplerConfig, SamplerResult, ScoreFn, clock, initial_particles, langevin,
-                                     rank_moved, step_noise, warm_particles)
+                                     rank_distinct, step_noise, warm_particles)
 from model.inference.scene_cloud import scene_sample
 from model.inference.schedule import by_schedule
 from model.inference.second_look import (SecondLookConfig, first_stands, second_cloud_in_metres,
@@ -408,6 +408,7 @@ class PoseEstimator:
             torch.cat(noise, dim=1), groups, sampler, diffusion,
             refine_fn=(lambda R, t: refine_batch(icp_batch, R, t, refine)) if refine is not None else None,
             step_fn=step_fn,
+            rank_fn=lambda R, t, noise_r: rank_distinct(scores_of, latents_of, R, t, groups, noise_r, sampler, diffusion),
         )
         stages = {"encode": encode_s, "steps": out.seconds["steps"], "icp": out.seconds["refine"],
                   "ranking": out.seconds["ranking"]}
@@ -428,9 +429,9 @@ class PoseEstimator:
                 R_c, t_c = icp_batch.icp(rows, built.R, built.t, refine)
                 if refine.polish:  # as precise as the polished poses they were turned from
                     R_c, t_c = icp_batch.icp(rows, R_c, t_c, refine.polishing())
-                rank_c, norm_c, z_c, renders = rank_moved(scores_of(rows), latents_of(rows), R_c, t_c,
-                                                          torch.cat(noise, dim=1)[sampler.steps:, rows.cpu()], sampler,
-                                                          diffusion)
+                rank_c, norm_c, z_c, renders = rank_distinct(
+                    lambda r: scores_of(rows[r]), lambda r: latents_of(rows[r]), R_c, t_c, groups[rows],
+                    torch.cat(noise, dim=1)[sampler.steps:, rows.cpu()], sampler, diffusion)
                 out.R[rows], out.t[rows], out.rank_key[rows], out.score_norm[rows], out.z_o[rows] = (
                     R_c, t_c, rank_c, norm_c, z_c)
                 out.encodes += renders

@@ -43,6 +43,9 @@ LatentFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 ScoreFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 # (R, t) -> (R, t): final particles moved before ranking.
 RefineFn = Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
+# (R, t, noise (rank_noise_rows, P, 6)) -> (rank_key (P,), score_norm (P,), z_o (P, D, 3), renders):
+# the ranking of the refined particles, rank_moved's by default.
+RankFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]]
 # (R, t, time (P,), alpha (P, 6), coef (P, 6), noise (P, 6)) -> (R, t): one whole Langevin step of
 # the sigma2 rule (latent, score and langevin_update), whose step size needs no score:
 # model.inference.step_graph.
@@ -86,6 +89,11 @@ class SamplerConfig:
     # Chosen with the default pipeline's 25 steps (model.inference.pipeline; docs/evaluation.md,
     # "Which data chose each default").
     rank_draws: int = 2
+    # Particles of one request whose poses agree to within this (every rotation-matrix entry, and
+    # the translation in network units) after ICP are ranked once (rank_distinct): ICP pulls many
+    # onto one pose, and the ranking's draws are the same for all of a request's particles, so
+    # their keys would differ by float rounding only. None ranks every particle.
+    rank_same_within: float | None = 1e-4
 
     def __post_init__(self):
         if self.steps < 1:
@@ -102,6 +110,8 @@ class SamplerConfig:
             raise ValueError(f"rank_units must be 'score', 'noise' or 'denoising', got '{self.rank_units}'")
         if self.rank_draws < 1 or not self.rank_times or not all(0.0 < x <= 1.0 for x in self.rank_times):
             raise ValueError(f"rank_times must be in (0, 1] and rank_draws ≥ 1, got {self.rank_times}, {self.rank_draws}")
+        if self.rank_same_within is not None and not self.rank_same_within >= 0.0:
+            raise ValueError(f"rank_same_within must be ≥ 0 or None, got {self.rank_same_within}")
 
     @property
     def rank_noise_rows(self) -> int:
@@ -189,6 +199,7 @@ def langevin(
     diffusion: DiffusionConfig,
     refine_fn: RefineFn | None = None,
     step_fn: StepFn | None = None,
+    rank_fn: RankFn | None = None,
 ) -> SamplerResult:
     """Run the sampler.
 
@@ -202,6 +213,8 @@ def langevin(
             :mod:`model.inference.refine`), so the ranking judges the poses that are returned.
         step_fn: takes each step whole, in place of ``latent_fn``, ``score_fn`` and the update
             (:data:`StepFn`); the ``sigma2`` rule at ``render_interval`` 1 only.
+        rank_fn: ranks the refined particles in place of :func:`rank_moved` (:data:`RankFn`; the
+            engine's :func:`rank_distinct`).
     """
     if step_fn is not None and (config.step_rule != "sigma2" or config.render_interval != 1):
         raise ValueError(f"langevin: a whole-step function takes the sigma2 rule at render interval 1, got "
@@ -236,7 +249,9 @@ def langevin(
         R, t = refine_fn(R, t)
         seconds["refine"] = clock(device) - start
         start = clock(device)
-        rank_key, score_norm, z_o, renders = rank_moved(score_fn, latent_fn, R, t, noise[config.steps:], config, diffusion)
+        rank_key, score_norm, z_o, renders = (
+            rank_fn(R, t, noise[config.steps:]) if rank_fn is not None
+            else rank_moved(score_fn, latent_fn, R, t, noise[config.steps:], config, diffusion))
         encodes += renders
     else:
         start = clock(device)
@@ -259,6 +274,48 @@ def rank_moved(score_fn: ScoreFn, latent_fn: LatentFn, R: torch.Tensor, t: torch
     draws = DrawLatents(latent_fn, to_hypothesis_frame(z_o, R, t), config)
     rank_key, score_norm = ranking_keys(score_fn, draws, z_o, R, t, noise, config, diffusion)
     return rank_key, score_norm, z_o, 1 + draws.renders
+
+
+def distinct_poses(R: torch.Tensor, t: torch.Tensor, groups: torch.Tensor, within: float
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The poses ``R (P, 3, 3), t (P, 3)`` that stand for the others: each particle's stand-in is
+    the first of its group (``groups (P,)``) whose pose agrees with its own to within ``within``
+    in every rotation-matrix entry and translation coordinate. ``-> rows (U,)``, the stand-ins,
+    ascending; ``index (P,)``, each particle's stand-in as a position in ``rows``.
+
+    Example:
+        >>> R = torch.eye(3).expand(4, 3, 3)
+        >>> t = torch.tensor([[0.0, 0, 0], [0.0, 0, 1e-6], [0.0, 0, 1], [0.0, 0, 0]])
+        >>> rows, index = distinct_poses(R, t, torch.tensor([0, 0, 0, 1]), 1e-4)
+        >>> rows.tolist(), index.tolist()
+        ([0, 2, 3], [0, 0, 1, 2])
+    """
+    flat = torch.cat([R.reshape(len(R), 9), t], dim=1)
+    close = (torch.cdist(flat, flat, p=float("inf")) <= within) & (groups[:, None] == groups[None])
+    order = torch.arange(len(t), device=t.device)
+    stand_in = torch.where(close, order[:, None], len(t)).amin(dim=0)  # its own index at the latest
+    rows, index = torch.unique(stand_in, return_inverse=True)
+    return rows, index
+
+
+def rank_distinct(scores_of: Callable[[torch.Tensor], ScoreFn], latents_of: Callable[[torch.Tensor], LatentFn],
+                  R: torch.Tensor, t: torch.Tensor, groups: torch.Tensor, noise: torch.Tensor, config: SamplerConfig,
+                  diffusion: DiffusionConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
+    """:func:`rank_moved` of the distinct poses of ``R (P, 3, 3), t (P, 3)`` alone
+    (:func:`distinct_poses` within ``config.rank_same_within``; all of them where that is None),
+    each particle taking its stand-in's keys and latent. ICP leaves many of a request's particles
+    on one pose, and the ranking's draws are the same for all of them (:func:`step_noise`), so
+    their keys would differ by float rounding only. ``scores_of(rows)``, ``latents_of(rows)``:
+    the score and latent functions of the particles ``rows (U,)`` (ascending) alone; ``groups
+    (P,)`` each particle's request; ``noise (config.rank_noise_rows, P, 6)``.
+    ``-> rank_key (P,), score_norm (P,), z_o (P, D, 3), renders``."""
+    if config.rank_same_within is None:
+        rows = torch.arange(len(t), device=t.device)
+        return rank_moved(scores_of(rows), latents_of(rows), R, t, noise, config, diffusion)
+    rows, index = distinct_poses(R, t, groups, config.rank_same_within)
+    key, norm, z_o, renders = rank_moved(scores_of(rows), latents_of(rows), R[rows], t[rows], noise[:, rows.cpu()],
+                                         config, diffusion)
+    return key[index], norm[index], z_o[index], renders
 
 
 class DrawLatents:

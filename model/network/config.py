@@ -207,9 +207,10 @@ def load_config(name_or_path: str) -> ModelConfig:
 def from_settings(config: type, text: str, base: Any = None):
     """The dataclass ``config`` with its defaults (or the instance ``base``) overridden by ``text``:
     ``from_settings(SamplerConfig, 'noise_scale=0.01,rank_units=score')``. Values are typed by the
-    defaults (a tuple's items are ``:``-separated: ``rank_times=0.1:0.2``). Raises ``ValueError``
+    defaults (a tuple's items are ``:``-separated: ``rank_times=0.1:0.2``; ``none`` is ``None``
+    where the field may be ``None``). Raises ``ValueError``
     naming an unknown setting, a mistyped value, or what the dataclass itself refuses."""
-    fields = {f.name for f in dataclasses.fields(config)}
+    fields = {f.name: f for f in dataclasses.fields(config)}
     out: dict[str, Any] = {}
     for item in filter(None, text.split(",")):
         name, _, value = item.partition("=")
@@ -217,7 +218,9 @@ def from_settings(config: type, text: str, base: Any = None):
             raise ValueError(f"unknown setting '{name}'; known: {', '.join(sorted(fields))}")
         default = getattr(config, name)
         try:
-            if isinstance(default, tuple):
+            if value.lower() == "none" and "None" in str(fields[name].type):
+                out[name] = None
+            elif isinstance(default, tuple):
                 item = type(default[0]) if default else float
                 out[name] = tuple(item(x) for x in value.split(":"))
             elif isinstance(default, bool):  # bool('false') is True

@@ -167,8 +167,64 @@ def test_ranking_draws_are_shared_by_the_particles_of_a_group():
     assert step_noise(5, SamplerConfig(steps=7, rank_units="score"), torch.Generator()).shape == (7, 5, 6)
 
 
+def test_distinct_poses_stand_in_within_a_request_only():
+    """Poses within the tolerance share the first one's stand-in, in their own request only; a
+    pose off by more in one rotation entry, or in another request, stands for itself."""
+    from model.inference.sampler import distinct_poses
+
+    R = random_rotation(1, torch.Generator().manual_seed(3)).expand(6, 3, 3).clone()
+    t = torch.tensor([[0.1, 0.2, 0.3]]).expand(6, 3).clone()
+    t[1, 2] += 5e-5  # the same pose as 0, to the tolerance
+    R[2, 0, 1] += 3e-4  # not
+    t[4, 0] -= 5e-5  # the same as 0 and 1, but in request 1, with 5
+    rows, index = distinct_poses(R, t, torch.tensor([0, 0, 0, 0, 1, 1]), 1e-4)
+    assert rows.tolist() == [0, 2, 4]
+    assert rows[index].tolist() == [0, 0, 2, 0, 4, 4]
+    rows, _ = distinct_poses(R, t, torch.zeros(6, dtype=torch.long), 0.0)
+    assert rows.tolist() == [0, 1, 2, 4]  # 3 and 5 repeat 0 to the bit
+
+
+def test_the_ranking_scores_each_distinct_pose_once_and_gives_its_keys_to_the_rest():
+    """rank_distinct scores only the stand-ins of poses that agree to the tolerance, and each
+    particle gets its stand-in's keys and latent: the keys rank_moved gives all particles, where
+    those that repeat a pose get the same keys to float rounding."""
+    from model.inference.sampler import rank_distinct, rank_moved
+
+    diffusion = DiffusionConfig(rotation_scale=2.0, translation_scale=0.25)
+    config = SamplerConfig(steps=5, rank_times=(0.05, 0.2), rank_draws=3)
+    gen = torch.Generator().manual_seed(4)
+    R_star, t_star = random_rotation(1, gen), torch.tensor([[0.05, -0.02, 0.03]])
+    score = analytic_score(R_star, t_star, diffusion)
+    R = random_rotation(3, gen)[[0, 1, 0, 2, 1]]
+    t = (t_star + 0.05 * torch.randn(3, 3, generator=gen))[[0, 1, 0, 2, 1]]
+    t[2] += 2e-5
+    groups = torch.zeros(5, dtype=torch.long)
+    noise = step_noise(5, config, gen)[config.steps:]
+    scored = []
+
+    def scores_of(rows):
+        def score_fn(z_o, R, t, time):
+            scored.append(len(R))
+            return score(z_o, R, t, time)
+        return score_fn
+
+    latent = lambda R, t: t[:, None, :]  # noqa: E731
+    key, norm, z_o, _ = rank_distinct(scores_of, lambda rows: latent, R, t, groups, noise, config, diffusion)
+    assert scored == [3, 3 * config.rank_noise_rows]  # the final score, then the draws, of 3 poses
+    all_key, all_norm, _, _ = rank_moved(score, latent, R, t, noise, config, diffusion)
+    torch.testing.assert_close(key, all_key, rtol=1e-3, atol=1e-5)
+    torch.testing.assert_close(norm, all_norm, rtol=1e-3, atol=1e-5)
+    assert key[2] == key[0] and key[4] == key[1]
+    torch.testing.assert_close(z_o, t[[0, 1, 0, 3, 1], None, :])
+    scored.clear()
+    none = SamplerConfig(steps=5, rank_times=(0.05, 0.2), rank_draws=3, rank_same_within=None)
+    key_none, _, _, _ = rank_distinct(scores_of, lambda rows: latent, R, t, groups, noise, none, diffusion)
+    assert scored == [5, 5 * config.rank_noise_rows]
+    torch.testing.assert_close(key_none, all_key)
+
+
 @pytest.mark.parametrize("bad", [dict(rank_units="radians"), dict(rank_times=()), dict(rank_times=(0.0,)),
-                                 dict(rank_draws=0)])
+                                 dict(rank_draws=0), dict(rank_same_within=-1e-4)])
 def test_bad_ranking_settings_are_refused(bad):
     with pytest.raises(ValueError, match="rank_"):
         SamplerConfig(**bad)
@@ -245,6 +301,11 @@ def test_icp_settings_apply_where_icp_is_on():
     assert pipeline(icp="flips_before_icp=1,compiled=True").refine.flips_before_icp is True
     with pytest.raises(ValueError, match="setting compiled: 'no' is not a bool"):
         pipeline(icp="compiled=no")
+    # 'none' is None only for a setting that may be None.
+    assert pipeline(sampler="rank_same_within=none").sampler.rank_same_within is None
+    assert pipeline(sampler="rank_same_within=1e-3").sampler.rank_same_within == 1e-3
+    with pytest.raises(ValueError, match="setting steps: 'none' is not a int"):
+        pipeline(sampler="steps=none")
 
 
 def test_the_second_look_is_on_in_the_default_pipeline_only_unless_set():
