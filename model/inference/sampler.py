@@ -226,11 +226,15 @@ def langevin(
     encodes = 0
     L_ref = None
     start = clock(device)
+    if step_fn is not None:
+        # The sigma2 rule's step size depends on the time alone: the schedule's, once, (steps, 6).
+        alphas = _step_size(None, times, groups, n_groups, config, diffusion, dtype)
     for step in range(config.steps + 1):
         time = times[min(step, config.steps - 1)].expand(P)
         if step_fn is not None and step < config.steps:
-            alpha = _step_size(None, time, groups, n_groups, config, diffusion, dtype)
-            R, t = step_fn(R, t, time, alpha, _noise_coefficient(alpha, step, config), noise[step].to(device, dtype))
+            alpha = alphas[step]
+            R, t = step_fn(R, t, time, alpha.expand(P, 6), _noise_coefficient(alpha, step, config).expand(P, 6),
+                           noise[step].to(device, dtype))
             continue
         if step % config.render_interval == 0:
             z_o = latent_fn(R, t)
@@ -383,7 +387,8 @@ def langevin_update(R: torch.Tensor, t: torch.Tensor, s: torch.Tensor, alpha: to
 
 
 def _noise_coefficient(alpha: torch.Tensor, step: int, config: SamplerConfig) -> torch.Tensor:
-    """``sqrt(2 α)·η (P, 6)`` of Langevin's noise at ``step``, zero in the last noise-free steps."""
+    """``sqrt(2 α)·η`` of Langevin's noise at ``step``, zero in the last noise-free steps, of the
+    step size ``alpha`` (P, 6) or (6,)."""
     if step < config.steps - config.noise_free_steps:
         return torch.sqrt(2.0 * alpha) * config.noise_scale
     return torch.zeros_like(alpha)
@@ -393,7 +398,8 @@ def _step_size(
     s: torch.Tensor | None, time: torch.Tensor, groups: torch.Tensor, n_groups: int, config: SamplerConfig,
     diffusion: DiffusionConfig, dtype: torch.dtype,
 ) -> torch.Tensor:
-    """``α (P, 6)`` for the step rule; ``s`` may be ``None`` for the sigma2 rule, which needs no score."""
+    """``α (P, 6)`` for the step rule, one row a ``time (P,)``; ``s`` may be ``None`` for the sigma2
+    rule, which needs no score (and then takes any times: the whole schedule's at once)."""
     if config.step_rule == "sigma2":
         return config.step_scale * noise_scales(time, diffusion).to(dtype) ** 2
     if config.step_rule == "particle_norm":
