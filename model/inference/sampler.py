@@ -294,6 +294,9 @@ def distinct_poses(R: torch.Tensor, t: torch.Tensor, groups: torch.Tensor, withi
         >>> rows.tolist(), index.tolist()
         ([0, 2, 3], [0, 0, 1, 2])
     """
+    if not len(t):
+        none = torch.zeros(0, dtype=torch.long, device=t.device)
+        return none, none
     flat = torch.cat([R.reshape(len(R), 9), t], dim=1)
     close = (torch.cdist(flat, flat, p=float("inf")) <= within) & (groups[:, None] == groups[None])
     order = torch.arange(len(t), device=t.device)

@@ -182,6 +182,8 @@ def test_distinct_poses_stand_in_within_a_request_only():
     assert rows[index].tolist() == [0, 0, 2, 0, 4, 4]
     rows, _ = distinct_poses(R, t, torch.zeros(6, dtype=torch.long), 0.0)
     assert rows.tolist() == [0, 1, 2, 4]  # 3 and 5 repeat 0 to the bit
+    rows, index = distinct_poses(R[:0], t[:0], torch.zeros(0, dtype=torch.long), 1e-4)
+    assert rows.tolist() == index.tolist() == []
 
 
 def test_the_ranking_scores_each_distinct_pose_once_and_gives_its_keys_to_the_rest():
