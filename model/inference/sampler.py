@@ -92,7 +92,7 @@ class SamplerConfig:
     # Particles of one request whose poses agree to within this (every rotation-matrix entry, and
     # the translation in network units) after ICP are ranked once (rank_distinct): ICP pulls many
     # onto one pose, and the ranking's draws are the same for all of a request's particles, so
-    # their keys would differ by float rounding only. None ranks every particle.
+    # their keys would differ only by what so small a move changes. None ranks every particle.
     rank_same_within: float | None = 1e-4
 
     def __post_init__(self):
@@ -312,7 +312,7 @@ def rank_distinct(scores_of: Callable[[torch.Tensor], ScoreFn], latents_of: Call
     (:func:`distinct_poses` within ``config.rank_same_within``; all of them where that is None),
     each particle taking its stand-in's keys and latent. ICP leaves many of a request's particles
     on one pose, and the ranking's draws are the same for all of them (:func:`step_noise`), so
-    their keys would differ by float rounding only. ``scores_of(rows)``, ``latents_of(rows)``:
+    their keys would differ only by what so small a move changes. ``scores_of(rows)``, ``latents_of(rows)``:
     the score and latent functions of the particles ``rows (U,)`` (ascending) alone; ``groups
     (P,)`` each particle's request; ``noise (config.rank_noise_rows, P, 6)``.
     ``-> rank_key (P,), score_norm (P,), z_o (P, D, 3), renders``."""
