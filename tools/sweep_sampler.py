@@ -2,7 +2,7 @@
 
 Each variant is a comma-separated list of SamplerConfig fields, e.g.
 
-    python tools/sweep_sampler.py --checkpoint runs/x/best --data /work/data/eval_hemi --limit 160 \
+    python tools/sweep_sampler.py --checkpoint runs/x/best --data DATA/eval_hemi --limit 160 \
         --latent-cache --cache-dir runs/latent_cache  step_scale=0.3  step_scale=0.6,noise_free_steps=10
 
 ``--refine SETTINGS`` ICPs the final particles (the default of evaluate and serve), with
