@@ -312,14 +312,14 @@ def rank_distinct(scores_of: Callable[[torch.Tensor], ScoreFn], latents_of: Call
     (:func:`distinct_poses` within ``config.rank_same_within``; all of them where that is None),
     each particle taking its stand-in's keys and latent. ICP leaves many of a request's particles
     on one pose, and the ranking's draws are the same for all of them (:func:`step_noise`), so
-    their keys would differ only by what so small a move changes. ``scores_of(rows)``, ``latents_of(rows)``:
-    the score and latent functions of the particles ``rows (U,)`` (ascending) alone; ``groups
-    (P,)`` each particle's request; ``noise (config.rank_noise_rows, P, 6)``.
-    ``-> rank_key (P,), score_norm (P,), z_o (P, D, 3), renders``."""
+    their keys would differ only by what so small a move changes. ``scores_of(rows)``,
+    ``latents_of(rows)``: the score and latent functions of the particles ``rows (U,)``
+    (ascending) alone; ``groups (P,)`` each particle's request; ``noise (config.rank_noise_rows,
+    P, 6)``. ``-> rank_key (P,), score_norm (P,), z_o (P, D, 3), renders``."""
     if config.rank_same_within is None:
-        rows = torch.arange(len(t), device=t.device)
-        return rank_moved(scores_of(rows), latents_of(rows), R, t, noise, config, diffusion)
-    rows, index = distinct_poses(R, t, groups, config.rank_same_within)
+        rows = index = torch.arange(len(t), device=t.device)
+    else:
+        rows, index = distinct_poses(R, t, groups, config.rank_same_within)
     key, norm, z_o, renders = rank_moved(scores_of(rows), latents_of(rows), R[rows], t[rows], noise[:, rows.cpu()],
                                          config, diffusion)
     return key[index], norm[index], z_o[index], renders
