@@ -21,8 +21,12 @@ object's part of each box of a frame, the frame's boxes together:
 5. ``surface``: of a box's pixels, those within ``diameter_margin`` diameters of a main surface's
    median point. The main surface is, of the ``main_candidates`` largest weighted towards the
    box's centre, the one whose part spans the box best: what is seen of the object reaches the
-   box's four sides, an occluder in front of it or a neighbour need not. With ``drop_occluders``,
-   the surfaces in front of the main one go too: an occluder the box takes in, within a diameter
+   box's four sides, an occluder in front of it or a neighbour need not. Every point of the object
+   lies within its diameter of every other, so of those pixels only the ones within
+   ``1 + reach_margin`` diameters of all of the main surface's outermost points stay
+   (:func:`within_reach`): the main surface's median point alone leaves a diameter's room on the
+   side away from its far edge, where the floor under the object or a neighbour shows. With
+   ``drop_occluders``, the surfaces in front of the main one go too: an occluder the box takes in, within a diameter
    of the object but nearer the camera by a depth jump, along their common edge where the two
    meet in the image, or, where they do not and it is the smaller, than nearly all of the main
    surface (:func:`_occluders`).
@@ -103,10 +107,11 @@ class BoxConfig:
     in its larger side, a plane of it must go on to be background, of at most ``box_planes`` planes
     each holding at least ``min_plane_share`` of the box's pixels (``plane``); ``main_candidates``
     surfaces tried as the main one, their spans compared in steps of ``span_step``, and
-    ``diameter_margin`` diameters from its median point kept, less the surfaces in front of it
-    where ``drop_occluders`` (``surface``); ``centre_sigma``: the centre weight's spread, in halves
-    of the box's sides; ``surfaces``: the depth jumps that separate surfaces and the plane
-    tolerances (the mask cleaning's)."""
+    ``diameter_margin`` diameters from its median point kept, and of them, where ``reach_margin``
+    is not None, those within ``1 + reach_margin`` diameters of all of the main surface's
+    outermost points, less the surfaces in front of it where ``drop_occluders`` (``surface``);
+    ``centre_sigma``: the centre weight's spread, in halves of the box's sides; ``surfaces``: the
+    depth jumps that separate surfaces and the plane tolerances (the mask cleaning's)."""
 
     depth_margin: float = 0.3
     plane_reach: float = 0.2
@@ -115,6 +120,8 @@ class BoxConfig:
     main_candidates: int = 4
     span_step: float = 0.1
     diameter_margin: float = 1.0
+    # The slack on the object's diameter for the sensor's noise and a main surface's stray pixels.
+    reach_margin: float | None = 0.1
     centre_sigma: float = 0.5
     drop_occluders: bool = True
     surfaces: CleanConfig = CleanConfig()
@@ -123,6 +130,8 @@ class BoxConfig:
         for name in ("depth_margin", "diameter_margin", "centre_sigma", "plane_reach", "min_plane_share"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"box {name} must be > 0, got {getattr(self, name)}")
+        if self.reach_margin is not None and not self.reach_margin >= 0:
+            raise ValueError(f"box reach_margin must be >= 0 or None, got {self.reach_margin}")
 
 
 @dataclass
@@ -400,7 +409,10 @@ def _main_part(mine: np.ndarray, labels: np.ndarray, points: np.ndarray, box: Bo
     the largest few, the one whose pixels with those around it span the box best, then the one with
     most pixels weighted towards the box's centre: a detector's box is the box of what is seen of
     the object, which reaches its four sides, where an occluder in front of it or a neighbour need
-    not. With ``config.drop_occluders``, less the surfaces in front of the main one (:func:`_occluders`)."""
+    not. Of those, where ``config.reach_margin`` is set, the ones within reach of all of the main
+    surface (:func:`within_reach`); the choice of the main surface is made without it, since a
+    candidate's reach would shrink its span. With ``config.drop_occluders``, less the surfaces in
+    front of the main one (:func:`_occluders`)."""
     # A box's pixels all lie inside it: finding them there skips the rest of the frame.
     rows, cols = np.nonzero(mine[box.slices])
     if not len(rows):
@@ -422,10 +434,68 @@ def _main_part(mine: np.ndarray, labels: np.ndarray, points: np.ndarray, box: Bo
         score = (round(span / config.span_step), weight[main])
         if best is None or score > best:
             best, keep, chosen = score, near, main
+    if config.reach_margin is not None and chosen is not None:
+        kept = np.flatnonzero(keep)
+        on_main = own[kept] == chosen
+        inside = within_reach(np.stack([x[kept], y[kept], z[kept]], axis=1), on_main,
+                              (1 + config.reach_margin) * diameter)
+        keep[kept[~(inside | on_main)]] = False
     if config.drop_occluders and chosen is not None:
         keep &= ~np.isin(own, _occluders(own, rows, cols, chosen, points[..., 2], config))
     out = np.zeros_like(mine)
     out[rows[keep], cols[keep]] = True
+    return out
+
+
+# Unit directions along which a surface's outermost points are taken: the axes, the face and the body
+# diagonals of a cube, (13, 3). Whatever the directions, a point of the body lies within its diameter
+# of each such point; more directions only make the test tighter.
+_REACH_DIRECTIONS = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [1, -1, 0], [1, 0, 1], [1, 0, -1],
+                              [0, 1, 1], [0, 1, -1], [1, 1, 1], [1, 1, -1], [1, -1, 1], [-1, 1, 1]], dtype=np.float64)
+_REACH_DIRECTIONS /= np.linalg.norm(_REACH_DIRECTIONS, axis=1, keepdims=True)
+
+
+def within_reach(points: np.ndarray, surface: np.ndarray, reach: float, quantile: float = 0.01,
+                 min_points: int = 20) -> np.ndarray:
+    """(N,) bool: which of ``points (N, 3)`` lie within ``reach`` of each of the outermost points of
+    the ``surface (N,)`` bool subset, the surface's points at its ``quantile`` and ``1 - quantile``
+    along each of 13 directions (26 points; the quantile keeps a stray pixel from standing for the
+    surface's edge). A body of diameter ``reach`` that holds the surface lies within these bounds.
+    Where the outermost points lie farther apart than ``reach`` the surface is not one body's
+    (touching objects that one smooth surface runs over), and all points pass, as they do for a
+    surface of fewer than ``min_points``.
+
+    Example:
+        >>> line = np.array([[x, 0.0, 0.0] for x in np.linspace(0.0, 0.06, 30)] + [[0.11, 0, 0], [-0.03, 0, 0]])
+        >>> within_reach(line, np.arange(32) < 30, 0.1)[-2:].tolist()  # 0.11 m from one end, 0.09 from the other
+        [False, True]
+    """
+    on = points[surface]
+    if len(on) < min_points:
+        return np.ones(len(points), dtype=bool)
+    # (13, M), each direction's row contiguous for the selection. Term by term, not by a matrix
+    # product: numpy's BLAS threads go on spinning after a product and slow the torch stages that
+    # follow on the same cores.
+    d = _REACH_DIRECTIONS
+    along = d[:, :1] * on[:, 0] + d[:, 1:2] * on[:, 1] + d[:, 2:] * on[:, 2]
+    k = int(quantile * len(on))
+    low = np.argpartition(along, k, axis=1)[:, k]
+    high = np.argpartition(along, len(on) - 1 - k, axis=1)[:, len(on) - 1 - k]
+    ends = on[np.concatenate([low, high])]  # (26, 3)
+    if np.linalg.norm(ends[:, None] - ends[None], axis=-1).max() > reach:
+        return np.ones(len(points), dtype=bool)
+    x, y, z = np.ascontiguousarray(points.T)
+    # A point nearer the ends' centre than reach less their spread about it is within reach of
+    # every end (the triangle inequality): only the others are measured against each end.
+    centre = ends.mean(0)
+    spread = np.linalg.norm(ends - centre, axis=1).max()
+    out = lengths(x - centre[0], y - centre[1], z - centre[2]) <= reach - spread
+    rest = np.flatnonzero(~out)
+    x, y, z = x[rest], y[rest], z[rest]
+    farthest = np.zeros(len(rest))
+    for ex, ey, ez in ends:
+        np.maximum(farthest, lengths(x - ex, y - ey, z - ez), out=farthest)
+    out[rest] = farthest <= reach
     return out
 
 

@@ -6,7 +6,7 @@ import pytest
 from scipy.ndimage import distance_transform_edt
 
 from model.data.pointcloud import CameraIntrinsics
-from model.inference.boxes import Box, BoxConfig, _occluders, segment_boxes, segment_boxes_in_detail
+from model.inference.boxes import Box, BoxConfig, _occluders, segment_boxes, segment_boxes_in_detail, within_reach
 
 K = CameraIntrinsics(500.0, 500.0, 160.0, 120.0, 320, 240)
 # The table: the plane through TABLE_POINT with unit normal TABLE_UP (towards the camera and up).
@@ -100,7 +100,7 @@ def test_an_occluder_in_front_of_the_object_inside_its_box_is_dropped():
     depth, (seen, occluder) = cast([(ball, 0.05), (ball + np.array([0.035, -0.01, -0.08]), 0.02)])
     box = tight_box(seen)
     assert np.count_nonzero(occluder[box.slices]) > 300
-    kept = segment_boxes(depth, K, [box], [0.1], config=BoxConfig(drop_occluders=False))[0]
+    kept = segment_boxes(depth, K, [box], [0.1], config=BoxConfig(drop_occluders=False, reach_margin=None))[0]
     assert np.count_nonzero(kept & occluder) > 300  # the main surface's diameter keeps it
     mask = segment_boxes(depth, K, [box], [0.1])[0]
     assert not (mask & occluder).any()
@@ -117,7 +117,7 @@ def test_an_occluder_apart_from_the_object_in_the_image_is_dropped():
     depth, (seen, occluder) = cast([(ball, 0.08), (bead, 0.01)])
     assert tight_box(seen) == box and np.count_nonzero(occluder[box.slices]) > 150
     assert distance_transform_edt(~seen)[occluder].min() > 6  # farther apart than the edge rule looks
-    kept = segment_boxes(depth, K, [box], [0.16], config=BoxConfig(drop_occluders=False))[0]
+    kept = segment_boxes(depth, K, [box], [0.16], config=BoxConfig(drop_occluders=False, reach_margin=None))[0]
     assert np.count_nonzero(kept & occluder) > 150
     mask = segment_boxes(depth, K, [box], [0.16])[0]
     assert not (mask & occluder).any()
@@ -136,6 +136,34 @@ def test_a_surface_apart_from_the_main_one_goes_only_where_it_is_smaller_and_in_
     rows, cols = np.nonzero(labels >= 0)
     dropped = _occluders(labels[rows, cols], rows, cols, 0, depth, BoxConfig())
     assert dropped.tolist() == [2]
+
+
+def test_what_lies_farther_than_a_diameter_from_the_main_surface_s_far_edge_is_dropped():
+    # A bead beside and behind the object, in a corner of its box, with only a far wall behind: within
+    # a diameter of the main surface's median point, but not of the surface's far edge.
+    ball = np.array([0.0, 0.0, 0.7])
+    box = tight_box(cast([(ball, 0.05)], table=False, wall_m=2.5)[1][0])
+    bead_centre = ball + np.array([0.045, -0.045, 0.035])
+    depth, (seen, bead) = cast([(ball, 0.05), (bead_centre, 0.008)], table=False, wall_m=2.5)
+    assert np.count_nonzero(bead[box.slices]) > 50
+    kept = segment_boxes(depth, K, [box], [0.1], config=BoxConfig(reach_margin=None))[0]
+    assert np.count_nonzero(kept & bead) > 50  # the median point's diameter keeps it
+    mask = segment_boxes(depth, K, [box], [0.1])[0]
+    assert not (mask & bead).any()
+    assert precision_recall(mask, seen) == (1.0, 1.0)
+
+
+def test_within_reach_bounds_a_body_by_its_diameter():
+    rng = np.random.default_rng(0)
+    surface = rng.uniform(-0.03, 0.03, size=(200, 3)) * [1, 1, 0.2]  # a 6 cm patch, 1.2 cm deep
+    inside = rng.uniform(-0.02, 0.02, size=(50, 3)) + [0, 0, 0.02]  # behind the patch, within 0.1 m of it all
+    outside = np.array([[0.09, 0.0, 0.0], [0.0, -0.08, 0.04]])  # within 0.1 m of its middle, not of its far edge
+    points = np.concatenate([surface, inside, outside])
+    on = np.arange(len(points)) < 200
+    near = within_reach(points, on, 0.1)
+    assert near[:250].all() and not near[250:].any()
+    # A surface wider than the reach is no body's: every point passes.
+    assert within_reach(points * [3, 1, 1], on, 0.1).all()
 
 
 def test_pixels_another_query_s_mask_claims_stay_with_it():
@@ -172,3 +200,5 @@ def test_box_clipping_and_overlap():
 def test_box_config_refuses_non_positive_margins(field):
     with pytest.raises(ValueError, match=field):
         BoxConfig(**{field: 0.0})
+    with pytest.raises(ValueError, match="reach_margin"):
+        BoxConfig(reach_margin=-0.1)
