@@ -26,10 +26,10 @@ object's part of each box of a frame, the frame's boxes together:
    ``1 + reach_margin`` diameters of all of the main surface's outermost points stay
    (:func:`within_reach`): the main surface's median point alone leaves a diameter's room on the
    side away from its far edge, where the floor under the object or a neighbour shows. With
-   ``drop_occluders``, the surfaces in front of the main one go too: an occluder the box takes in, within a diameter
-   of the object but nearer the camera by a depth jump, along their common edge where the two
-   meet in the image, or, where they do not and it is the smaller, than nearly all of the main
-   surface (:func:`_occluders`).
+   ``drop_occluders``, the surfaces in front of the main one go too: an occluder the box takes
+   in, within a diameter of the object but nearer the camera by a depth jump, along their common
+   edge where the two meet in the image, or, where they do not and it is the smaller, than nearly
+   all of the main surface (:func:`_occluders`).
 
 The result is each box's mask, which then goes through the usual cleaning
 (:mod:`model.inference.clean`), and its candidates, the pixels steps 1-3 left: where objects touch

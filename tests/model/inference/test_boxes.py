@@ -200,5 +200,9 @@ def test_box_clipping_and_overlap():
 def test_box_config_refuses_non_positive_margins(field):
     with pytest.raises(ValueError, match=field):
         BoxConfig(**{field: 0.0})
+
+
+def test_box_config_refuses_a_negative_reach_margin():
     with pytest.raises(ValueError, match="reach_margin"):
         BoxConfig(reach_margin=-0.1)
+    assert BoxConfig(reach_margin=0.0).reach_margin == 0.0 and BoxConfig(reach_margin=None).reach_margin is None
