@@ -148,7 +148,8 @@ class PoseServer:
         servicer = PoseEstimatorServicer(
             objects=self.objects, batcher=self.batcher, metrics=self.metrics, defaults=self._defaults, limits=limits,
             tracking=TrackingDefaults(config.tracking_start_time, config.tracking_lost_score_ratio,
-                                      config.tracking_lost_fit_ratio, config.tracking_particles),
+                                      config.tracking_lost_fit_ratio, config.tracking_particles,
+                                      config.tracking_scene_sample or None),
             info=self._server_info(model_info, limits), ready=self.ready,
         )
         pb_grpc.add_PoseEstimatorServicer_to_server(servicer, self._server)

@@ -203,7 +203,8 @@ class PoseEstimatorServicer(pb_grpc.PoseEstimatorServicer):
         jobs = []
         for o in ready:
             track = tracks.get(o.key) if warm else None
-            start = WarmStart(track.R, track.t, tracking.start_time, tracking.steps, track.others) if track else None
+            start = (WarmStart(track.R, track.t, tracking.start_time, tracking.steps, track.others,
+                               scene_sample=self._tracking.scene_sample) if track else None)
             params = replace(frame.params, particles=min(frame.params.particles, self._tracking.particles)) if track \
                 else frame.params
             jobs.append(Job(EstimationRequest(o.scene_points, o.served.cloud, params, view=frame.view, region=o.region),

@@ -117,6 +117,8 @@ class ServerConfig:
     tracking_lost_score_ratio: float = _opt(math.inf, "... as is one whose score-rule key exceeds this ratio times the "
                                                       "last full search's (inf, the default: never)")
     tracking_particles: int = _opt(5, "particles of a warm start (tracking), at most the request's own")
+    tracking_scene_sample: int = _opt(256, "points of the scene cloud a warm start draws, encodes and fits (0: the "
+                                           "model's own, as a full search)")
     tracking_light: bool = _opt(True, "a warm start leaves out the polish of the best-fitting particles and the "
                                       "second look, and refines its half turns in its one ICP pass (a lost "
                                       "track's full search has both and two passes)")
@@ -190,6 +192,8 @@ class ServerConfig:
                 problems.append(f"{name} must be > 0 (inf: never lost), got {getattr(self, name)}")
         if self.tracking_particles < 1:
             problems.append(f"tracking_particles must be ≥ 1, got {self.tracking_particles}")
+        if self.tracking_scene_sample < 0:
+            problems.append(f"tracking_scene_sample must be ≥ 0 (0: the model's own), got {self.tracking_scene_sample}")
         if bool(self.tls_cert) != bool(self.tls_key):
             problems.append("tls_cert and tls_key go together")
         if self.tls_client_ca and not self.tls_cert:

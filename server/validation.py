@@ -149,6 +149,7 @@ class TrackingDefaults:
     lost_fit_ratio: float
     # A warm start begins near the answer: a few particles cover where the object can have moved.
     particles: int = 5
+    scene_sample: int | None = None  # points of the scene cloud a warm start draws; None: the model's own
 
 
 @dataclass(frozen=True)

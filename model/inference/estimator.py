@@ -324,7 +324,8 @@ class PoseEstimator:
             start = time.perf_counter()
             outputs = self._run([requests[i] for i in indices], schedule.sampler(self.sampler),
                                 schedule.diffusion(self.config.diffusion),
-                                schedule.refine(self.refine, self.light_warm_starts))
+                                schedule.refine(self.refine, self.light_warm_starts),
+                                schedule.scene_sample or self.config.cloud.points)
             seconds = time.perf_counter() - start
             for i, out in zip(indices, outputs):
                 out.seconds = seconds
@@ -333,15 +334,16 @@ class PoseEstimator:
 
     def _run(
         self, requests: list[EstimationRequest], sampler: SamplerConfig, diffusion: DiffusionConfig,
-        refine: RefineConfig | None,
+        refine: RefineConfig | None, sample_size: int,
     ) -> list[EstimationResult]:
-        """One sampler run of ``requests``, which share its schedule: the stages in order."""
+        """One sampler run of ``requests``, which share its schedule: the stages in order, on
+        ``sample_size`` points of each scene cloud."""
         cloud, dev = self.config.cloud, self.device
         unit = cloud.unit_m
         # Sample the scenes, then the initial particles and the Langevin noise, from each request's seed.
         scenes, centroids, R0, t0, noise = [], [], [], [], []
         for req in requests:
-            gen, scene, centroid = scene_sample(req.scene_points, req.params.seed, cloud.points, unit)
+            gen, scene, centroid = scene_sample(req.scene_points, req.params.seed, sample_size, unit)
             n, ws = req.params.particles, req.warm_start
             R, t = (initial_particles(n, sampler, diffusion, gen) if ws is None
                     else warm_particles(n, ws.poses, centroid, unit, diffusion, gen))

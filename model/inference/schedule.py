@@ -1,8 +1,8 @@
 """Which requests share a sampler run: those of the same schedule.
 
 A full search runs the request's ``steps`` from the diffusion's ``t_max``; a warm start (tracking)
-its own steps from its start time. With a latent cache every step sees a fresh latent, so the
-render interval is 1 whatever the request asked.
+its own steps from its start time, on a scene sample of its own size where it gives one. With a
+latent cache every step sees a fresh latent, so the render interval is 1 whatever the request asked.
 """
 from __future__ import annotations
 
@@ -19,18 +19,22 @@ from model.network.config import DiffusionConfig
 class Schedule:
     """``steps`` Langevin steps from ``start_time`` down to ``t_min``, the object rendered every
     ``render_interval`` steps. ``tracking``: a track's warm start (``WarmStart.tracking``), which
-    shares a run only with other tracks' warm starts, since a light one refines otherwise (:meth:`refine`)."""
+    shares a run only with other tracks' warm starts, since a light one refines otherwise
+    (:meth:`refine`). ``scene_sample``: the points drawn of each scene cloud (``WarmStart.scene_sample``;
+    None: the model's own), one size for the run's scenes to encode together."""
 
     steps: int
     render_interval: int
     start_time: float
     tracking: bool
+    scene_sample: int | None = None
 
     @classmethod
     def of(cls, request: EstimationRequest, latent_cache: bool, t_max: float) -> "Schedule":
         ws = request.warm_start
         k = 1 if latent_cache else request.params.render_interval
-        return cls(ws.steps, k, ws.start_time, ws.tracking) if ws else cls(request.params.steps, k, t_max, False)
+        return (cls(ws.steps, k, ws.start_time, ws.tracking, ws.scene_sample) if ws
+                else cls(request.params.steps, k, t_max, False))
 
     def sampler(self, base: SamplerConfig) -> SamplerConfig:
         return replace(base, steps=self.steps, render_interval=self.render_interval)

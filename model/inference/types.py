@@ -83,7 +83,8 @@ class WarmStart:
     the rest (:func:`~model.inference.sampler.warm_particles`). ``tracking``: a track's warm start,
     which ``PoseEstimator(light_warm_starts=True)`` refines lightly and gives no second look;
     ``False`` for the second look of a frame's boxes, which starts from its first look's poses but
-    is refined as a full search is."""
+    is refined as a full search is. ``scene_sample``: how many points of the scene cloud the warm
+    start draws, encodes and fits (None: the model's ``cloud.points``, as a full search does)."""
 
     R: np.ndarray
     t: np.ndarray
@@ -91,12 +92,15 @@ class WarmStart:
     steps: int
     others: tuple[tuple[np.ndarray, np.ndarray], ...] = ()
     tracking: bool = True
+    scene_sample: int | None = None
 
     def __post_init__(self):
         if not 0.0 < self.start_time <= 1.0:
             raise ValueError(f"warm start start_time must be in (0, 1], got {self.start_time}")
         if self.steps < 1:
             raise ValueError(f"warm start steps must be ≥ 1, got {self.steps}")
+        if self.scene_sample is not None and self.scene_sample < 1:
+            raise ValueError(f"warm start scene_sample must be ≥ 1 or None, got {self.scene_sample}")
 
     @property
     def poses(self) -> list[tuple[np.ndarray, np.ndarray]]:

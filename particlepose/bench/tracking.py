@@ -68,6 +68,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tracking-steps", type=int, default=0, help="warm start's steps (0: start time × steps)")
     parser.add_argument("--lost-score-ratio", type=float, default=0.0, help="0: the server's")
     parser.add_argument("--lost-fit-ratio", type=float, default=0.0, help="0: the server's")
+    parser.add_argument("--tracking-scene-sample", type=int, default=ServerConfig.tracking_scene_sample,
+                        help="points of the scene cloud a warm start draws (the server's tracking_scene_sample; "
+                             "0: the model's own)")
     parser.add_argument("--tracking-light", action=argparse.BooleanOptionalAction, default=True,
                         help="a warm start leaves out the polish and the second look (the server's tracking_light)")
     parser.add_argument("--seed", type=int, default=0)
@@ -140,7 +143,8 @@ def server_config(args: argparse.Namespace) -> ServerConfig:
     return ServerConfig(port=0, metrics_port=-1, checkpoint=str(checkpoint), objects=objects, device=args.device,
                         torch_threads=args.torch_threads, max_steps=max(args.steps, ServerConfig.max_steps),
                         compile=args.compile, runtime=args.runtime,
-                        tracking_light=args.tracking_light, log_level="WARNING")
+                        tracking_light=args.tracking_light, tracking_scene_sample=args.tracking_scene_sample,
+                        log_level="WARNING")
 
 
 def tracking_options(args: argparse.Namespace) -> TrackingOptions:

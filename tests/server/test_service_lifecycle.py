@@ -47,6 +47,7 @@ def test_config_file_then_flags(tmp_path):
     ({"tls_cert": "c.pem"}, "tls_cert and tls_key go together"),
     ({"tracking_start_time": 0.0}, "tracking_start_time must be in (0, 1]"),
     ({"tracking_particles": 0}, "tracking_particles must be ≥ 1"),
+    ({"tracking_scene_sample": -1}, "tracking_scene_sample must be ≥ 0 (0: the model's own), got -1"),
     ({"tracking_lost_fit_ratio": 0.0}, "tracking_lost_fit_ratio must be > 0 (inf: never lost), got 0.0"),
     ({"tracking_lost_score_ratio": float("nan")}, "tracking_lost_score_ratio must be > 0 (inf: never lost), got nan"),
 ])

@@ -73,6 +73,24 @@ def test_a_warm_start_runs_the_servers_tracking_particles_and_a_lost_one_the_req
     assert len(lost[1].objects[0].hypotheses) == PARAMS.particles
 
 
+@pytest.mark.parametrize("sample", [40, 0])
+def test_a_warm_start_encodes_the_servers_tracking_scene_sample(make_server, sample):
+    server = make_server(tracking_scene_sample=sample)
+    encoded = []
+    encode = server.estimator.encode
+
+    def spy(clouds, scene=False):
+        if scene:
+            encoded.append(clouds.shape[1])
+        return encode(clouds, scene)
+    server.estimator.encode = spy
+    with PoseClient(f"127.0.0.1:{server.port}", timeout=30) as c:
+        results = list(c.stream(sequence(server, 3), TrackingOptions()))
+    assert [r.objects[0].tracking for r in results] == ["initialised", "tracked", "tracked"]
+    points = server.estimator.config.cloud.points
+    assert encoded == [points, sample or points, sample or points]
+
+
 @pytest.mark.parametrize("lost", [TrackingOptions(lost_score_ratio=1e-9), TrackingOptions(lost_fit_ratio=1e-9)],
                          ids=["score", "fit"])
 def test_a_lost_track_falls_back_to_a_full_search(server, client, lost):

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from model.inference.estimator import PoseEstimator
-from model.inference.types import EstimationRequest, InferenceParams, ObjectCloud
+from model.inference.types import EstimationRequest, InferenceParams, ObjectCloud, WarmStart
 
 
 def test_results_are_ranked_deterministic_and_complete(estimator, box_object, box_scene):
@@ -59,6 +59,34 @@ def test_batched_requests_equal_single_requests(tiny_model, box_object, box_scen
     dists = [h.latent_distance for h in batched[1].hypotheses]
     assert dists == sorted(dists)
 
+
+
+def test_a_warm_start_draws_encodes_and_fits_its_own_scene_sample(tiny_model, box_object, box_scene):
+    estimator = PoseEstimator(tiny_model)
+    encoded = []
+    encode = estimator.encode
+
+    def spy(clouds, scene=False):
+        if scene:
+            encoded.append(tuple(clouds.shape))
+        return encode(clouds, scene)
+    estimator.encode = spy
+    full = EstimationRequest(box_scene, box_object, InferenceParams(particles=4, steps=4, seed=0))
+    first = estimator.estimate(full).best
+    encoded.clear()
+
+    def warm(sample):
+        return EstimationRequest(box_scene, box_object, InferenceParams(particles=4, steps=4, seed=1),
+                                 warm_start=WarmStart(first.R, first.t, 0.15, 1, scene_sample=sample))
+    results = estimator.estimate_batch([full, warm(64), warm(None), warm(64)])
+    points = tiny_model.config.cloud.points
+    assert points != 64
+    # One sampler run a sample size: the two warm starts of 64 points encode together.
+    assert encoded == [(1, points, 3), (2, 64, 3), (1, points, 3)]
+    for result in results[1:]:
+        assert np.linalg.norm(result.best.t - first.t) < 0.05  # one small step from around the start
+    with pytest.raises(ValueError, match="scene_sample must be ≥ 1"):
+        WarmStart(first.R, first.t, 0.15, 1, scene_sample=0)
 
 def test_hypotheses_are_in_metres_near_the_observed_cloud(estimator, box_object, box_scene):
     res = estimator.estimate(EstimationRequest(box_scene, box_object, InferenceParams(particles=8, steps=5)))
