@@ -60,7 +60,6 @@ def test_batched_requests_equal_single_requests(tiny_model, box_object, box_scen
     assert dists == sorted(dists)
 
 
-
 def test_a_warm_start_draws_encodes_and_fits_its_own_scene_sample(tiny_model, box_object, box_scene):
     estimator = PoseEstimator(tiny_model)
     encoded = []
@@ -87,6 +86,7 @@ def test_a_warm_start_draws_encodes_and_fits_its_own_scene_sample(tiny_model, bo
         assert np.linalg.norm(result.best.t - first.t) < 0.05  # one small step from around the start
     with pytest.raises(ValueError, match="scene_sample must be ≥ 1"):
         WarmStart(first.R, first.t, 0.15, 1, scene_sample=0)
+
 
 def test_hypotheses_are_in_metres_near_the_observed_cloud(estimator, box_object, box_scene):
     res = estimator.estimate(EstimationRequest(box_scene, box_object, InferenceParams(particles=8, steps=5)))
